@@ -1,0 +1,197 @@
+"""Command line: ``warp-sshao render|validate|inspect|bench|scenes``. Thin: parsing, validation at the
+boundary, progress and summaries; the work is in the library. Heavy imports stay inside commands.
+
+Exit codes: 0 success, 2 bad input (one line on stderr), 1 internal failure, 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+from .errors import InputError
+from .settings import METHODS, Settings
+
+DEFAULT_SCENE = "figure1"
+# Per pixel the render keeps ~40 float32 buffers (G-buffer, SH vectors before and after filtering).
+BYTES_PER_PIXEL = 1200
+
+
+def _float_or_inf(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'inf', got {text!r}") from None
+    return v
+
+
+def _pixels(text: str) -> list[tuple[int, int]]:
+    out = []
+    for part in text.split():
+        try:
+            x, y = (int(v) for v in part.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected pixel as X,Y (column,row), got {part!r}") from None
+        out.append((x, y))
+    return out
+
+
+def _add_scene_args(p: argparse.ArgumentParser, default_scene: bool = True) -> None:
+    p.add_argument("scene", nargs="?" if default_scene else "*", default=DEFAULT_SCENE if default_scene else None,
+                   help=f"built-in scene name (see 'warp-sshao scenes'), scene .toml, or mesh file "
+                        f"(PLY/OBJ/STL/GLB/OFF/USD) (default: {DEFAULT_SCENE})")
+    p.add_argument("--camera", metavar="FILE.json", help="camera JSON overriding the scene's camera")
+    p.add_argument("--width", type=int, help="image width in pixels, 1..16384 (default: the camera's, 320)")
+    p.add_argument("--height", type=int, help="image height in pixels, 1..16384 (default: the camera's, 240)")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: CUDA where present, else CPU)")
+    p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+
+
+def _add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "sshao") -> None:
+    d = Settings()
+    if method_default is not None:
+        p.add_argument("--method", choices=METHODS, default=None,
+                       help=f"gbuffer | ssao | sshao (the paper) | ssdo | gt (ray-traced SH truth) | reference "
+                            f"(ray-traced, not band-limited) (default: the scene's, else {method_default})")
+    p.add_argument("--samples", type=int, help=f"screen-space samples per pixel N, 1..1024 (default {d.samples}); cost ~N")
+    p.add_argument("--bands", type=int, help=f"SH bands L, 1..4 (default {d.bands}); 1 = plain AO")
+    p.add_argument("--radius", type=_float_or_inf,
+                   help="occlusion radius R in world units, > 0 or inf (default: the scene's, else 10%% of its "
+                        "bounding-box diagonal)")
+    p.add_argument("--seed", type=int, help=f"pattern and ray seed, >= 0 (default {d.seed})")
+    p.add_argument("--no-range-check", dest="range_check", action="store_false", default=None,
+                   help="count occluders farther than R from the pixel too (default: range check on)")
+    p.add_argument("--no-interleave", dest="interleave", action="store_false", default=None,
+                   help="every pixel uses the same direction set (default: 4x4 interleaved pattern)")
+    p.add_argument("--no-deinterleave", dest="deinterleave", action="store_false", default=None,
+                   help="skip the geometry-aware 4x4 blur (default: on)")
+    p.add_argument("--lowpass", dest="lowpass_sigma_deg", type=float,
+                   help=f"SH Gaussian low-pass std. dev. in degrees, 0..90, 0 = off (default {d.lowpass_sigma_deg})")
+    p.add_argument("--gt-rays", dest="gt_rays", type=int,
+                   help=f"rays per pixel of the ray-traced truth, 1..65536 (default {d.gt_rays})")
+
+
+# subcommand -> module with add_arguments(parser, cli) and run(args) -> int; those modules import
+# only the standard library at top level so that building the parser stays fast.
+COMMANDS = {
+    "render": ("render_cmd", "render a scene to EXR/PNG/GIF"),
+    "validate": ("validate", "measure every method against the ray-traced truth"),
+    "inspect": ("inspect_cmd", "3D view of the G-buffer and per-pixel occlusion lobes (pyvista)"),
+    "bench": ("bench", "time every stage (median after warm-up)"),
+    "scenes": ("render_cmd", "list the built-in scenes"),
+}
+
+
+def _command_module(name: str):
+    import importlib
+
+    return importlib.import_module(f".{COMMANDS[name][0]}", __package__)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="warp-sshao", description=__doc__.split("\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_mod, helptext) in COMMANDS.items():
+        p = sub.add_parser(name, help=helptext, description=helptext)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
+        mod = _command_module(name)
+        getattr(mod, "add_scenes_arguments" if name == "scenes" else "add_arguments")(p, sys.modules[__name__])
+    return ap
+
+
+def settings_from_args(args, base: Settings) -> Settings:
+    changes = {}
+    for name in ("method", "samples", "bands", "radius", "seed", "range_check", "interleave", "deinterleave",
+                 "lowpass_sigma_deg", "gt_rays"):
+        v = getattr(args, name, None)
+        if v is not None:
+            changes[name] = v
+    return base.with_(**changes)
+
+
+def load_inputs(args):
+    """Scene, camera and settings from the command line, all validated before any work starts."""
+    from .camera import load_camera
+    from .scene import load_scene
+    from .settings import settings_from_dict
+
+    for key in ("width", "height"):
+        v = getattr(args, key, None)
+        if v is not None and not 1 <= v <= 16384:
+            raise InputError(f"--{key}: expected 1..16384 pixels, got {v}")
+    scene = load_scene(args.scene)
+    camera = load_camera(args.camera) if getattr(args, "camera", None) else scene.camera
+    if args.width or args.height:
+        camera = camera.with_size(args.width, args.height)
+    base = settings_from_dict(scene.settings, f"scene '{scene.source}'") if scene.settings else Settings()
+    settings = settings_from_args(args, base)
+    check_memory(camera.width * camera.height, scene.n_triangles, f"{camera.width}x{camera.height}")
+    return scene, camera, settings
+
+
+def check_memory(pixels: int, triangles: int, what: str) -> None:
+    need = pixels * BYTES_PER_PIXEL + triangles * 200
+    try:
+        avail = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover
+        return
+    if need > 0.8 * avail:
+        raise InputError(f"image size {what} with {triangles} triangles needs about {need / 2**30:.1f} GiB, "
+                         f"more than the {avail / 2**30:.1f} GiB available")
+
+
+def init_warp(device: str | None, threads: int | None):
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    if threads is not None:
+        if threads < 1:
+            raise InputError(f"--threads: expected >= 1, got {threads}")
+        from .parallel import set_threads
+        set_threads(threads)
+    if device is None:
+        return wp.get_device("cuda" if wp.is_cuda_available() else "cpu")
+    try:
+        return wp.get_device(device)
+    except Exception:
+        avail = ", ".join(str(d) for d in wp.get_devices())
+        raise InputError(f"--device: unknown Warp device '{device}' (available: {avail})") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = _build_parser()
+    rest = [a for a in argv if a != "--debug"]
+    if not rest or (rest[0] not in COMMANDS and rest[0] not in ("-h", "--help")):
+        argv = ["render", *argv]  # `warp-sshao` alone (or with a scene) renders
+    args = parser.parse_args(argv)
+    debug = getattr(args, "debug", False)
+    try:
+        mod = _command_module(args.command)
+        return (mod.run_scenes if args.command == "scenes" else mod.run)(args)
+    except InputError as e:
+        if debug:
+            raise
+        print(f"warp-sshao: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("warp-sshao: interrupted; no output written", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # pragma: no cover
+        return 1
+    except Exception as e:  # internal failure: one line, no traceback unless --debug
+        if debug:
+            raise
+        print(f"warp-sshao: internal error: {e.__class__.__name__}: {e} (rerun with --debug for a traceback)",
+              file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

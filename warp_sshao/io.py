@@ -1,0 +1,112 @@
+"""Output files (CONVENTIONS.md, "Output files"): multi-channel float32 EXR, tone-mapped sRGB PNG.
+
+Every writer goes through ``atomic_output``: the data goes to a temporary file beside the target
+and is renamed into place, so a failed or interrupted run leaves no partial file.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from .errors import InputError
+
+IMAGE_FORMATS = (".exr", ".png")
+
+
+def check_output_path(path: str | Path, formats=IMAGE_FORMATS) -> Path:
+    """Validate an output path up front: known format, existing writable directory."""
+    p = Path(path)
+    if p.suffix.lower() not in formats:
+        raise InputError(f"output '{p}': cannot write '{p.suffix or '(no extension)'}' files; "
+                         f"expected one of {', '.join(formats)}")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"output '{p}': directory '{parent}' does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"output '{p}': no permission to write in '{parent}'")
+    if p.is_dir():
+        raise InputError(f"output '{p}' is a directory; expected a file name")
+    return p
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | Path) -> Iterator[str]:
+    """Yield a temporary path beside `path`; rename it to `path` only if the block succeeds."""
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix + ".tmp", dir=p.parent if str(p.parent) else ".")
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def write_exr(path: str | Path, channels: dict[str, np.ndarray], header: dict | None = None) -> None:
+    """Write float32 channels (each (height, width)) and string header attributes."""
+    import OpenEXR
+
+    chans = {name: np.ascontiguousarray(a, dtype=np.float32) for name, a in channels.items()}
+    hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    for k, v in (header or {}).items():
+        hdr[k] = v if isinstance(v, str) else json.dumps(v)
+    with atomic_output(path) as tmp:
+        with OpenEXR.File(hdr, chans) as f:
+            f.write(tmp)
+
+
+def read_exr(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+    """Read every channel (as float32 arrays) and the header of an EXR file."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path), separate_channels=True) as f:
+        chans = {name: np.asarray(c.pixels, dtype=np.float32) for name, c in f.channels().items()}
+        header = dict(f.header())
+    return chans, header
+
+
+def tonemap(rgb: np.ndarray, exposure: float = 1.0) -> np.ndarray:
+    """Linear radiance -> display [0, 1]: extended Reinhard with white point 4 (keeps values
+    below ~0.5 nearly linear, rolls highlights off instead of clipping)."""
+    x = np.maximum(np.asarray(rgb, np.float64) * exposure, 0.0)
+    white2 = 16.0
+    return np.clip(x * (1.0 + x / white2) / (1.0 + x), 0.0, 1.0)
+
+
+def srgb_encode(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+
+
+def to_display(img: np.ndarray, tone: bool = True) -> np.ndarray:
+    """(H, W[, 3]) linear -> (H, W, 3) uint8 sRGB."""
+    a = np.asarray(img, np.float64)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    a = tonemap(a) if tone else a
+    return (srgb_encode(a) * 255.0 + 0.5).astype(np.uint8)
+
+
+def write_png(path: str | Path, rgb8: np.ndarray) -> None:
+    from PIL import Image
+
+    with atomic_output(path) as tmp:
+        Image.fromarray(np.ascontiguousarray(rgb8)).save(tmp, format="PNG")
+
+
+def write_animation(path: str | Path, frames: list[np.ndarray], fps: float = 24.0) -> None:
+    """Write uint8 frames as an animated GIF."""
+    from PIL import Image
+
+    images = [Image.fromarray(f) for f in frames]
+    with atomic_output(path) as tmp:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                       duration=int(round(1000.0 / fps)), loop=0)

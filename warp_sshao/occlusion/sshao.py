@@ -1,0 +1,70 @@
+"""SSSHO (the paper, step 2): per-pixel SH vectors of the occlusion function from screen-space samples.
+
+Each pixel shoots the N samples of its pattern set (directions in the tangent frame of the shading
+normal, distances up to R, uniform in the hemisphere's volume), tests each against the G-buffer with
+the shared ``sample_occluded``, and accumulates the occluded directions' SH (estimators in
+``common``). The SH of a direction is a polynomial (``sh_basis``): no transcendental function runs in
+the loop, and only occluded samples pay for it, which keeps the cost next to SSAO's.
+"""
+from __future__ import annotations
+
+import time
+
+import warp as wp
+
+from ..parallel import ensure_loaded, launch_rows
+from ..raster import GBuffer
+from ..sampling import tangent_frame
+from ..settings import Settings
+from ..sh import sh_basis, sh_zonal_rotate, vec16
+from .common import (Frame, OcclusionParams, OcclusionResult, derive_params, pattern_arrays, pattern_set,
+                     sample_occluded, K0_INV)
+
+
+@wp.kernel
+def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
+                        gb_normal: wp.array2d(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec4),
+                        weights: wp.array2d(dtype=float), out_ao: wp.array2d(dtype=float),
+                        out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16)):
+    r, col = wp.tid()
+    row = row0 + r
+    x = gb_position[row, col]
+    if x[2] >= 0.0:
+        out_ao[row, col] = 0.0
+        out_shv[row, col] = vec16()
+        out_sht[row, col] = vec16()
+        return
+    n = gb_normal[row, col]
+    frame = tangent_frame(n)
+    s = pattern_set(p, row, col)
+    occ_v = vec16()
+    occ_t = vec16()
+    for i in range(p.samples):
+        q = pattern[s, i]
+        w = frame * wp.vec3(q[0], q[1], q[2])
+        if sample_occluded(p, gb_position, x, x + w * (q[3] * p.radius)):
+            y = sh_basis(w, p.bands)
+            occ_v += y
+            occ_t += y * weights[s, i]
+    shv = sh_zonal_rotate(p.open_v, n, p.bands) - occ_v * p.two_pi_over_n
+    sht = sh_zonal_rotate(p.open_t, n, p.bands) - occ_t
+    out_shv[row, col] = shv
+    out_sht[row, col] = sht
+    out_ao[row, col] = wp.clamp(sht[0] * K0_INV, 0.0, 1.0)
+
+
+def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
+    device = gbuffer.device
+    ensure_loaded(__name__, device)
+    params = derive_params(settings, frame)
+    pattern, weights = pattern_arrays(settings.samples, settings.seed, device)
+    shape = gbuffer.shape
+    res = OcclusionResult(ao=wp.empty(shape, dtype=float, device=device), bands=settings.bands,
+                          shV=wp.empty(shape, dtype=vec16, device=device),
+                          shT=wp.empty(shape, dtype=vec16, device=device))
+    t0 = time.perf_counter()
+    launch_rows(sample_sh_occlusion, shape, [params, gbuffer.position, gbuffer.sh_normal, pattern, weights,
+                                             res.ao, res.shV, res.shT], device)
+    wp.synchronize_device(device)
+    res.timings["sample"] = time.perf_counter() - t0
+    return res

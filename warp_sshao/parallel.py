@@ -1,0 +1,87 @@
+"""Tiling over a thread pool.
+
+Warp's CPU backend runs one launch on one thread but releases the GIL while it runs, so launching
+independent tiles from a pool uses every core (DESIGN.md, habits). On CUDA one launch already fills
+the device, so there is a single tile.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
+
+import warp as wp
+
+_POOL: ThreadPoolExecutor | None = None
+_THREADS: int | None = None
+
+
+def cpu_threads() -> int:
+    """Worker count: WARP_SSHAO_THREADS if set, else the cores this process may use."""
+    if _THREADS is not None:
+        return _THREADS
+    env = os.environ.get("WARP_SSHAO_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def set_threads(n: int | None) -> None:
+    """Override the worker count (None: back to the default). Used by the benchmark."""
+    global _THREADS, _POOL
+    _THREADS = None if n is None else max(1, int(n))
+    if _POOL is not None:
+        _POOL.shutdown(wait=True)
+        _POOL = None
+
+
+def tile_count(device) -> int:
+    return cpu_threads() if wp.get_device(device).is_cpu else 1
+
+
+def split(n: int, parts: int) -> list[tuple[int, int]]:
+    """Split range(n) into at most `parts` contiguous, non-empty [begin, end) pieces."""
+    parts = max(1, min(parts, n))
+    bounds = [n * k // parts for k in range(parts + 1)]
+    return [(bounds[k], bounds[k + 1]) for k in range(parts) if bounds[k + 1] > bounds[k]]
+
+
+def run_tiles(fn: Callable[[int, int, int], None], n: int, device) -> None:
+    """Call fn(tile_index, begin, end) for each tile of range(n), concurrently on CPU."""
+    global _POOL
+    tiles = split(n, tile_count(device))
+    if len(tiles) <= 1:
+        for k, (b, e) in enumerate(tiles):
+            fn(k, b, e)
+        return
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=cpu_threads(), thread_name_prefix="warp_sshao")
+    futures = [_POOL.submit(fn, k, b, e) for k, (b, e) in enumerate(tiles)]
+    for f in futures:
+        f.result()
+
+
+_LOADED: set[tuple[str, str]] = set()
+
+
+def ensure_loaded(module_name: str, device) -> None:
+    """Compile/load a Warp module once before its kernels are launched from several threads."""
+    dev = wp.get_device(device)
+    key = (module_name, str(dev))
+    if key not in _LOADED:
+        wp.load_module(module_name, device=dev)
+        _LOADED.add(key)
+
+
+def launch_rows(kernel, shape: tuple[int, int], inputs: list, device) -> None:
+    """Launch a 2D per-pixel kernel whose first argument is `row0`, one tile of rows per worker.
+    Kernels index their full-size outputs with ``row0 + row`` (``row, col = wp.tid()``)."""
+    height, width = shape
+
+    def work(_k: int, r0: int, r1: int) -> None:
+        wp.launch(kernel, dim=(r1 - r0, width), inputs=[r0, *inputs], device=device)
+
+    run_tiles(work, height, device)

@@ -1,0 +1,456 @@
+"""BVH-free rasterizer in Warp kernels: triangles -> visibility buffer -> G-buffer (paper step 1).
+
+Pipeline: ``upload_scene`` (once per frame) -> ``rasterize`` -> ``VisBuffer`` -> ``resolve_gbuffer``
+-> ``GBuffer``. Conventions (camera, pixels, depth) are CONVENTIONS.md's.
+
+Rasterization is per triangle: transform to camera space, clip against the near plane (a floor that
+passes under and behind the camera stays correct), project, and walk the pixel centres of the
+screen bounding box. Coverage uses edge functions evaluated in float64 in a *canonical* vertex order,
+so the two triangles sharing an edge compute bit-identical (negated) values, and a half-plane tie rule
+gives each pixel on a shared edge to exactly one of them: no cracks, no double coverage. Both faces are
+drawn. The depth test keeps the minimum of a packed 64-bit key (depth bits << 32 | triangle id), so
+ties go to the lower triangle id, deterministically.
+
+CPU: ``wp.atomic_min`` is a plain read-modify-write there, so each thread of the pool rasterizes its
+share of the triangles into a private key buffer and a merge pass takes the per-pixel minimum. CUDA:
+one launch into one buffer with real atomics.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .camera import Camera
+from .parallel import ensure_loaded, launch_rows, run_tiles, tile_count
+
+EMPTY_KEY = np.int64(np.iinfo(np.int64).max)
+_EMPTY_KEY = wp.constant(wp.int64(EMPTY_KEY))
+_TRI_MASK = wp.constant(wp.int64(0xFFFFFFFF))
+
+
+@wp.struct
+class RasterParams:
+    """Derived per-frame camera parameters seen by the kernels."""
+    view: wp.mat44  # world -> camera
+    sx: wp.float64  # pixels per unit of x/(-z)
+    sy: wp.float64  # pixels per unit of y/(-z)
+    width: int
+    height: int
+    near: float
+    far: float
+    tan_x: float  # tan(fov_y/2) * aspect
+    tan_y: float  # tan(fov_y/2)
+
+
+def raster_params(camera: Camera) -> RasterParams:
+    p = RasterParams()
+    p.view = wp.mat44(*camera.view_matrix().astype(np.float32).ravel())
+    p.tan_y = camera.tan_half_fov
+    p.tan_x = camera.tan_half_fov * camera.aspect
+    p.sx = wp.float64(camera.width / (2.0 * p.tan_x))
+    p.sy = wp.float64(camera.height / (2.0 * p.tan_y))
+    p.width, p.height = camera.width, camera.height
+    p.near, p.far = camera.near, camera.far
+    return p
+
+
+@dataclass
+class DeviceScene:
+    """A flattened scene on one device. Contracts:
+    vertices (V,) vec3 world; faces (F,) vec3i; corner_normals (3F,) vec3 world, unit, corner c of
+    face f at 3f + c; face_albedo (F,) vec3 linear RGB in [0, 1]."""
+    vertices: wp.array
+    faces: wp.array
+    corner_normals: wp.array
+    face_albedo: wp.array
+
+    @property
+    def n_triangles(self) -> int:
+        return self.faces.shape[0]
+
+
+def upload_scene(vertices, faces, corner_normals, face_albedo, device=None) -> DeviceScene:
+    """Copy numpy scene arrays (as from ``Scene.flatten()``) to the device."""
+    return DeviceScene(
+        vertices=wp.array(np.ascontiguousarray(vertices, np.float32), dtype=wp.vec3, device=device),
+        faces=wp.array(np.ascontiguousarray(faces, np.int32), dtype=wp.vec3i, device=device),
+        corner_normals=wp.array(np.ascontiguousarray(corner_normals, np.float32).reshape(-1, 3), dtype=wp.vec3,
+                                device=device),
+        face_albedo=wp.array(np.ascontiguousarray(face_albedo, np.float32), dtype=wp.vec3, device=device),
+    )
+
+
+@dataclass
+class VisBuffer:
+    """key: (height, width) int64; (float bits of depth << 32) | triangle id, EMPTY_KEY where empty."""
+    key: wp.array
+    camera: Camera
+
+
+@dataclass
+class GBuffer:
+    """Per-pixel surface attributes, all (height, width) Warp arrays on one device, camera space.
+
+    position   vec3     exact point on the visible triangle (ray through the pixel centre); 0 if empty
+    sh_normal  vec3     unit interpolated shading normal, on the geometric normal's side; 0 if empty
+    geo_normal vec3     unit geometric normal facing the camera; 0 if empty
+    depth      float32  -position.z (> 0); 0 if empty
+    albedo     vec3     linear RGB; 0 if empty
+    prim_index int32    triangle index into the flattened scene; -1 if empty
+    coverage   float32  1 where a triangle covers the pixel centre, else 0
+    """
+    position: wp.array
+    sh_normal: wp.array
+    geo_normal: wp.array
+    depth: wp.array
+    albedo: wp.array
+    prim_index: wp.array
+    coverage: wp.array
+    camera: Camera
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.depth.shape
+
+    @property
+    def device(self):
+        return self.depth.device
+
+    def numpy(self) -> dict[str, np.ndarray]:
+        return {k: getattr(self, k).numpy() for k in
+                ("position", "sh_normal", "geo_normal", "depth", "albedo", "prim_index", "coverage")}
+
+
+# ------------------------------------------------------------------------------------------------
+# Warp functions
+
+
+@wp.func_native("""
+union { float f; int32_t i; } u;
+u.f = x;
+return u.i;
+""")
+def float_bits(x: float) -> wp.int32: ...
+
+
+@wp.func_native("""
+union { float f; int32_t i; } u;
+u.i = x;
+return u.f;
+""")
+def bits_float(x: wp.int32) -> float: ...
+
+
+@wp.func
+def to_camera(view: wp.mat44, p: wp.vec3) -> wp.vec3:
+    return wp.transform_point(view, p)
+
+
+@wp.func
+def clip_edge(a: wp.vec3, b: wp.vec3, da: float, db: float) -> wp.vec3:
+    # Always interpolate from the inside vertex a to the outside vertex b, so both triangles that
+    # share a clipped edge create the bit-identical vertex.
+    t = da / (da - db)
+    return a + t * (b - a)
+
+
+@wp.func
+def edge_origin_first(ax: wp.float64, ay: wp.float64, bx: wp.float64, by: wp.float64) -> bool:
+    return ax < bx or (ax == bx and ay < by)
+
+
+@wp.func
+def edge_eval(ax: wp.float64, ay: wp.float64, bx: wp.float64, by: wp.float64, px: wp.float64, py: wp.float64) -> wp.float64:
+    """Edge function E(a, b; p) = (b - a) x (p - a), computed from the canonically first vertex so
+    that E(a, b; p) == -E(b, a; p) exactly."""
+    if edge_origin_first(ax, ay, bx, by):
+        return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+    return -((ax - bx) * (py - by) - (ay - by) * (px - bx))
+
+
+@wp.func
+def edge_owns(dx: wp.float64, dy: wp.float64) -> bool:
+    # Tie rule for pixels exactly on an edge: an edge traversed in direction (dx, dy) owns them iff the
+    # direction lies in a fixed half-plane; the neighbour traverses it the other way and does not.
+    return dy < wp.float64(0.0) or (dy == wp.float64(0.0) and dx > wp.float64(0.0))
+
+
+@wp.func
+def edge_inside(w: wp.float64, dx: wp.float64, dy: wp.float64) -> bool:
+    return w > wp.float64(0.0) or (w == wp.float64(0.0) and edge_owns(dx, dy))
+
+
+@wp.func
+def raster_triangle(p: RasterParams, a: wp.vec3, b: wp.vec3, c: wp.vec3, tri: int,
+                    out_key: wp.array2d(dtype=wp.int64)):
+    """Rasterize one camera-space triangle that lies in front of the near plane."""
+    za = wp.float64(-a[2])
+    zb = wp.float64(-b[2])
+    zc = wp.float64(-c[2])
+    half_w = wp.float64(p.width) * wp.float64(0.5)
+    half_h = wp.float64(p.height) * wp.float64(0.5)
+    ax = half_w + wp.float64(a[0]) / za * p.sx
+    ay = half_h - wp.float64(a[1]) / za * p.sy
+    bx = half_w + wp.float64(b[0]) / zb * p.sx
+    by = half_h - wp.float64(b[1]) / zb * p.sy
+    cx = half_w + wp.float64(c[0]) / zc * p.sx
+    cy = half_h - wp.float64(c[1]) / zc * p.sy
+
+    area = edge_eval(ax, ay, bx, by, cx, cy)
+    if area == wp.float64(0.0):
+        return
+    if area < wp.float64(0.0):  # both faces drawn: orient every triangle positively
+        tx = bx
+        ty = by
+        tz = zb
+        bx = cx
+        by = cy
+        zb = zc
+        cx = tx
+        cy = ty
+        zc = tz
+        area = -area
+
+    fmin_x = wp.min(ax, wp.min(bx, cx))
+    fmax_x = wp.max(ax, wp.max(bx, cx))
+    fmin_y = wp.min(ay, wp.min(by, cy))
+    fmax_y = wp.max(ay, wp.max(by, cy))
+    # pixel centres i + 0.5 inside [min, max]
+    lim_w = wp.float64(p.width)
+    lim_h = wp.float64(p.height)
+    if fmax_x < wp.float64(0.0) or fmax_y < wp.float64(0.0) or fmin_x > lim_w or fmin_y > lim_h:
+        return
+    i0 = wp.max(int(wp.ceil(fmin_x - wp.float64(0.5))), 0)
+    i1 = wp.min(int(wp.floor(fmax_x - wp.float64(0.5))), p.width - 1)
+    j0 = wp.max(int(wp.ceil(fmin_y - wp.float64(0.5))), 0)
+    j1 = wp.min(int(wp.floor(fmax_y - wp.float64(0.5))), p.height - 1)
+
+    inv_area = wp.float64(1.0) / area
+    iza = wp.float64(1.0) / za
+    izb = wp.float64(1.0) / zb
+    izc = wp.float64(1.0) / zc
+    far = wp.float64(p.far)
+    near = wp.float64(p.near)
+    tri_bits = wp.int64(tri)
+
+    for j in range(j0, j1 + 1):
+        py = wp.float64(j) + wp.float64(0.5)
+        for i in range(i0, i1 + 1):
+            px = wp.float64(i) + wp.float64(0.5)
+            w0 = edge_eval(bx, by, cx, cy, px, py)
+            if not edge_inside(w0, cx - bx, cy - by):
+                continue
+            w1 = edge_eval(cx, cy, ax, ay, px, py)
+            if not edge_inside(w1, ax - cx, ay - cy):
+                continue
+            w2 = edge_eval(ax, ay, bx, by, px, py)
+            if not edge_inside(w2, bx - ax, by - ay):
+                continue
+            # perspective-correct depth: 1/z is affine in screen space
+            inv_z = (w0 * iza + w1 * izb + w2 * izc) * inv_area
+            depth = wp.float64(1.0) / inv_z
+            if depth > far or depth < near * wp.float64(0.999):
+                continue
+            key = (wp.int64(float_bits(float(depth))) << wp.int64(32)) | tri_bits
+            wp.atomic_min(out_key, j, i, key)
+
+
+# ------------------------------------------------------------------------------------------------
+# Kernels
+
+
+@wp.kernel
+def rasterize_triangles(p: RasterParams, vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i),
+                        first: int, out_key: wp.array2d(dtype=wp.int64)):
+    tri = first + wp.tid()
+    f = faces[tri]
+    a = to_camera(p.view, vertices[f[0]])
+    b = to_camera(p.view, vertices[f[1]])
+    c = to_camera(p.view, vertices[f[2]])
+    # signed distance in front of the near plane (z = -near); > 0 is visible
+    da = -a[2] - p.near
+    db = -b[2] - p.near
+    dc = -c[2] - p.near
+    if da <= 0.0 and db <= 0.0 and dc <= 0.0:
+        return
+    if -a[2] > p.far and -b[2] > p.far and -c[2] > p.far:
+        return
+    if da > 0.0 and db > 0.0 and dc > 0.0:
+        raster_triangle(p, a, b, c, tri, out_key)
+        return
+    # Near-plane clipping (Sutherland-Hodgman against one plane): rotate so the lone vertex is first.
+    n_in = int(da > 0.0) + int(db > 0.0) + int(dc > 0.0)
+    v0 = a
+    v1 = b
+    v2 = c
+    d0 = da
+    d1 = db
+    d2 = dc
+    lone_inside = n_in == 1
+    if (d1 > 0.0) == lone_inside and (d0 > 0.0) != lone_inside:
+        v0 = b
+        v1 = c
+        v2 = a
+        d0 = db
+        d1 = dc
+        d2 = da
+    elif (d2 > 0.0) == lone_inside and (d0 > 0.0) != lone_inside:
+        v0 = c
+        v1 = a
+        v2 = b
+        d0 = dc
+        d1 = da
+        d2 = db
+    if lone_inside:
+        # v0 inside, v1 and v2 outside -> one triangle
+        raster_triangle(p, v0, clip_edge(v0, v1, d0, d1), clip_edge(v0, v2, d0, d2), tri, out_key)
+    else:
+        # v0 outside, v1 and v2 inside -> quad (v1, v2, q2, q1) as two triangles
+        q1 = clip_edge(v1, v0, d1, d0)
+        q2 = clip_edge(v2, v0, d2, d0)
+        raster_triangle(p, v1, v2, q2, tri, out_key)
+        raster_triangle(p, v1, q2, q1, tri, out_key)
+
+
+@wp.kernel
+def merge_keys(src: wp.array2d(dtype=wp.int64), out_key: wp.array2d(dtype=wp.int64)):
+    row, col = wp.tid()
+    out_key[row, col] = wp.min(out_key[row, col], src[row, col])
+
+
+@wp.func
+def pixel_ray(p: RasterParams, row: int, col: int) -> wp.vec3:
+    x = 2.0 * (float(col) + 0.5) / float(p.width) - 1.0
+    y = 1.0 - 2.0 * (float(row) + 0.5) / float(p.height)
+    return wp.vec3(x * p.tan_x, y * p.tan_y, -1.0)
+
+
+@wp.kernel
+def resolve_pixels(row0: int, p: RasterParams, key: wp.array2d(dtype=wp.int64), vertices: wp.array(dtype=wp.vec3),
+                   faces: wp.array(dtype=wp.vec3i), corner_normals: wp.array(dtype=wp.vec3),
+                   face_albedo: wp.array(dtype=wp.vec3),
+                   out_position: wp.array2d(dtype=wp.vec3), out_sh_normal: wp.array2d(dtype=wp.vec3),
+                   out_geo_normal: wp.array2d(dtype=wp.vec3), out_depth: wp.array2d(dtype=float),
+                   out_albedo: wp.array2d(dtype=wp.vec3), out_prim: wp.array2d(dtype=wp.int32),
+                   out_coverage: wp.array2d(dtype=float)):
+    r, col = wp.tid()
+    row = row0 + r
+    k = key[row, col]
+    if k == _EMPTY_KEY:
+        out_position[row, col] = wp.vec3(0.0)
+        out_sh_normal[row, col] = wp.vec3(0.0)
+        out_geo_normal[row, col] = wp.vec3(0.0)
+        out_depth[row, col] = 0.0
+        out_albedo[row, col] = wp.vec3(0.0)
+        out_prim[row, col] = -1
+        out_coverage[row, col] = 0.0
+        return
+    tri = int(k & _TRI_MASK)
+    f = faces[tri]
+    a = to_camera(p.view, vertices[f[0]])
+    b = to_camera(p.view, vertices[f[1]])
+    c = to_camera(p.view, vertices[f[2]])
+    d = pixel_ray(p, row, col)
+    # Exact hit of the pixel-centre ray with the triangle (Moller-Trumbore in float64). The
+    # barycentrics interpolate the normals; they may stray outside [0, 1] by rounding, so clamp.
+    e1 = wp.vec3d(b - a)
+    e2 = wp.vec3d(c - a)
+    dd = wp.vec3d(d)
+    pv = wp.cross(dd, e2)
+    det = wp.dot(e1, pv)
+    t = wp.float64(-1.0)
+    u = wp.float64(0.0)
+    v = wp.float64(0.0)
+    if det != wp.float64(0.0):
+        inv = wp.float64(1.0) / det
+        s = -wp.vec3d(a)
+        u = wp.dot(s, pv) * inv
+        q = wp.cross(s, e1)
+        v = wp.dot(dd, q) * inv
+        t = wp.dot(e2, q) * inv
+    if t <= wp.float64(0.0):
+        # edge-on triangle (the ray lies in its plane): use the rasterized depth
+        t = wp.float64(bits_float(wp.int32(k >> wp.int64(32))))
+    u = wp.clamp(u, wp.float64(0.0), wp.float64(1.0))
+    v = wp.clamp(v, wp.float64(0.0), wp.float64(1.0) - u)
+    w = wp.float64(1.0) - u - v
+    pos = wp.vec3(dd * t)
+
+    ng = wp.normalize(wp.cross(b - a, c - a))
+    rot = wp.mat33(p.view[0, 0], p.view[0, 1], p.view[0, 2],
+                   p.view[1, 0], p.view[1, 1], p.view[1, 2],
+                   p.view[2, 0], p.view[2, 1], p.view[2, 2])
+    ns = rot * (corner_normals[3 * tri] * float(w) + corner_normals[3 * tri + 1] * float(u)
+                + corner_normals[3 * tri + 2] * float(v))
+    flip = wp.dot(ng, pos) > 0.0  # the camera sees the back face: both normals turn to it
+    if flip:
+        ng = -ng
+        ns = -ns
+    ln = wp.length(ns)
+    if ln > 1.0e-12:
+        ns = ns / ln
+    else:
+        ns = ng
+    out_position[row, col] = pos
+    out_sh_normal[row, col] = ns
+    out_geo_normal[row, col] = ng
+    out_depth[row, col] = -pos[2]
+    out_albedo[row, col] = face_albedo[tri]
+    out_prim[row, col] = tri
+    out_coverage[row, col] = 1.0
+
+
+# ------------------------------------------------------------------------------------------------
+# Python wrappers
+
+
+def rasterize(scene: DeviceScene, camera: Camera) -> VisBuffer:
+    """Rasterize all triangles of `scene` for `camera` into a visibility buffer."""
+    device = scene.vertices.device
+    ensure_loaded(__name__, device)
+    params = raster_params(camera)
+    shape = (camera.height, camera.width)
+    n = scene.n_triangles
+    tiles = tile_count(device)
+    out = wp.full(shape, value=wp.int64(EMPTY_KEY), dtype=wp.int64, device=device)
+    if tiles == 1 or n < 4096:
+        if n:
+            wp.launch(rasterize_triangles, dim=n, inputs=[params, scene.vertices, scene.faces, 0, out], device=device)
+        return VisBuffer(out, camera)
+    private = [out] + [wp.full(shape, value=wp.int64(EMPTY_KEY), dtype=wp.int64, device=device)
+                       for _ in range(tiles - 1)]
+
+    def work(k: int, begin: int, end: int) -> None:
+        wp.launch(rasterize_triangles, dim=end - begin, inputs=[params, scene.vertices, scene.faces, begin, private[k]],
+                  device=device)
+
+    run_tiles(work, n, device)
+    for buf in private[1:]:
+        wp.launch(merge_keys, dim=shape, inputs=[buf, out], device=device)
+    return VisBuffer(out, camera)
+
+
+def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
+    """Per pixel: exact camera-space surface point, normals, depth, albedo and triangle id."""
+    device = vis.key.device
+    ensure_loaded(__name__, device)
+    cam = vis.camera
+    shape = (cam.height, cam.width)
+    params = raster_params(cam)
+    g = GBuffer(
+        position=wp.empty(shape, dtype=wp.vec3, device=device),
+        sh_normal=wp.empty(shape, dtype=wp.vec3, device=device),
+        geo_normal=wp.empty(shape, dtype=wp.vec3, device=device),
+        depth=wp.empty(shape, dtype=float, device=device),
+        albedo=wp.empty(shape, dtype=wp.vec3, device=device),
+        prim_index=wp.empty(shape, dtype=wp.int32, device=device),
+        coverage=wp.empty(shape, dtype=float, device=device),
+        camera=cam,
+    )
+    launch_rows(resolve_pixels, shape, [params, vis.key, scene.vertices, scene.faces, scene.corner_normals,
+                                        scene.face_albedo, g.position, g.sh_normal, g.geo_normal, g.depth,
+                                        g.albedo, g.prim_index, g.coverage], device)
+    return g

@@ -1,0 +1,111 @@
+"""User settings: one frozen dataclass, validated once (XeGTAO style).
+
+Each field documents its meaning, range, default and effect on cost. Kernels never see these;
+they get the derived ``OcclusionParams`` struct from ``occlusion.common.derive_params``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+from .errors import InputError
+
+METHODS = ("gbuffer", "ssao", "sshao", "ssdo", "gt", "reference")
+
+
+@dataclass(frozen=True)
+class Settings:
+    method: str = "sshao"
+    """Which image to make: gbuffer, ssao, sshao (the paper), ssdo, gt (ray-traced SH truth) or
+    reference (ray-traced, lighting not band-limited)."""
+    samples: int = 16
+    """Screen-space samples per pixel, N >= 1 (1..1024). Cost: linear in N for ssao/sshao/ssdo."""
+    bands: int = 3
+    """SH bands L, 1..4 (L^2 coefficients). 1 reduces SSSHO to AO. Cost: small; shT/shV storage L^2."""
+    radius: float | None = None
+    """Occlusion radius R in world units, > 0 or inf. None: the scene file's value, else 10% of the
+    scene's bounding-box diagonal. Shared by every method and the ray-traced truth. Cost: larger R
+    touches more of the G-buffer (cache misses), no extra samples."""
+    seed: int = 0
+    """Seed of the interleaved pattern and the ground-truth rays, >= 0. Same seed: bit-identical output."""
+    range_check: bool = True
+    """Ignore occluders farther than R from the shaded point (a screen-space sample can land on a
+    distant foreground object that does not really occlude). Off: halos behind silhouettes. Cost: ~0."""
+    interleave: bool = True
+    """4x4 interleaved pattern: each pixel of a 4x4 block takes its own set of N directions (16N
+    directions per block). Off: every pixel uses set 0 (structured but noise-free banding). Cost: 0."""
+    deinterleave: bool = True
+    """Geometry-aware 4x4 blur that merges the 16 sets (paper step 3). Cost: one 16-tap pass."""
+    lowpass_sigma_deg: float = 12.0
+    """Angular std. dev. (degrees, 0..90) of the SH-domain Gaussian low-pass; 0 switches it off.
+    Band l is scaled by exp(-l(l+1) sigma^2 / 2). Cost: L^2 multiplies per pixel."""
+    gt_rays: int = 256
+    """Rays per pixel of the ray-traced truth (1..65536), stratified. Cost: linear."""
+
+    def __post_init__(self):
+        validate(self)
+
+    def with_(self, **changes) -> "Settings":
+        return replace(self, **changes)
+
+
+FIELD_NAMES = tuple(f.name for f in fields(Settings))
+
+
+def _int(s, name, lo, hi):
+    v = getattr(s, name)
+    if isinstance(v, bool) or not isinstance(v, int):
+        if isinstance(v, float) and v.is_integer():
+            v = int(v)
+        else:
+            raise InputError(f"setting '{name}': expected a whole number in [{lo}, {hi}], got {v!r}")
+    if not lo <= v <= hi:
+        raise InputError(f"setting '{name}': expected a whole number in [{lo}, {hi}], got {v}")
+    object.__setattr__(s, name, v)
+
+
+def validate(s: Settings) -> None:
+    if s.method not in METHODS:
+        raise InputError(f"setting 'method': expected one of {', '.join(METHODS)}, got {s.method!r}")
+    _int(s, "samples", 1, 1024)
+    _int(s, "bands", 1, 4)
+    _int(s, "seed", 0, 2**31 - 1)
+    _int(s, "gt_rays", 1, 65536)
+    if s.radius is not None:
+        try:
+            r = float(s.radius)
+        except (TypeError, ValueError):
+            raise InputError(f"setting 'radius': expected a number > 0 or 'inf', got {s.radius!r}") from None
+        if not (r > 0.0) or math.isnan(r):
+            raise InputError(f"setting 'radius': expected a number > 0 or 'inf', got {s.radius!r}")
+        object.__setattr__(s, "radius", r)
+    for name in ("range_check", "interleave", "deinterleave"):
+        if not isinstance(getattr(s, name), bool):
+            raise InputError(f"setting '{name}': expected true or false, got {getattr(s, name)!r}")
+    try:
+        sig = float(s.lowpass_sigma_deg)
+    except (TypeError, ValueError):
+        sig = float("nan")
+    if not 0.0 <= sig <= 90.0:
+        raise InputError(f"setting 'lowpass_sigma_deg': expected degrees in [0, 90], got {s.lowpass_sigma_deg!r}")
+    object.__setattr__(s, "lowpass_sigma_deg", sig)
+
+
+def settings_from_dict(d: dict, source: str, base: Settings | None = None) -> Settings:
+    """Settings from a scene file's [render] table (keys checked against the dataclass)."""
+    unknown = sorted(set(d) - set(FIELD_NAMES))
+    if unknown:
+        raise InputError(f"{source}: unknown render setting '{unknown[0]}' (expected {', '.join(FIELD_NAMES)})")
+    base = base or Settings()
+    values = dict(d)
+    if isinstance(values.get("radius"), str) and values["radius"].strip().lower() in ("inf", "infinity"):
+        values["radius"] = math.inf
+    try:
+        return replace(base, **values)
+    except InputError as e:
+        raise InputError(f"{source}: {e}") from None
+
+
+def resolve_radius(settings: Settings, scene_diag: float) -> float:
+    """The occlusion radius in world units."""
+    return settings.radius if settings.radius is not None else 0.1 * max(scene_diag, 1e-6)

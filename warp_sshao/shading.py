@@ -1,0 +1,78 @@
+"""Shading (paper step 4): diffuse exit radiance = albedo * sum_k shT_k L_k per colour channel, with the
+lighting SH L rotated into camera space once per frame (CONVENTIONS.md). SSAO is shaded the way engines
+combine it with SH lighting: albedo * ao * (unshadowed transfer . L). Also the bent normal from shV."""
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .parallel import ensure_loaded, launch_rows
+from .raster import GBuffer
+from .sh import clamped_cosine_zonal, sh_dot, sh_zonal_rotate, vec16
+from .occlusion.common import light_vectors, zonal_vec4
+
+
+@wp.kernel
+def shade_sh_transfer(row0: int, sht: wp.array2d(dtype=vec16), gb_albedo: wp.array2d(dtype=wp.vec3),
+                      light: wp.array(dtype=vec16), nb: int, out_rgb: wp.array2d(dtype=wp.vec3)):
+    r, col = wp.tid()
+    row = row0 + r
+    t = sht[row, col]
+    e = wp.vec3(sh_dot(t, light[0], nb), sh_dot(t, light[1], nb), sh_dot(t, light[2], nb))
+    out_rgb[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(e, wp.vec3(0.0)))
+
+
+@wp.kernel
+def shade_ao(row0: int, ao: wp.array2d(dtype=float), gb_position: wp.array2d(dtype=wp.vec3),
+             gb_normal: wp.array2d(dtype=wp.vec3), gb_albedo: wp.array2d(dtype=wp.vec3),
+             light: wp.array(dtype=vec16), open_t: wp.vec4, bands: int, out_rgb: wp.array2d(dtype=wp.vec3)):
+    r, col = wp.tid()
+    row = row0 + r
+    if gb_position[row, col][2] >= 0.0:
+        out_rgb[row, col] = wp.vec3(0.0)
+        return
+    t = sh_zonal_rotate(open_t, gb_normal[row, col], bands)
+    nb = bands * bands
+    e = wp.vec3(sh_dot(t, light[0], nb), sh_dot(t, light[1], nb), sh_dot(t, light[2], nb))
+    out_rgb[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(e, wp.vec3(0.0)) * ao[row, col])
+
+
+@wp.kernel
+def bent_normal_from_sh(row0: int, shv: wp.array2d(dtype=vec16), gb_normal: wp.array2d(dtype=wp.vec3),
+                        out_bent: wp.array2d(dtype=wp.vec3)):
+    # Band 1 of shV is proportional to the mean unoccluded direction (Y1 ~ y, Y2 ~ z, Y3 ~ x).
+    r, col = wp.tid()
+    row = row0 + r
+    v = shv[row, col]
+    b = wp.vec3(v[3], v[1], v[2])
+    if wp.length(b) > 1.0e-8:
+        out_bent[row, col] = wp.normalize(b)
+    else:
+        out_bent[row, col] = gb_normal[row, col]
+
+
+def shade_transfer(sht: wp.array, gbuffer: GBuffer, light_sh: np.ndarray, bands: int) -> wp.array:
+    device = sht.device
+    ensure_loaded(__name__, device)
+    out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=device)
+    launch_rows(shade_sh_transfer, gbuffer.shape, [sht, gbuffer.albedo, light_vectors(light_sh, device),
+                                                   bands * bands, out], device)
+    return out
+
+
+def shade_ambient_occlusion(ao: wp.array, gbuffer: GBuffer, light_sh: np.ndarray, bands: int) -> wp.array:
+    device = ao.device
+    ensure_loaded(__name__, device)
+    out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=device)
+    launch_rows(shade_ao, gbuffer.shape, [ao, gbuffer.position, gbuffer.sh_normal, gbuffer.albedo,
+                                          light_vectors(light_sh, device), zonal_vec4(clamped_cosine_zonal(bands)),
+                                          bands, out], device)
+    return out
+
+
+def bent_normals(shv: wp.array, gbuffer: GBuffer) -> wp.array:
+    device = shv.device
+    ensure_loaded(__name__, device)
+    out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=device)
+    launch_rows(bent_normal_from_sh, gbuffer.shape, [shv, gbuffer.sh_normal, out], device)
+    return out
