@@ -1,0 +1,15 @@
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _warp_quiet():
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()

@@ -1,0 +1,144 @@
+"""Rasterizer against an independent ray cast, exact-once coverage, clipping and determinism."""
+import numpy as np
+import pytest
+import warp as wp
+
+from raycast import compare_with_raycast
+from warp_sshao.camera import Camera
+from warp_sshao.raster import EMPTY_KEY, rasterize, rasterize_triangles, raster_params, resolve_gbuffer, upload_scene
+
+
+def gbuffer_of(vertices, faces, camera, normals=None, albedo=None):
+    f = len(faces)
+    normals = np.zeros((f, 3, 3), np.float32) + [0, 1, 0] if normals is None else normals
+    albedo = np.full((f, 3), 0.5, np.float32) if albedo is None else albedo
+    ds = upload_scene(vertices, faces, normals, albedo, device="cpu")
+    return resolve_gbuffer(rasterize(ds, camera), ds).numpy(), ds
+
+
+def random_soup(rng, n):
+    centres = rng.uniform(-1, 1, (n, 1, 3))
+    v = (centres + rng.normal(0, 0.35, (n, 3, 3))).reshape(-1, 3)
+    return v.astype(np.float32), np.arange(3 * n, dtype=np.int32).reshape(n, 3)
+
+
+def grid_plane(n, size, y=0.0, jitter=0.0, rng=None):
+    xs = np.linspace(-size, size, n + 1)
+    x, z = np.meshgrid(xs, xs)
+    v = np.stack([x.ravel(), np.full(x.size, y), z.ravel()], 1)
+    if jitter:
+        inner = (np.abs(v[:, 0]) < size - 1e-9) & (np.abs(v[:, 2]) < size - 1e-9)
+        v[inner, 0] += rng.uniform(-jitter, jitter, inner.sum())
+        v[inner, 2] += rng.uniform(-jitter, jitter, inner.sum())
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)])
+    return v.astype(np.float32), faces.astype(np.int32)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_random_soup_matches_raycast(seed):
+    rng = np.random.default_rng(seed)
+    v, f = random_soup(rng, 60)
+    cam = Camera(eye=tuple(rng.uniform(-1, 1, 3) + [0, 0, 4]), target=(0, 0, 0), fov_y_deg=float(rng.uniform(30, 70)),
+                 width=64, height=int(rng.integers(32, 65)))
+    g, _ = gbuffer_of(v, f, cam)
+    tri, cov, depth = compare_with_raycast(g, v, f, cam)
+    assert tri >= 0.995 and cov >= 0.995 and depth <= 1e-4, (tri, cov, depth)
+
+
+def test_floor_under_and_behind_camera_is_clipped_correctly():
+    v, f = grid_plane(6, 20.0, y=0.0)
+    cam = Camera(eye=(0.3, 0.5, 1.0), target=(0, 0.2, -2), width=64, height=48, near=0.05)
+    g, _ = gbuffer_of(v, f, cam)
+    tri, cov, depth = compare_with_raycast(g, v, f, cam)
+    assert g["coverage"].sum() > 0.3 * g["coverage"].size
+    assert tri >= 0.995 and cov >= 0.995 and depth <= 1e-4, (tri, cov, depth)
+
+
+def coverage_counts(v, f, cam):
+    """How many triangles cover each pixel centre: each triangle rasterized alone with the
+    production kernel, keys turned into 0/1 masks and summed."""
+    ds = upload_scene(v, f, np.zeros((len(f), 3, 3), np.float32), np.zeros((len(f), 3), np.float32), device="cpu")
+    params = raster_params(cam)
+    counts = np.zeros((cam.height, cam.width), np.int32)
+    for t in range(len(f)):
+        key = wp.full((cam.height, cam.width), value=wp.int64(EMPTY_KEY), dtype=wp.int64, device="cpu")
+        wp.launch(rasterize_triangles, dim=1, inputs=[params, ds.vertices, ds.faces, t, key], device="cpu")
+        counts += key.numpy() != EMPTY_KEY
+    return counts
+
+
+@pytest.mark.parametrize("jitter", [0.0, 0.3])
+def test_tessellated_plane_covers_every_pixel_exactly_once(jitter):
+    # Plane z = 0 seen head-on; with jitter 0 every vertex sits on a pixel corner or centre line, so
+    # many pixel centres lie exactly on shared edges and vertices (the tie rule decides them).
+    rng = np.random.default_rng(5)
+    n, size = 8, 1.0
+    v, f = grid_plane(n, size, jitter=jitter * (2 * size / n), rng=rng)
+    v = v[:, [0, 2, 1]].copy()  # into the XY plane
+    cam = Camera(eye=(0, 0, 2.0), target=(0, 0, 0), fov_y_deg=90.0, width=32, height=32)
+    counts = coverage_counts(v, f, cam)
+    # pixel centres strictly inside the plane's square
+    proj = cam.pixel_rays() * 2.0  # hits z = 0 at distance 2
+    inside = (np.abs(proj[..., 0]) < size - 1e-6) & (np.abs(proj[..., 1]) < size - 1e-6)
+    assert inside.sum() > 100
+    assert np.all(counts[inside] == 1), np.unique(counts[inside], return_counts=True)
+    assert np.all(counts[~inside] <= 1)
+
+
+def test_pixel_centres_on_vertices_and_edges_exactly_once():
+    # A fan of triangles around a vertex exactly on a pixel centre, edges along pixel-centre lines.
+    cam = Camera(eye=(0, 0, 1.0), target=(0, 0, 0), fov_y_deg=90.0, width=16, height=16)
+    # pixel centre (8.5, 8.5) -> x = 2*8.5/16-1 = 0.0625
+    c = 0.0625
+    ring = [(c + 0.9 * np.cos(a), c + 0.9 * np.sin(a), 0.0) for a in np.linspace(0, 2 * np.pi, 13)[:-1]]
+    ring += [(c + 0.9, c, 0.0), (c, c + 0.9, 0.0), (c - 0.9, c, 0.0), (c, c - 0.9, 0.0)]
+    ang = np.arctan2(np.array(ring)[:, 1] - c, np.array(ring)[:, 0] - c)
+    ring = [ring[k] for k in np.argsort(ang)]
+    v = np.array([(c, c, 0.0)] + ring, np.float32)
+    m = len(ring)
+    f = np.array([[0, 1 + k, 1 + (k + 1) % m] for k in range(m)], np.int32)
+    counts = coverage_counts(v, f, cam)
+    assert counts[8, 8] == 1
+    assert counts.max() == 1
+
+
+def test_resolve_contract_and_determinism():
+    rng = np.random.default_rng(9)
+    v, f = random_soup(rng, 40)
+    cam = Camera(eye=(0, 0, 4), target=(0, 0, 0), width=48, height=40)
+    g1, _ = gbuffer_of(v, f, cam)
+    g2, _ = gbuffer_of(v, f, cam)
+    for k in g1:
+        assert np.array_equal(g1[k], g2[k]), k
+    empty = g1["prim_index"] < 0
+    assert np.all(g1["coverage"][empty] == 0) and np.all(g1["depth"][empty] == 0)
+    assert np.all(g1["position"][empty] == 0) and np.all(g1["sh_normal"][empty] == 0)
+    cov = ~empty
+    assert np.allclose(np.linalg.norm(g1["geo_normal"][cov], axis=-1), 1, atol=1e-5)
+    assert np.allclose(np.linalg.norm(g1["sh_normal"][cov], axis=-1), 1, atol=1e-5)
+    # geometric normal faces the camera (camera at the origin of camera space)
+    assert np.all(np.einsum("...k,...k", g1["geo_normal"][cov], -g1["position"][cov]) >= -1e-6)
+    assert np.allclose(g1["depth"][cov], -g1["position"][cov][:, 2])
+    # position lies on the pixel-centre ray: x / -z and y / -z as in CONVENTIONS.md
+    rays = cam.pixel_rays()
+    p = g1["position"]
+    assert np.allclose(p[cov][:, :2] / g1["depth"][cov][:, None], rays[cov][:, :2], atol=1e-5)
+
+
+def test_threaded_rasterization_equals_single_launch():
+    from warp_sshao import parallel
+
+    rng = np.random.default_rng(3)
+    v, f = random_soup(rng, 5000)
+    cam = Camera(eye=(0, 0, 4), target=(0, 0, 0), width=64, height=48)
+    ds = upload_scene(v, f, np.zeros((len(f), 3, 3), np.float32), np.zeros((len(f), 3), np.float32), device="cpu")
+    try:
+        parallel.set_threads(1)
+        one = rasterize(ds, cam).key.numpy()
+        parallel.set_threads(3)
+        many = rasterize(ds, cam).key.numpy()
+    finally:
+        parallel.set_threads(None)
+    assert np.array_equal(one, many)
