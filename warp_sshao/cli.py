@@ -56,12 +56,15 @@ def _add_settings_args(p: argparse.ArgumentParser, method_default: str | None = 
         p.add_argument("--method", choices=METHODS, default=None,
                        help=f"gbuffer | ssao | sshao (the paper) | ssdo | gt (ray-traced SH truth) | reference "
                             f"(ray-traced, not band-limited) (default: the scene's, else {method_default})")
-    p.add_argument("--samples", type=int, help=f"screen-space samples per pixel N, 1..1024 (default {d.samples}); cost ~N")
+    p.add_argument("--samples", type=int, help=f"screen-space samples per pixel N, 1..4096 (default {d.samples}); cost ~N")
     p.add_argument("--bands", type=int, help=f"SH bands L, 1..4 (default {d.bands}); 1 = plain AO")
     p.add_argument("--radius", type=_float_or_inf,
                    help="occlusion radius R in world units, > 0 or inf (default: the scene's, else 10%% of its "
                         "bounding-box diagonal)")
     p.add_argument("--seed", type=int, help=f"pattern and ray seed, >= 0 (default {d.seed})")
+    p.add_argument("--distances", choices=("volume", "sphere"),
+                   help=f"sample points uniform in the hemisphere's volume (the paper) or on its sphere of "
+                        f"radius R (default {d.distances})")
     p.add_argument("--no-range-check", dest="range_check", action="store_false", default=None,
                    help="count occluders farther than R from the pixel too (default: range check on)")
     p.add_argument("--no-interleave", dest="interleave", action="store_false", default=None,
@@ -106,7 +109,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def settings_from_args(args, base: Settings) -> Settings:
     changes = {}
-    for name in ("method", "samples", "bands", "radius", "seed", "range_check", "interleave", "deinterleave",
+    for name in ("method", "samples", "bands", "radius", "seed", "distances", "range_check", "interleave", "deinterleave",
                  "lowpass_sigma_deg", "gt_rays"):
         v = getattr(args, name, None)
         if v is not None:

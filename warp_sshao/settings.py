@@ -10,6 +10,7 @@ from dataclasses import dataclass, fields, replace
 
 from .errors import InputError
 
+DISTANCES = ("volume", "sphere")
 METHODS = ("gbuffer", "ssao", "sshao", "ssdo", "gt", "reference")
 
 
@@ -19,7 +20,7 @@ class Settings:
     """Which image to make: gbuffer, ssao, sshao (the paper), ssdo, gt (ray-traced SH truth) or
     reference (ray-traced, lighting not band-limited)."""
     samples: int = 16
-    """Screen-space samples per pixel, N >= 1 (1..1024). Cost: linear in N for ssao/sshao/ssdo."""
+    """Screen-space samples per pixel, N >= 1 (1..4096). Cost: linear in N for ssao/sshao/ssdo."""
     bands: int = 3
     """SH bands L, 1..4 (L^2 coefficients). 1 reduces SSSHO to AO. Cost: small; shT/shV storage L^2."""
     radius: float | None = None
@@ -28,9 +29,17 @@ class Settings:
     touches more of the G-buffer (cache misses), no extra samples."""
     seed: int = 0
     """Seed of the interleaved pattern and the ground-truth rays, >= 0. Same seed: bit-identical output."""
+    distances: str = "sphere"
+    """Where along each direction the sample point lies: "volume" (the paper: uniform in the
+    hemisphere's volume, r = R u^(1/3)) or "sphere" (on the sphere of radius R, r = R). "sphere" tests
+    the far end of the occlusion ray, which for a single occluding surface is exactly the ray test that
+    defines V; "volume" adds a distance falloff. Default "sphere", a deviation from the paper measured
+    in the README (inside corner, 256 samples: ao bias +0.053 -> +0.004 against the ray-traced truth).
+    Cost: 0."""
     range_check: bool = True
-    """Ignore occluders farther than R from the shaded point (a screen-space sample can land on a
-    distant foreground object that does not really occlude). Off: halos behind silhouettes. Cost: ~0."""
+    """Ignore occluders more than R closer to the camera than the shaded point (a screen-space sample
+    can land on a distant foreground object that does not really occlude). Off: dark halos around
+    foreground silhouettes. Cost: ~0."""
     interleave: bool = True
     """4x4 interleaved pattern: each pixel of a 4x4 block takes its own set of N directions (16N
     directions per block). Off: every pixel uses set 0 (structured but noise-free banding). Cost: 0."""
@@ -67,7 +76,7 @@ def _int(s, name, lo, hi):
 def validate(s: Settings) -> None:
     if s.method not in METHODS:
         raise InputError(f"setting 'method': expected one of {', '.join(METHODS)}, got {s.method!r}")
-    _int(s, "samples", 1, 1024)
+    _int(s, "samples", 1, 4096)
     _int(s, "bands", 1, 4)
     _int(s, "seed", 0, 2**31 - 1)
     _int(s, "gt_rays", 1, 65536)
@@ -79,6 +88,8 @@ def validate(s: Settings) -> None:
         if not (r > 0.0) or math.isnan(r):
             raise InputError(f"setting 'radius': expected a number > 0 or 'inf', got {s.radius!r}")
         object.__setattr__(s, "radius", r)
+    if s.distances not in DISTANCES:
+        raise InputError(f"setting 'distances': expected one of {', '.join(DISTANCES)}, got {s.distances!r}")
     for name in ("range_check", "interleave", "deinterleave"):
         if not isinstance(getattr(s, name), bool):
             raise InputError(f"setting '{name}': expected true or false, got {getattr(s, name)!r}")

@@ -26,7 +26,7 @@ from ..sh import clamped_cosine_zonal, hemisphere_zonal, vec16
 
 # Depth bias of the occlusion test as a fraction of R: a sample must be this much behind the
 # G-buffer surface to count, which keeps flat tessellated surfaces from occluding themselves.
-DEPTH_BIAS = 0.02
+DEPTH_BIAS = 0.01
 
 
 @wp.struct
@@ -110,17 +110,24 @@ def derive_params(settings: Settings, frame: Frame) -> OcclusionParams:
 _PATTERN_CACHE: dict = {}
 
 
-def pattern_arrays(samples: int, seed: int, device) -> tuple[wp.array, wp.array]:
+def pattern_arrays(samples: int, seed: int, device, distances: str = "volume") -> tuple[wp.array, wp.array]:
     """The 4x4 interleaved pattern on the device: (16, N) vec4 (tangent direction xyz, distance
     fraction) and (16, N) float cosine weights c_i normalised per set. Cached per (N, seed, device)."""
-    key = (samples, seed, str(wp.get_device(device)))
+    key = (samples, seed, distances, str(wp.get_device(device)))
     if key not in _PATTERN_CACHE:
-        pat = interleaved_pattern(samples, seed).astype(np.float32)
-        cos = pat[..., 2].astype(np.float64)
-        weights = (cos / cos.sum(axis=1, keepdims=True)).astype(np.float32)
-        _PATTERN_CACHE[key] = (wp.array(pat, dtype=wp.vec4, device=device),
-                               wp.array(weights, dtype=float, device=device))
+        pat = interleaved_pattern(samples, seed)
+        if distances == "sphere":
+            pat[..., 3] = 1.0
+        _PATTERN_CACHE[key] = upload_pattern(pat, device)
     return _PATTERN_CACHE[key]
+
+
+def upload_pattern(pattern: np.ndarray, device) -> tuple[wp.array, wp.array]:
+    """(S, N, 4) pattern -> device arrays (pattern, per-set normalised cosine weights)."""
+    pat = np.ascontiguousarray(pattern, np.float32)
+    cos = pat[..., 2].astype(np.float64)
+    weights = (cos / cos.sum(axis=1, keepdims=True)).astype(np.float32)
+    return wp.array(pat, dtype=wp.vec4, device=device), wp.array(weights, dtype=float, device=device)
 
 
 def light_vectors(light_sh: np.ndarray, device) -> wp.array:
@@ -137,11 +144,39 @@ def pattern_set(p: OcclusionParams, row: int, col: int) -> int:
     return 0
 
 
+@wp.kernel
+def fit_depth_planes(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
+                     gb_geo_normal: wp.array2d(dtype=wp.vec3), out_plane: wp.array2d(dtype=wp.vec3)):
+    """Per pixel, inverse depth of its triangle's plane as an affine function of the screen position:
+    (1/depth at the pixel centre, d/dcol, d/drow). For a plane n.x = n.P the point on the ray
+    (x tan_x, y tan_y, -1) t has 1/t = (n.(x tan_x, y tan_y, -1)) / (n.P), affine in x and y."""
+    r, col = wp.tid()
+    row = row0 + r
+    x = gb_position[row, col]
+    if x[2] >= 0.0:
+        out_plane[row, col] = wp.vec3(0.0)
+        return
+    n = gb_geo_normal[row, col]
+    npd = wp.dot(n, x)
+    inv = -1.0 / x[2]
+    if wp.abs(npd) < 1.0e-12:
+        out_plane[row, col] = wp.vec3(inv, 0.0, 0.0)
+        return
+    out_plane[row, col] = wp.vec3(inv, n[0] * p.tan_x * 2.0 / float(p.width) / npd,
+                                  -n[1] * p.tan_y * 2.0 / float(p.height) / npd)
+
+
 @wp.func
-def sample_occluded(p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), x: wp.vec3, s: wp.vec3) -> bool:
+def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=wp.vec3), x: wp.vec3, s: wp.vec3) -> bool:
     """Paper step 2: project the sample point s to the screen and compare with the G-buffer there.
     Occluded when the G-buffer surface is closer to the camera than s (by more than the bias) and,
-    with the range check, lies within R of the shaded point x."""
+    with the range check, is at most R closer to the camera than the shaded point x (a depth range
+    check: a 3D distance check |g - x| < R would wrongly drop walls whose visible point along the
+    sample's line of sight is farther than R, while the ray from x to s crosses them within R).
+
+    The G-buffer depth is read at the sample's exact sub-pixel position from the pixel's depth plane
+    (``fit_depth_planes``) instead of at the pixel centre: on a surface seen at a grazing angle the
+    half-pixel offset would otherwise put the surface in front of samples just above it."""
     ds = -s[2]
     if ds <= 0.0:
         return False  # behind the camera: no screen information
@@ -149,16 +184,30 @@ def sample_occluded(p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), 
     fr = 0.5 * float(p.height) - s[1] / ds * p.sy
     if fc < 0.0 or fr < 0.0 or fc >= float(p.width) or fr >= float(p.height):
         return False  # off screen: no information, counted open
-    g = gb_position[int(fr), int(fc)]
-    dg = -g[2]
-    if dg <= 0.0:
+    ic = int(fc)
+    ir = int(fr)
+    pl = planes[ir, ic]
+    if pl[0] <= 0.0:
         return False  # background
+    inv = pl[0] + pl[1] * (fc - float(ic) - 0.5) + pl[2] * (fr - float(ir) - 0.5)
+    if inv <= 0.0:
+        inv = pl[0]
+    dg = 1.0 / inv
     if dg >= ds - p.bias:
         return False
     if p.range_check != 0:
-        if wp.length_sq(g - x) > p.radius_sq:
+        if -x[2] - dg > p.radius:
             return False
     return True
 
+
+def depth_planes(gbuffer: GBuffer, params: OcclusionParams) -> wp.array:
+    """(height, width) vec3 inverse-depth planes of the visible triangles; 0 on empty pixels."""
+    from ..parallel import ensure_loaded, launch_rows
+
+    ensure_loaded(__name__, gbuffer.device)
+    out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=gbuffer.device)
+    launch_rows(fit_depth_planes, gbuffer.shape, [params, gbuffer.position, gbuffer.geo_normal, out], gbuffer.device)
+    return out
 
 K0_INV = wp.constant(1.0 / (0.5 * math.sqrt(1.0 / math.pi)))  # 1 / Y0: ao = shT_0 / Y0

@@ -17,12 +17,12 @@ from ..raster import GBuffer
 from ..sampling import tangent_frame
 from ..settings import Settings
 from ..sh import sh_basis, sh_dot, vec16
-from .common import (Frame, OcclusionParams, OcclusionResult, derive_params, light_vectors, pattern_arrays,
+from .common import (depth_planes, Frame, OcclusionParams, OcclusionResult, derive_params, light_vectors, pattern_arrays,
                      pattern_set, sample_occluded)
 
 
 @wp.kernel
-def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
+def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=wp.vec3),
                         gb_normal: wp.array2d(dtype=wp.vec3), gb_albedo: wp.array2d(dtype=wp.vec3),
                         pattern: wp.array2d(dtype=wp.vec4), weights: wp.array2d(dtype=float),
                         light: wp.array(dtype=vec16), out_ao: wp.array2d(dtype=float),
@@ -46,7 +46,7 @@ def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array2d(d
         q = pattern[s, i]
         w = frame * wp.vec3(q[0], q[1], q[2])
         c = weights[s, i]
-        if sample_occluded(p, gb_position, x, x + w * (q[3] * p.radius)):
+        if sample_occluded(p, planes, x, x + w * (q[3] * p.radius)):
             occ += c
         else:
             y = sh_basis(w, p.bands)
@@ -59,12 +59,12 @@ def ssdo(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
     device = gbuffer.device
     ensure_loaded(__name__, device)
     params = derive_params(settings, frame)
-    pattern, weights = pattern_arrays(settings.samples, settings.seed, device)
+    pattern, weights = pattern_arrays(settings.samples, settings.seed, device, settings.distances)
     light = light_vectors(frame.light_sh, device)
     res = OcclusionResult(ao=wp.empty(gbuffer.shape, dtype=float, device=device), bands=settings.bands,
                           radiance=wp.empty(gbuffer.shape, dtype=wp.vec3, device=device))
     t0 = time.perf_counter()
-    launch_rows(sample_direct_light, gbuffer.shape, [params, gbuffer.position, gbuffer.sh_normal, gbuffer.albedo,
+    launch_rows(sample_direct_light, gbuffer.shape, [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal, gbuffer.albedo,
                                                      pattern, weights, light, res.ao, res.radiance], device)
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0

@@ -17,12 +17,12 @@ from ..raster import GBuffer
 from ..sampling import tangent_frame
 from ..settings import Settings
 from ..sh import sh_basis, sh_zonal_rotate, vec16
-from .common import (Frame, OcclusionParams, OcclusionResult, derive_params, pattern_arrays, pattern_set,
+from .common import (depth_planes, Frame, OcclusionParams, OcclusionResult, derive_params, pattern_arrays, pattern_set,
                      sample_occluded, K0_INV)
 
 
 @wp.kernel
-def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
+def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=wp.vec3),
                         gb_normal: wp.array2d(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec4),
                         weights: wp.array2d(dtype=float), out_ao: wp.array2d(dtype=float),
                         out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16)):
@@ -42,7 +42,7 @@ def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(d
     for i in range(p.samples):
         q = pattern[s, i]
         w = frame * wp.vec3(q[0], q[1], q[2])
-        if sample_occluded(p, gb_position, x, x + w * (q[3] * p.radius)):
+        if sample_occluded(p, planes, x, x + w * (q[3] * p.radius)):
             y = sh_basis(w, p.bands)
             occ_v += y
             occ_t += y * weights[s, i]
@@ -53,17 +53,19 @@ def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(d
     out_ao[row, col] = wp.clamp(sht[0] * K0_INV, 0.0, 1.0)
 
 
-def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
+def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern=None) -> OcclusionResult:
+    """`pattern`: optional (pattern, weights) device arrays replacing the seeded 4x4 pattern (tests
+    use it to run one set, or one large set, at every pixel)."""
     device = gbuffer.device
     ensure_loaded(__name__, device)
     params = derive_params(settings, frame)
-    pattern, weights = pattern_arrays(settings.samples, settings.seed, device)
+    pattern, weights = pattern or pattern_arrays(settings.samples, settings.seed, device, settings.distances)
     shape = gbuffer.shape
     res = OcclusionResult(ao=wp.empty(shape, dtype=float, device=device), bands=settings.bands,
                           shV=wp.empty(shape, dtype=vec16, device=device),
                           shT=wp.empty(shape, dtype=vec16, device=device))
     t0 = time.perf_counter()
-    launch_rows(sample_sh_occlusion, shape, [params, gbuffer.position, gbuffer.sh_normal, pattern, weights,
+    launch_rows(sample_sh_occlusion, shape, [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal, pattern, weights,
                                              res.ao, res.shV, res.shT], device)
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0

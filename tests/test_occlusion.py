@@ -1,0 +1,140 @@
+"""SSSHO / SSAO / SSDO kernels: analytic cases, pattern unbiasedness, band-1 equivalence."""
+import math
+
+import numpy as np
+import pytest
+
+from occ_util import CORNER_CAMERA, corner_scene, frame_for, gbuffer_for, plane_scene
+from warp_sshao import sh
+from warp_sshao.camera import Camera
+from warp_sshao.occlusion import METHODS
+from warp_sshao.occlusion.common import upload_pattern
+from warp_sshao.occlusion.sshao import sshao
+from warp_sshao.sampling import interleaved_pattern
+from warp_sshao.settings import Settings
+
+
+def test_open_plane_is_open_and_shT_is_the_clamped_cosine():
+    v, f = plane_scene()
+    cam = Camera(eye=(0, 1.5, 2), target=(0, 0, 0), width=48, height=32)
+    g, _ = gbuffer_for(v, f, cam)
+    for bands in (1, 2, 3, 4):
+        res = sshao(g, frame_for(cam, 0.5, bands=bands), Settings(samples=16, bands=bands))
+        cov = g.coverage.numpy() > 0
+        n = g.sh_normal.numpy()[cov][0]
+        assert np.all(res.ao.numpy()[cov] == pytest.approx(1.0, abs=1e-6))
+        want = sh.zonal_rotate_np(sh.clamped_cosine_zonal(bands), n, bands)
+        sht = res.shT.numpy()[cov][:, : bands * bands]
+        assert np.allclose(sht, want[None], atol=1e-5)
+        shv = res.shV.numpy()[cov][:, : bands * bands]
+        assert np.allclose(shv, sh.zonal_rotate_np(sh.hemisphere_zonal(bands), n, bands)[None], atol=1e-5)
+
+
+def ray_ao_near_walls(d1, d2, radius, n=400):
+    """Cosine-weighted visibility of a floor point at distances d1, d2 from two perpendicular walls
+    (infinite extent), rays blocked within `radius`: quadrature over the hemisphere."""
+    th = (np.arange(n) + 0.5) / n * (math.pi / 2)
+    ph = (np.arange(4 * n) + 0.5) / (4 * n) * 2 * math.pi
+    T, P = np.meshgrid(th, ph, indexing="ij")
+    wx, wz, wy = np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)
+    with np.errstate(divide="ignore"):
+        t1 = np.where(wx < 0, d1 / -wx, np.inf)
+        t2 = np.where(wz < 0, d2 / -wz, np.inf)
+    blocked = np.minimum(t1, t2) < radius
+    w = np.cos(T) * np.sin(T)
+    return 1.0 - (blocked * w).sum() / w.sum()
+
+
+def test_inside_corner_matches_closed_form():
+    v, f = corner_scene()
+    g, _ = gbuffer_for(v, f, CORNER_CAMERA)
+    radius = 0.6
+    res = sshao(g, frame_for(CORNER_CAMERA, radius, bands=3), Settings(samples=64, bands=3, seed=1, distances="sphere"))
+    pos_cam = g.position.numpy()
+    cov = g.coverage.numpy() > 0
+    # back to world space: floor pixels near both walls
+    m = CORNER_CAMERA.view_matrix()
+    world = (pos_cam.reshape(-1, 3) - m[:3, 3]) @ m[:3, :3]
+    world = world.reshape(pos_cam.shape)
+    on_floor = cov & (np.abs(world[..., 1]) < 1e-4)
+    sel = on_floor & (world[..., 0] < 1.0) & (world[..., 2] < 1.0)
+    assert sel.sum() >= 100
+    ao = res.ao.numpy()
+    want = np.array([ray_ao_near_walls(x, z, radius) for x, z in zip(world[sel][:, 0], world[sel][:, 2])])
+    # 64 stratified samples per pixel: sampling error ~0.05 per pixel, the mean much tighter
+    err = ao[sel] - want
+    assert np.abs(err).max() < 0.2 and np.sqrt(np.mean(err ** 2)) < 0.05 and abs(err.mean()) < 0.015, \
+        (np.abs(err).max(), np.sqrt(np.mean(err ** 2)), err.mean())
+    # right in the corner (both walls within 5% of R) a quarter of the cosine-weighted hemisphere is open
+    deep = on_floor & (world[..., 0] < 0.03) & (world[..., 2] < 0.03)
+    if deep.any():
+        assert np.all(np.abs(ao[deep] - 0.25) < 0.15)
+    # far from both walls the floor is open
+    open_sel = on_floor & (world[..., 0] > 1.2) & (world[..., 2] > 1.2)
+    assert open_sel.sum() > 4 and np.all(ao[open_sel] > 0.97)
+
+
+def test_interleaved_sets_average_to_one_set_of_16N():
+    v, f = corner_scene()
+    g, _ = gbuffer_for(v, f, CORNER_CAMERA)
+    n = 32
+    settings = Settings(samples=n, bands=3, interleave=False)
+    frame = frame_for(CORNER_CAMERA, 0.6, bands=3)
+    pat = interleaved_pattern(n, seed=7)
+    per_set = [sshao(g, frame, settings, pattern=upload_pattern(pat[s:s + 1], "cpu")) for s in range(16)]
+    mean_v = np.mean([r.shV.numpy() for r in per_set], axis=0)
+    mean_t = np.mean([r.shT.numpy() for r in per_set], axis=0)
+    union = sshao(g, frame, settings.with_(samples=16 * n), pattern=upload_pattern(pat.reshape(1, 16 * n, 4), "cpu"))
+    cov = g.coverage.numpy() > 0
+    # shV weights are uniform (2 pi / N): the mean of the sets *is* the union estimate
+    assert np.abs(mean_v[cov] - union.shV.numpy()[cov]).max() < 1e-4
+    # shT weights are normalised per set: equal up to the per-set normalisation
+    assert np.abs(mean_t[cov] - union.shT.numpy()[cov]).max() < 0.01
+    # and the union agrees with an independent 4096-direction pattern (unbiased)
+    ref = sshao(g, frame, settings.with_(samples=4096),
+                pattern=upload_pattern(interleaved_pattern(256, seed=99).reshape(1, 4096, 4), "cpu"))
+    err = np.abs(union.ao.numpy()[cov] - ref.ao.numpy()[cov])
+    assert err.mean() < 0.01 and err.max() < 0.08
+
+
+def test_one_band_sshao_equals_ssao_and_ssdo_ao():
+    v, f = corner_scene()
+    g, _ = gbuffer_for(v, f, CORNER_CAMERA)
+    frame = frame_for(CORNER_CAMERA, 0.6, bands=1)
+    s = Settings(samples=16, bands=1)
+    a = METHODS["sshao"](g, frame, s).ao.numpy()
+    b = METHODS["ssao"](g, frame, s).ao.numpy()
+    c = METHODS["ssdo"](g, frame, s).ao.numpy()
+    assert np.abs(a - b).max() < 1e-5 and np.abs(b - c).max() < 1e-6
+    assert (a < 0.9).mean() > 0.05  # the corner really occludes
+
+
+def test_range_check_removes_distant_occluders():
+    # A small plate floating far in front of a floor: without the range check it darkens the floor
+    # below it on screen; with it (R small) the floor stays open.
+    from occ_util import merge, quad_grid
+    v, f = merge([quad_grid((-5, 0, -5), (10, 0, 0), (0, 0, 10), 4),
+                  quad_grid((-0.3, 0.8, 0.5), (0.6, 0, 0), (0, 0, 0.6), 2)])
+    cam = Camera(eye=(0, 2.5, 3.0), target=(0, 0, 0), width=48, height=48)
+    g, _ = gbuffer_for(v, f, cam)
+    prim = g.prim_index.numpy()
+    floor = (prim >= 0) & (prim < 32)
+    on = METHODS["ssao"](g, frame_for(cam, 0.3), Settings(samples=16, range_check=True)).ao.numpy()
+    off = METHODS["ssao"](g, frame_for(cam, 0.3), Settings(samples=16, range_check=False)).ao.numpy()
+    assert on[floor].min() > off[floor].min() + 0.1
+
+
+def test_ssdo_open_plane_matches_sh_shading():
+    v, f = plane_scene()
+    cam = Camera(eye=(0, 1.5, 2), target=(0, 0, 0), width=32, height=24)
+    g, _ = gbuffer_for(v, f, cam, albedo=0.5)
+    rng = np.random.default_rng(0)
+    light = rng.uniform(0, 1, (9, 3))
+    light[0] += 2.0
+    res = METHODS["ssdo"](g, frame_for(cam, 0.5, light_sh=light, bands=3), Settings(samples=256, bands=3))
+    cov = g.coverage.numpy() > 0
+    n = g.sh_normal.numpy()[cov][0]
+    t = sh.zonal_rotate_np(sh.clamped_cosine_zonal(3), n, 3)
+    want = 0.5 * (t @ light)
+    got = res.radiance.numpy()[cov]
+    assert np.abs(got - want).max() < 0.05 * want.max()
