@@ -1,12 +1,14 @@
 """Noise removal after interleaved sampling (paper step 3).
 
-``deinterleave``: a geometry-aware 4x4 blur. Any 4x4 window holds one pixel of each of the 16 pattern
-sets, so averaging it merges their 16N directions; weights drop to zero across silhouettes and creases
-(neighbours off the centre's tangent plane or with a different normal), so edges stay sharp.
+``deinterleave``: a geometry-aware 4x4 blur, run as a 4-tap horizontal then a 4-tap vertical pass.
+Four consecutive columns hold the four ``col % 4`` classes and four rows the ``row % 4`` classes, so
+the two passes together merge all 16 pattern sets (16N directions) per pixel at 8 taps instead of 16.
+Weights drop to zero across silhouettes and creases (a neighbour farther than a fraction of R from the
+centre's tangent plane, or with a different normal), so edges stay sharp.
 
 ``sh_lowpass``: the SH-domain Gaussian, a per-band scale g_l = exp(-l(l+1) sigma^2 / 2) (see
-``sh.lowpass_factors``): a convolution of the occlusion function with a zonal Gaussian of angular
-std. dev. sigma, which removes the directional noise that the blur leaves.
+``sh.lowpass_factors``), i.e. the occlusion function convolved with a zonal Gaussian of angular
+std. dev. sigma. When the blur runs it applies the scale in its last pass (no extra pass).
 """
 from __future__ import annotations
 
@@ -22,13 +24,41 @@ from .sh import lowpass_factors, vec16
 
 # Neighbours farther than this fraction of R from the centre's tangent plane are across an edge.
 PLANE_TOLERANCE = 0.25
-# Normal-similarity exponent: weight max(0, n_c . n)^NORMAL_POWER.
-NORMAL_POWER = 8.0
+
+
+@wp.func
+def apply_scale(v: float, s: float) -> float:
+    return v * s
+
+
+@wp.func
+def apply_scale(v: wp.vec3, s: wp.vec3) -> wp.vec3:
+    return wp.cw_mul(v, s)
+
+
+@wp.func
+def apply_scale(v: vec16, s: vec16) -> vec16:
+    return wp.cw_mul(v, s)
+
+
+@wp.func
+def edge_weight(xc: wp.vec3, nc: wp.vec3, x: wp.vec3, n: wp.vec3, inv_tol: float) -> float:
+    """Bilateral weight: (1 - plane distance / tolerance) * max(0, n_c . n)^8; 0 on background."""
+    if x[2] >= 0.0:
+        return 0.0
+    plane = wp.abs(wp.dot(nc, x - xc)) * inv_tol
+    if plane >= 1.0:
+        return 0.0
+    d = wp.max(wp.dot(nc, n), 0.0)
+    d = d * d
+    d = d * d
+    return (1.0 - plane) * d * d
 
 
 @wp.kernel
-def blur_deinterleave(row0: int, src: wp.array2d(dtype=Any), gb_position: wp.array2d(dtype=wp.vec3),
-                      gb_normal: wp.array2d(dtype=wp.vec3), plane_tol: float, out: wp.array2d(dtype=Any)):
+def blur_pass(row0: int, src: wp.array2d(dtype=Any), gb_position: wp.array2d(dtype=wp.vec3),
+              gb_normal: wp.array2d(dtype=wp.vec3), inv_tol: float, horizontal: int, scale: Any,
+              out: wp.array2d(dtype=Any)):
     r, col = wp.tid()
     row = row0 + r
     xc = gb_position[row, col]
@@ -37,37 +67,25 @@ def blur_deinterleave(row0: int, src: wp.array2d(dtype=Any), gb_position: wp.arr
         out[row, col] = center
         return
     nc = gb_normal[row, col]
-    h = gb_position.shape[0]
-    w = gb_position.shape[1]
+    h = src.shape[0]
+    w = src.shape[1]
     acc = center * 0.0
     wsum = float(0.0)
-    for dj in range(-2, 2):
-        j = row + dj
-        if j < 0 or j >= h:
-            continue
-        for di in range(-2, 2):
-            i = col + di
-            if i < 0 or i >= w:
-                continue
-            x = gb_position[j, i]
-            if x[2] >= 0.0:
-                continue
-            plane = wp.abs(wp.dot(nc, x - xc))
-            if plane > plane_tol:
-                continue
-            wn = wp.pow(wp.max(wp.dot(nc, gb_normal[j, i]), 0.0), NORMAL_POWER)
-            wt = wn * (1.0 - plane / plane_tol)
-            acc += src[j, i] * wt
-            wsum += wt
+    for k in range(-2, 2):
+        j = row
+        i = col + k
+        if horizontal == 0:
+            j = row + k
+            i = col
+        if j >= 0 and j < h and i >= 0 and i < w:
+            wt = edge_weight(xc, nc, gb_position[j, i], gb_normal[j, i], inv_tol)
+            if wt > 0.0:
+                acc += src[j, i] * wt
+                wsum += wt
     if wsum > 0.0:
-        out[row, col] = acc * (1.0 / wsum)
+        out[row, col] = apply_scale(acc * (1.0 / wsum), scale)
     else:
-        out[row, col] = center
-
-
-# Explicit overloads so the module compiles once for every buffer type it filters.
-for _t in (float, wp.vec3, vec16):
-    wp.overload(blur_deinterleave, {"src": wp.array2d(dtype=_t), "out": wp.array2d(dtype=_t)})
+        out[row, col] = apply_scale(center, scale)
 
 
 @wp.kernel
@@ -77,13 +95,33 @@ def scale_sh(row0: int, factors: vec16, src: wp.array2d(dtype=vec16), out: wp.ar
     out[row, col] = wp.cw_mul(src[row, col], factors)
 
 
-def deinterleave(src: wp.array, gbuffer: GBuffer, radius: float) -> wp.array:
-    """Geometry-aware 4x4 blur of a per-pixel buffer (float, vec3 or vec16); returns a new array."""
+# Explicit overloads so the module compiles once for every buffer type it filters.
+for _t in (float, wp.vec3, vec16):
+    wp.overload(blur_pass, {"src": wp.array2d(dtype=_t), "scale": _t, "out": wp.array2d(dtype=_t)})
+
+
+def lowpass_vector(bands: int, sigma_rad: float) -> vec16:
+    f = np.zeros(16, np.float32)
+    f[: bands * bands] = lowpass_factors(bands, sigma_rad)
+    return vec16(*f)
+
+
+def _unit(dtype):
+    return {wp.float32: 1.0, wp.vec3: wp.vec3(1.0, 1.0, 1.0), vec16: vec16(*([1.0] * 16))}[dtype]
+
+
+def deinterleave(src: wp.array, gbuffer: GBuffer, radius: float, scale=None) -> wp.array:
+    """Geometry-aware 4x4 blur of a per-pixel buffer (float, vec3 or vec16); returns a new array.
+    `scale` (same type as the elements, e.g. ``lowpass_vector``) multiplies the result."""
     device = src.device
     ensure_loaded(__name__, device)
+    tol = PLANE_TOLERANCE * radius if math.isfinite(radius) else 1.0e30
+    tmp = wp.empty_like(src)
     out = wp.empty_like(src)
-    tol = PLANE_TOLERANCE * (radius if math.isfinite(radius) else 1.0e30)
-    launch_rows(blur_deinterleave, gbuffer.shape, [src, gbuffer.position, gbuffer.sh_normal, float(tol), out], device)
+    unit = _unit(src.dtype)
+    common = [gbuffer.position, gbuffer.sh_normal, float(1.0 / tol)]
+    launch_rows(blur_pass, gbuffer.shape, [src, *common, 1, unit, tmp], device)
+    launch_rows(blur_pass, gbuffer.shape, [tmp, *common, 0, unit if scale is None else scale, out], device)
     return out
 
 
@@ -93,8 +131,6 @@ def sh_lowpass(src: wp.array, bands: int, sigma_rad: float) -> wp.array:
         return src
     device = src.device
     ensure_loaded(__name__, device)
-    f = np.zeros(16, np.float32)
-    f[: bands * bands] = lowpass_factors(bands, sigma_rad)
     out = wp.empty_like(src)
-    launch_rows(scale_sh, src.shape, [vec16(*f), src, out], device)
+    launch_rows(scale_sh, src.shape, [lowpass_vector(bands, sigma_rad), src, out], device)
     return out

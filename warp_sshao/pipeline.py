@@ -14,7 +14,7 @@ import warp as wp
 
 from . import sh
 from .camera import Camera
-from .filtering import deinterleave, sh_lowpass
+from .filtering import deinterleave, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
 from .raster import DeviceScene, GBuffer, rasterize, resolve_gbuffer, upload_scene
 from .settings import Settings, resolve_radius
@@ -132,17 +132,22 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
 
     screen_space = settings.method in ("ssao", "sshao", "ssdo")
     t0 = time.perf_counter()
+    lowpass = screen_space and occ.shT is not None and settings.lowpass_sigma_deg > 0.0
+    g_l = lowpass_vector(occ.bands, math.radians(settings.lowpass_sigma_deg)) if lowpass else None
     if screen_space and settings.deinterleave:
-        occ.ao = deinterleave(occ.ao, g, radius)
-        if occ.shV is not None:
-            occ.shV = deinterleave(occ.shV, g, radius)
-            occ.shT = deinterleave(occ.shT, g, radius)
+        if occ.shT is not None:  # ao follows from the filtered shT (band 0) when shading
+            occ.shT = deinterleave(occ.shT, g, radius, g_l)
+            if occ.shV is not None:
+                occ.shV = deinterleave(occ.shV, g, radius, g_l)
+        else:
+            occ.ao = deinterleave(occ.ao, g, radius)
         if occ.radiance is not None:
             occ.radiance = deinterleave(occ.radiance, g, radius)
-    if screen_space and occ.shT is not None and settings.lowpass_sigma_deg > 0.0:
+    elif lowpass:
         sigma = math.radians(settings.lowpass_sigma_deg)
-        occ.shV = sh_lowpass(occ.shV, occ.bands, sigma)
         occ.shT = sh_lowpass(occ.shT, occ.bands, sigma)
+        if occ.shV is not None:
+            occ.shV = sh_lowpass(occ.shV, occ.bands, sigma)
     _sync(device)
     timings["filter"] = time.perf_counter() - t0
 
@@ -150,7 +155,7 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     if occ.radiance is not None:
         result.rgb = occ.radiance
     elif occ.shT is not None:
-        result.rgb = shade_transfer(occ.shT, g, light_sh, occ.bands)
+        result.rgb, occ.ao = shade_transfer(occ.shT, g, light_sh, occ.bands)
     else:
         result.rgb = shade_ambient_occlusion(occ.ao, g, light_sh, settings.bands)
     if occ.shV is not None:

@@ -9,17 +9,19 @@ import warp as wp
 from .parallel import ensure_loaded, launch_rows
 from .raster import GBuffer
 from .sh import clamped_cosine_zonal, sh_dot, sh_zonal_rotate, vec16
-from .occlusion.common import light_vectors, zonal_vec4
+from .occlusion.common import K0_INV, light_vectors, zonal_vec4
 
 
 @wp.kernel
 def shade_sh_transfer(row0: int, sht: wp.array2d(dtype=vec16), gb_albedo: wp.array2d(dtype=wp.vec3),
-                      light: wp.array(dtype=vec16), nb: int, out_rgb: wp.array2d(dtype=wp.vec3)):
+                      light: wp.array(dtype=vec16), nb: int, out_rgb: wp.array2d(dtype=wp.vec3),
+                      out_ao: wp.array2d(dtype=float)):
     r, col = wp.tid()
     row = row0 + r
     t = sht[row, col]
     e = wp.vec3(sh_dot(t, light[0], nb), sh_dot(t, light[1], nb), sh_dot(t, light[2], nb))
     out_rgb[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(e, wp.vec3(0.0)))
+    out_ao[row, col] = wp.clamp(t[0] * K0_INV, 0.0, 1.0)  # ao = shT_0 / Y0 (CONVENTIONS.md)
 
 
 @wp.kernel
@@ -51,13 +53,15 @@ def bent_normal_from_sh(row0: int, shv: wp.array2d(dtype=vec16), gb_normal: wp.a
         out_bent[row, col] = gb_normal[row, col]
 
 
-def shade_transfer(sht: wp.array, gbuffer: GBuffer, light_sh: np.ndarray, bands: int) -> wp.array:
+def shade_transfer(sht: wp.array, gbuffer: GBuffer, light_sh: np.ndarray, bands: int) -> tuple[wp.array, wp.array]:
+    """Exit radiance albedo * (shT . L) per channel, and ao = shT_0 / Y0 of the same (filtered) shT."""
     device = sht.device
     ensure_loaded(__name__, device)
     out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=device)
+    ao = wp.empty(gbuffer.shape, dtype=float, device=device)
     launch_rows(shade_sh_transfer, gbuffer.shape, [sht, gbuffer.albedo, light_vectors(light_sh, device),
-                                                   bands * bands, out], device)
-    return out
+                                                   bands * bands, out, ao], device)
+    return out, ao
 
 
 def shade_ambient_occlusion(ao: wp.array, gbuffer: GBuffer, light_sh: np.ndarray, bands: int) -> wp.array:
