@@ -11,5 +11,7 @@ os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
 def _warp_quiet():
     import warp as wp
 
-    wp.config.quiet = True
+    from warp_sshao.parallel import quiet_warp
+
+    quiet_warp()
     wp.init()

@@ -151,7 +151,6 @@ def check_memory(pixels: int, triangles: int, what: str) -> None:
 def init_warp(device: str | None, threads: int | None):
     import warp as wp
 
-    wp.config.quiet = True
     wp.init()
     if threads is not None:
         if threads < 1:
@@ -169,6 +168,9 @@ def init_warp(device: str | None, threads: int | None):
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    from .parallel import quiet_warp
+
+    quiet_warp()  # the CLI owns the terminal
     parser = _build_parser()
     rest = [a for a in argv if a != "--debug"]
     if not rest or (rest[0] not in COMMANDS and rest[0] not in ("-h", "--help")):

@@ -16,6 +16,14 @@ _POOL: ThreadPoolExecutor | None = None
 _THREADS: int | None = None
 
 
+def quiet_warp() -> None:
+    """Silence Warp's banner and per-module load lines (config.log_level in Warp >= 1.19,
+    config.quiet before); warnings and errors still print."""
+    if hasattr(wp.config, "log_level") and hasattr(wp, "LOG_WARNING"):
+        wp.config.log_level = wp.LOG_WARNING
+    wp.config.quiet = True
+
+
 def cpu_threads() -> int:
     """Worker count: WARP_SSHAO_THREADS if set, else the cores this process may use."""
     if _THREADS is not None:

@@ -114,7 +114,7 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     device = dscene.vertices.device
     timings["upload"] = time.perf_counter() - t0
     lo, hi = scene.bounds()
-    radius = resolve_radius(settings, float(np.linalg.norm(np.subtract(hi, lo))))
+    radius = resolve_radius(settings, float(np.linalg.norm(np.subtract(hi, lo))), (scene.settings or {}).get("radius"))
     g = render_gbuffer(dscene, camera, timings)
     result = RenderResult(settings=settings, camera=camera, radius=radius, gbuffer=g, occlusion=None, rgb=None,
                           timings=timings)

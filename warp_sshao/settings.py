@@ -117,6 +117,11 @@ def settings_from_dict(d: dict, source: str, base: Settings | None = None) -> Se
         raise InputError(f"{source}: {e}") from None
 
 
-def resolve_radius(settings: Settings, scene_diag: float) -> float:
-    """The occlusion radius in world units."""
-    return settings.radius if settings.radius is not None else 0.1 * max(scene_diag, 1e-6)
+def resolve_radius(settings: Settings, scene_diag: float, scene_radius: float | None = None) -> float:
+    """The occlusion radius in world units: the setting, else the scene file's, else 10% of the
+    scene's bounding-box diagonal."""
+    if settings.radius is not None:
+        return settings.radius
+    if scene_radius is not None:
+        return float(settings.with_(radius=scene_radius).radius)
+    return 0.1 * max(scene_diag, 1e-6)
