@@ -1,10 +1,184 @@
-"""Placeholder command module (filled in by its issue)."""
+"""``warp-sshao bench``: median time of every stage after warm-up (compilation excluded), the ratios
+that matter, printed as a table and written as JSON. Benchmarks are commands, never timed tests."""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
 
 
 def add_arguments(p, cli) -> None:
-    cli._add_scene_args(p)
+    p.add_argument("scene", nargs="?", default="figure1", help="scene to time (default figure1)")
+    p.add_argument("--width", type=int, default=1280, help="image width")
+    p.add_argument("--height", type=int, default=720, help="image height")
+    p.add_argument("--samples", type=int, default=16, help="screen-space samples per pixel")
+    p.add_argument("--bands", type=int, default=3, help="SH bands")
+    p.add_argument("--repeat", type=int, default=7, help="timed repetitions per stage (median reported), 1..1000")
+    p.add_argument("--gt-rays", type=int, default=16, dest="gt_rays", help="rays per pixel for the ground-truth rate")
+    p.add_argument("--stage", choices=("all", "raster"), default="all",
+                   help="'raster': only the rasterizer on the stress scene (1M triangles)")
+    p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
+    p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+
+
+def median_time(fn, repeat: int, sync) -> float:
+    """Median wall time of fn() over `repeat` runs after one warm-up run (compiles kernels)."""
+    import numpy as np
+
+    fn()
+    sync()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
 
 
 def run(args) -> int:
+    import numpy as np
+    import warp as wp
+
+    from . import cli, parallel
     from .errors import InputError
-    raise InputError("this command is not available yet")
+    from .filtering import deinterleave, lowpass_vector
+    from .occlusion import METHODS, Frame
+    from .pipeline import camera_light_sh, render_gbuffer
+    from .raster import rasterize, resolve_gbuffer, upload_scene
+    from .scene import load_scene
+    from .settings import Settings, resolve_radius
+    from .shading import shade_ambient_occlusion, shade_transfer
+
+    if not 1 <= args.repeat <= 1000:
+        raise InputError(f"--repeat: expected 1..1000, got {args.repeat}")
+    for key in ("width", "height"):
+        if not 1 <= getattr(args, key) <= 16384:
+            raise InputError(f"--{key}: expected 1..16384 pixels, got {getattr(args, key)}")
+    settings = Settings(samples=args.samples, bands=args.bands, gt_rays=args.gt_rays)
+    if args.json:
+        from .io import check_output_path
+        check_output_path(args.json, (".json",))
+    device = cli.init_warp(args.device, args.threads)
+    sync = lambda: wp.synchronize_device(device)  # noqa: E731
+    rep = args.repeat
+    ms: dict[str, float] = {}
+
+    def stress_raster_ms() -> float:
+        stress = load_scene("stress")
+        cam = stress.camera.with_size(args.width, args.height)
+        ds = upload_scene(*stress.flatten(), device=device)
+        return median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3, stress.n_triangles
+
+    if args.stage == "raster":
+        t, n = stress_raster_ms()
+        print(f"raster stress ({n} triangles, {args.width}x{args.height}, {device}, "
+              f"{parallel.tile_count(device)} threads): median {t:.1f} ms over {rep} runs, "
+              f"{n / (t * 1e-3) / 1e6:.1f} M triangles/s")
+        if args.json:
+            _write_json(args.json, {"device": str(device), "threads": parallel.tile_count(device),
+                                    "raster_stress_ms": t, "triangles": n})
+        return 0
+
+    scene = load_scene(args.scene)
+    cam = scene.camera.with_size(args.width, args.height)
+    ds = upload_scene(*scene.flatten(), device=device)
+    lo, hi = scene.bounds()
+    radius = resolve_radius(settings, float(np.linalg.norm(np.subtract(hi, lo))), scene.settings.get("radius"))
+    light_sh = camera_light_sh(scene.lighting, cam, settings.bands)
+    g = render_gbuffer(ds, cam)
+    vis = rasterize(ds, cam)
+    # the frame an engine runs: shading needs shT only (shV is an output for inspection/EXR)
+    frame = Frame(camera=cam, radius=radius, light_sh=light_sh, scene=ds, lighting=scene.lighting,
+                  world_to_camera=cam.view_rotation(), want_shv=False)
+    g_l = lowpass_vector(settings.bands, math.radians(settings.lowpass_sigma_deg))
+
+    ms["raster"] = median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3
+    ms["resolve"] = median_time(lambda: resolve_gbuffer(vis, ds), rep, sync) * 1e3
+    for m in ("ssao", "sshao", "ssdo"):
+        ms[m] = median_time(lambda m=m: METHODS[m](g, frame, settings), rep, sync) * 1e3
+    from dataclasses import replace
+    ms["sshao_with_shv"] = median_time(lambda: METHODS["sshao"](g, replace(frame, want_shv=True), settings), rep, sync) * 1e3
+    occ = METHODS["sshao"](g, frame, settings)
+    ms["filter"] = median_time(lambda: deinterleave(occ.shT, g, radius, g_l), rep, sync) * 1e3
+    ms["shade"] = median_time(lambda: shade_transfer(occ.shT, g, light_sh, settings.bands), rep, sync) * 1e3
+
+    def frame_ssao():
+        gb = resolve_gbuffer(rasterize(ds, cam), ds)
+        o = METHODS["ssao"](gb, frame, settings)
+        shade_ambient_occlusion(deinterleave(o.ao, gb, radius), gb, light_sh, settings.bands)
+
+    def frame_sshao():
+        gb = resolve_gbuffer(rasterize(ds, cam), ds)
+        o = METHODS["sshao"](gb, frame, settings)
+        shade_transfer(deinterleave(o.shT, gb, radius, g_l), gb, light_sh, settings.bands)
+
+    ms["frame_ssao"] = median_time(frame_ssao, rep, sync) * 1e3
+    ms["frame_sshao"] = median_time(frame_sshao, rep, sync) * 1e3
+    threads = parallel.tile_count(device)
+    speedup = None
+    if wp.get_device(device).is_cpu and threads > 1:
+        parallel.set_threads(1)
+        one = median_time(frame_sshao, rep, sync) * 1e3
+        parallel.set_threads(threads)
+        speedup = one / ms["frame_sshao"]
+    stress_ms, stress_tris = stress_raster_ms()
+
+    gt_rate = embree_rate = None
+    if "gt" in METHODS:
+        gcam = cam.with_size(max(1, args.width // 4), max(1, args.height // 4))
+        gg = render_gbuffer(ds, gcam)
+        gframe = Frame(camera=gcam, radius=radius, light_sh=light_sh, scene=ds, lighting=scene.lighting,
+                       world_to_camera=gcam.view_rotation())
+        n_rays = float(gg.coverage.numpy().sum()) * settings.gt_rays * 16
+        gsettings = settings.with_(gt_rays=settings.gt_rays * 16)
+        t = median_time(lambda: METHODS["gt"](gg, gframe, gsettings), max(1, rep // 2), sync)
+        gt_rate = n_rays / t / 1e6
+        from .peers import embree_rate_on_gbuffer
+        embree_rate = embree_rate_on_gbuffer(gg, gframe, gsettings, ds)
+
+    out = {
+        "device": str(device), "threads": threads, "scene": args.scene,
+        "settings": {"width": args.width, "height": args.height, "samples": args.samples, "bands": args.bands,
+                     "repeat": rep, "radius": radius, "gt_rays_per_pixel": settings.gt_rays * 16},
+        "stages_ms": ms,
+        "ratios": {"sshao_over_ssao": ms["sshao"] / ms["ssao"], "frame_sshao_over_frame_ssao": ms["frame_sshao"] / ms["frame_ssao"],
+                   "ssdo_over_sshao": ms["ssdo"] / ms["sshao"],
+                   "sshao_with_shv_over_ssao": ms["sshao_with_shv"] / ms["ssao"]},
+        "raster_stress_ms": stress_ms, "stress_triangles": stress_tris,
+        "raster_stress_mtris_per_s": stress_tris / (stress_ms * 1e-3) / 1e6,
+        "thread_speedup": speedup, "gt_mrays_per_s": gt_rate, "embree_mrays_per_s": embree_rate,
+    }
+    _print_table(out)
+    if args.json:
+        _write_json(args.json, out)
+    return 0
+
+
+def _write_json(path: str, data: dict) -> None:
+    from .io import atomic_output
+
+    with atomic_output(path) as tmp:
+        Path(tmp).write_text(json.dumps(data, indent=2) + "\n")
+
+
+def _print_table(out: dict) -> None:
+    s = out["settings"]
+    print(f"warp-sshao bench: {out['scene']} {s['width']}x{s['height']}, {s['samples']} samples, {s['bands']} bands, "
+          f"device {out['device']}, {out['threads']} threads, median of {s['repeat']} after warm-up")
+    print(f"{'stage':<14}{'ms':>10}")
+    for k, v in out["stages_ms"].items():
+        print(f"{k:<14}{v:>10.2f}")
+    r = out["ratios"]
+    print(f"sshao/ssao (sampling kernels) {r['sshao_over_ssao']:.3f}   frame sshao/ssao {r['frame_sshao_over_frame_ssao']:.3f}"
+          f"   ssdo/sshao {r['ssdo_over_sshao']:.3f}")
+    print(f"raster stress: {out['raster_stress_ms']:.1f} ms for {out['stress_triangles']} triangles "
+          f"({out['raster_stress_mtris_per_s']:.1f} M triangles/s)")
+    if out["thread_speedup"] is not None:
+        print(f"thread speedup (SSSHO frame, {out['threads']} threads over 1): {out['thread_speedup']:.2f}x")
+    if out["gt_mrays_per_s"] is not None:
+        emb = out["embree_mrays_per_s"]
+        print(f"ground truth: {out['gt_mrays_per_s']:.2f} M rays/s" +
+              (f"; Embree (embreex) on the same rays: {emb:.2f} M rays/s" if emb else "; Embree not installed"))

@@ -104,8 +104,9 @@ def render_gbuffer(dscene: DeviceScene, camera: Camera, timings: dict | None = N
 
 
 def render(scene, settings: Settings, camera: Camera | None = None, device=None, t: float = 0.0,
-           dscene: DeviceScene | None = None, progress: bool = False) -> RenderResult:
-    """Render `scene` (a ``scene.Scene``) with `settings`; `camera` defaults to the scene's."""
+           dscene: DeviceScene | None = None, progress: bool = False, want_shv: bool = True) -> RenderResult:
+    """Render `scene` (a ``scene.Scene``) with `settings`; `camera` defaults to the scene's.
+    `want_shv` False skips the shV buffer (and the bent normal) that shading does not need."""
     camera = camera or scene.camera
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -124,7 +125,8 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     t0 = time.perf_counter()
     light_sh = camera_light_sh(scene.lighting, camera, settings.bands)
     frame = Frame(camera=camera, radius=radius, light_sh=light_sh, scene=dscene, lighting=scene.lighting,
-                  world_to_camera=camera.view_rotation(), progress=progress)
+                  world_to_camera=camera.view_rotation(), progress=progress,
+                  want_shv=want_shv)
     occ = METHODS[settings.method](g, frame, settings)
     _sync(device)
     timings["sample"] = time.perf_counter() - t0

@@ -98,7 +98,8 @@ def run(args) -> int:
     else:
         from .pipeline import render
 
-        result = render(scene, settings, camera, device=device, progress=not args.quiet)
+        result = render(scene, settings, camera, device=device, progress=not args.quiet,
+                        want_shv=out.suffix.lower() == ".exr")
         write_result(result, out)
         timings = result.timings
         what = f"{settings.method}, {camera.width}x{camera.height}, {settings.samples} samples, {settings.bands} bands, " \

@@ -60,6 +60,7 @@ class Frame:
     lighting: object = None  # lights.Lighting (reference)
     world_to_camera: np.ndarray | None = None  # 3x3 view rotation
     progress: bool = False
+    want_shv: bool = True  # shading needs only shT; shV is for outputs (EXR, bent normal, inspection)
 
 
 @dataclass

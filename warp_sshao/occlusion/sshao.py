@@ -24,14 +24,15 @@ from .common import (depth_planes, Frame, OcclusionParams, OcclusionResult, deri
 @wp.kernel
 def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=wp.vec3),
                         gb_normal: wp.array2d(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec4),
-                        weights: wp.array2d(dtype=float), out_ao: wp.array2d(dtype=float),
+                        weights: wp.array2d(dtype=float), want_shv: int, out_ao: wp.array2d(dtype=float),
                         out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16)):
     r, col = wp.tid()
     row = row0 + r
     x = gb_position[row, col]
     if x[2] >= 0.0:
         out_ao[row, col] = 0.0
-        out_shv[row, col] = vec16()
+        if want_shv != 0:
+            out_shv[row, col] = vec16()
         out_sht[row, col] = vec16()
         return
     n = gb_normal[row, col]
@@ -44,11 +45,12 @@ def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(d
         w = frame * wp.vec3(q[0], q[1], q[2])
         if sample_occluded(p, planes, x, x + w * (q[3] * p.radius)):
             y = sh_basis(w, p.bands)
-            occ_v += y
             occ_t += y * weights[s, i]
-    shv = sh_zonal_rotate(p.open_v, n, p.bands) - occ_v * p.two_pi_over_n
+            if want_shv != 0:
+                occ_v += y
     sht = sh_zonal_rotate(p.open_t, n, p.bands) - occ_t
-    out_shv[row, col] = shv
+    if want_shv != 0:
+        out_shv[row, col] = sh_zonal_rotate(p.open_v, n, p.bands) - occ_v * p.two_pi_over_n
     out_sht[row, col] = sht
     out_ao[row, col] = wp.clamp(sht[0] * K0_INV, 0.0, 1.0)
 
@@ -62,11 +64,13 @@ def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern=None) -> O
     pattern, weights = pattern or pattern_arrays(settings.samples, settings.seed, device, settings.distances)
     shape = gbuffer.shape
     res = OcclusionResult(ao=wp.empty(shape, dtype=float, device=device), bands=settings.bands,
-                          shV=wp.empty(shape, dtype=vec16, device=device),
+                          shV=wp.empty(shape if frame.want_shv else (1, 1), dtype=vec16, device=device),
                           shT=wp.empty(shape, dtype=vec16, device=device))
     t0 = time.perf_counter()
     launch_rows(sample_sh_occlusion, shape, [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal, pattern, weights,
-                                             res.ao, res.shV, res.shT], device)
+                                             int(frame.want_shv), res.ao, res.shV, res.shT], device)
+    if not frame.want_shv:
+        res.shV = None
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res
