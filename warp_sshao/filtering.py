@@ -22,26 +22,28 @@ from .parallel import ensure_loaded, launch_rows
 from .raster import GBuffer
 from .sh import lowpass_factors, vec16
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+
 # Neighbours farther than this fraction of R from the centre's tangent plane are across an edge.
 PLANE_TOLERANCE = 0.25
 
 
-@wp.func
+@wp.func(inline=True)
 def apply_scale(v: float, s: float) -> float:
     return v * s
 
 
-@wp.func
+@wp.func(inline=True)
 def apply_scale(v: wp.vec3, s: wp.vec3) -> wp.vec3:
     return wp.cw_mul(v, s)
 
 
-@wp.func
+@wp.func(inline=True)
 def apply_scale(v: vec16, s: vec16) -> vec16:
     return wp.cw_mul(v, s)
 
 
-@wp.func
+@wp.func(inline=True)
 def edge_weight(xc: wp.vec3, nc: wp.vec3, x: wp.vec3, n: wp.vec3, inv_tol: float) -> float:
     """Bilateral weight: (1 - plane distance / tolerance) * max(0, n_c . n)^8; 0 on background."""
     if x[2] >= 0.0:

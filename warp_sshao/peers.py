@@ -10,6 +10,8 @@ import warp as wp
 
 from .parallel import ensure_loaded, run_tiles
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+
 
 @wp.kernel
 def trace_rays(first: int, mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3),

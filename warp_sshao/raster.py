@@ -26,6 +26,8 @@ import warp as wp
 from .camera import Camera
 from .parallel import ensure_loaded, launch_rows, run_tiles, tile_count
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+
 EMPTY_KEY = np.int64(np.iinfo(np.int64).max)
 _EMPTY_KEY = wp.constant(wp.int64(EMPTY_KEY))
 _TRI_MASK = wp.constant(wp.int64(0xFFFFFFFF))
@@ -144,12 +146,12 @@ return u.f;
 def bits_float(x: wp.int32) -> float: ...
 
 
-@wp.func
+@wp.func(inline=True)
 def to_camera(view: wp.mat44, p: wp.vec3) -> wp.vec3:
     return wp.transform_point(view, p)
 
 
-@wp.func
+@wp.func(inline=True)
 def clip_edge(a: wp.vec3, b: wp.vec3, da: float, db: float) -> wp.vec3:
     # Always interpolate from the inside vertex a to the outside vertex b, so both triangles that
     # share a clipped edge create the bit-identical vertex.
@@ -157,12 +159,12 @@ def clip_edge(a: wp.vec3, b: wp.vec3, da: float, db: float) -> wp.vec3:
     return a + t * (b - a)
 
 
-@wp.func
+@wp.func(inline=True)
 def edge_origin_first(ax: wp.float64, ay: wp.float64, bx: wp.float64, by: wp.float64) -> bool:
     return ax < bx or (ax == bx and ay < by)
 
 
-@wp.func
+@wp.func(inline=True)
 def edge_eval(ax: wp.float64, ay: wp.float64, bx: wp.float64, by: wp.float64, px: wp.float64, py: wp.float64) -> wp.float64:
     """Edge function E(a, b; p) = (b - a) x (p - a), computed from the canonically first vertex so
     that E(a, b; p) == -E(b, a; p) exactly."""
@@ -171,19 +173,19 @@ def edge_eval(ax: wp.float64, ay: wp.float64, bx: wp.float64, by: wp.float64, px
     return -((ax - bx) * (py - by) - (ay - by) * (px - bx))
 
 
-@wp.func
+@wp.func(inline=True)
 def edge_owns(dx: wp.float64, dy: wp.float64) -> bool:
     # Tie rule for pixels exactly on an edge: an edge traversed in direction (dx, dy) owns them iff the
     # direction lies in a fixed half-plane; the neighbour traverses it the other way and does not.
     return dy < wp.float64(0.0) or (dy == wp.float64(0.0) and dx > wp.float64(0.0))
 
 
-@wp.func
+@wp.func(inline=True)
 def edge_inside(w: wp.float64, dx: wp.float64, dy: wp.float64) -> bool:
     return w > wp.float64(0.0) or (w == wp.float64(0.0) and edge_owns(dx, dy))
 
 
-@wp.func
+@wp.func(inline=True)
 def raster_triangle(p: RasterParams, a: wp.vec3, b: wp.vec3, c: wp.vec3, tri: int,
                     out_key: wp.array2d(dtype=wp.int64)):
     """Rasterize one camera-space triangle that lies in front of the near plane."""
@@ -321,7 +323,7 @@ def merge_keys(src: wp.array2d(dtype=wp.int64), out_key: wp.array2d(dtype=wp.int
     out_key[row, col] = wp.min(out_key[row, col], src[row, col])
 
 
-@wp.func
+@wp.func(inline=True)
 def pixel_ray(p: RasterParams, row: int, col: int) -> wp.vec3:
     x = 2.0 * (float(col) + 0.5) / float(p.width) - 1.0
     y = 1.0 - 2.0 * (float(row) + 0.5) / float(p.height)

@@ -16,11 +16,13 @@ TWO_PI = wp.constant(2.0 * math.pi)
 INV_TWO_PI = wp.constant(1.0 / (2.0 * math.pi))
 INV_PI = wp.constant(1.0 / math.pi)
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+
 
 # ----------------------------------------------------------------------------------------------
 # Warp functions
 # ----------------------------------------------------------------------------------------------
-@wp.func
+@wp.func(inline=True)
 def square_to_uniform_hemisphere(u: wp.vec2) -> wp.vec3:
     """Uniform on the hemisphere z > 0: z = 1 - u1 is uniform (Archimedes), phi = 2 pi u2."""
     z = 1.0 - u[0]
@@ -29,7 +31,7 @@ def square_to_uniform_hemisphere(u: wp.vec2) -> wp.vec3:
     return wp.vec3(r * wp.cos(phi), r * wp.sin(phi), z)
 
 
-@wp.func
+@wp.func(inline=True)
 def square_to_uniform_hemisphere_pdf(v: wp.vec3) -> float:
     """1 / (2 pi) above the tangent plane, 0 below."""
     if v[2] > 0.0:
@@ -37,7 +39,7 @@ def square_to_uniform_hemisphere_pdf(v: wp.vec3) -> float:
     return 0.0
 
 
-@wp.func
+@wp.func(inline=True)
 def square_to_cosine_hemisphere(u: wp.vec2) -> wp.vec3:
     """Cosine-weighted (Malley): uniform point on the unit disk (r = sqrt(u1)) lifted to z = sqrt(1 - r^2)."""
     r = wp.sqrt(u[0])
@@ -46,13 +48,13 @@ def square_to_cosine_hemisphere(u: wp.vec2) -> wp.vec3:
     return wp.vec3(r * wp.cos(phi), r * wp.sin(phi), z)
 
 
-@wp.func
+@wp.func(inline=True)
 def square_to_cosine_hemisphere_pdf(v: wp.vec3) -> float:
     """cos(theta) / pi above the tangent plane, 0 below."""
     return wp.max(v[2], 0.0) * INV_PI
 
 
-@wp.func
+@wp.func(inline=True)
 def square_to_uniform_cone(u: wp.vec2, cos_max: float) -> wp.vec3:
     """Uniform inside the cone theta <= acos(cos_max) about +z (a spherical-cap light): z uniform in
     (cos_max, 1]."""
@@ -62,7 +64,7 @@ def square_to_uniform_cone(u: wp.vec2, cos_max: float) -> wp.vec3:
     return wp.vec3(r * wp.cos(phi), r * wp.sin(phi), z)
 
 
-@wp.func
+@wp.func(inline=True)
 def square_to_uniform_cone_pdf(v: wp.vec3, cos_max: float) -> float:
     """1 / (2 pi (1 - cos_max)) inside the cone, 0 outside."""
     if v[2] >= cos_max:
@@ -70,7 +72,7 @@ def square_to_uniform_cone_pdf(v: wp.vec3, cos_max: float) -> float:
     return 0.0
 
 
-@wp.func
+@wp.func(inline=True)
 def tangent_frame(n: wp.vec3) -> wp.mat33:
     """Orthonormal right-handed frame with columns (t, b, n) for the unit normal n, so that
     world = frame @ local. Branchless construction of Duff et al. 2017, "Building an Orthonormal Basis,

@@ -26,6 +26,8 @@ import warp as wp
 
 MAX_BANDS = 4
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+
 # Exact normalisation constants of the CONVENTIONS.md table (its 6-digit values, to full precision).
 _K0 = 0.5 * math.sqrt(1.0 / math.pi)  # 0.282095   Y0
 _K1 = math.sqrt(3.0 / (4.0 * math.pi))  # 0.488603   Y1..Y3
@@ -62,7 +64,7 @@ ZONAL3 = wp.constant(_ZONAL[3])
 # ----------------------------------------------------------------------------------------------
 # Warp functions
 # ----------------------------------------------------------------------------------------------
-@wp.func
+@wp.func(inline=True)
 def sh_basis(d: wp.vec3, bands: int) -> vec16:
     """Y_0..Y_{bands^2-1} at the unit direction d (CONVENTIONS.md table); entries >= bands^2 are 0."""
     x = d[0]
@@ -92,7 +94,7 @@ def sh_basis(d: wp.vec3, bands: int) -> vec16:
     return r
 
 
-@wp.func
+@wp.func(inline=True)
 def sh_zonal_rotate(z: wp.vec4, d: wp.vec3, bands: int) -> vec16:
     """Coefficients of the function symmetric about unit axis d with zonal coefficients z[l]:
     f_k = sqrt(4 pi/(2l+1)) z_l Y_k(d), formula (Z)."""
@@ -110,7 +112,7 @@ def sh_zonal_rotate(z: wp.vec4, d: wp.vec3, bands: int) -> vec16:
     )
 
 
-@wp.func
+@wp.func(inline=True)
 def sh_dot(a: vec16, b: vec16, n: int) -> float:
     """sum_{k<n} a_k b_k: by orthonormality, the integral of the product of the two functions."""
     s = float(0.0)

@@ -11,15 +11,21 @@ from .raster import GBuffer
 from .sh import clamped_cosine_zonal, sh_dot, sh_zonal_rotate, vec16
 from .occlusion.common import K0_INV, light_vectors, zonal_vec4
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+
 
 @wp.kernel
 def shade_sh_transfer(row0: int, sht: wp.array2d(dtype=vec16), gb_albedo: wp.array2d(dtype=wp.vec3),
-                      light: wp.array(dtype=vec16), nb: int, out_rgb: wp.array2d(dtype=wp.vec3),
+                      light: wp.array(dtype=wp.vec3), nb: int, out_rgb: wp.array2d(dtype=wp.vec3),
                       out_ao: wp.array2d(dtype=float)):
     r, col = wp.tid()
     row = row0 + r
     t = sht[row, col]
-    e = wp.vec3(sh_dot(t, light[0], nb), sh_dot(t, light[1], nb), sh_dot(t, light[2], nb))
+    # sum_k shT_k L_k with the three colours as vector lanes: nb independent-lane FMAs instead of
+    # three 16-long dependent dot-product chains
+    e = wp.vec3(0.0)
+    for k in range(nb):
+        e += t[k] * light[k]
     out_rgb[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(e, wp.vec3(0.0)))
     out_ao[row, col] = wp.clamp(t[0] * K0_INV, 0.0, 1.0)  # ao = shT_0 / Y0 (CONVENTIONS.md)
 
@@ -59,8 +65,8 @@ def shade_transfer(sht: wp.array, gbuffer: GBuffer, light_sh: np.ndarray, bands:
     ensure_loaded(__name__, device)
     out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=device)
     ao = wp.empty(gbuffer.shape, dtype=float, device=device)
-    launch_rows(shade_sh_transfer, gbuffer.shape, [sht, gbuffer.albedo, light_vectors(light_sh, device),
-                                                   bands * bands, out, ao], device)
+    light = wp.array(np.ascontiguousarray(light_sh, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
+    launch_rows(shade_sh_transfer, gbuffer.shape, [sht, gbuffer.albedo, light, bands * bands, out, ao], device)
     return out, ao
 
 

@@ -24,6 +24,8 @@ from ..sampling import interleaved_pattern
 from ..settings import Settings
 from ..sh import clamped_cosine_zonal, hemisphere_zonal, vec16
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+
 # Depth bias of the occlusion test as a fraction of R: a sample must be this much behind the
 # G-buffer surface to count, which keeps flat tessellated surfaces from occluding themselves.
 DEPTH_BIAS = 0.01
@@ -138,7 +140,7 @@ def light_vectors(light_sh: np.ndarray, device) -> wp.array:
     return wp.array(out, dtype=vec16, device=device)
 
 
-@wp.func
+@wp.func(inline=True)
 def pattern_set(p: OcclusionParams, row: int, col: int) -> int:
     if p.interleave != 0:
         return (row % 4) * 4 + (col % 4)
@@ -167,7 +169,7 @@ def fit_depth_planes(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtyp
                                   -n[1] * p.tan_y * 2.0 / float(p.height) / npd)
 
 
-@wp.func
+@wp.func(inline=True)
 def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=wp.vec3), x: wp.vec3, s: wp.vec3) -> bool:
     """Paper step 2: project the sample point s to the screen and compare with the G-buffer there.
     Occluded when the G-buffer surface is closer to the camera than s (by more than the bias) and,

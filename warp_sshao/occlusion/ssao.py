@@ -12,6 +12,8 @@ from ..sampling import tangent_frame
 from ..settings import Settings
 from .common import depth_planes, Frame, OcclusionParams, OcclusionResult, derive_params, pattern_arrays, pattern_set, sample_occluded
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+
 
 @wp.kernel
 def sample_ao(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=wp.vec3),

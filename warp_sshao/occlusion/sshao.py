@@ -20,6 +20,8 @@ from ..sh import sh_basis, sh_zonal_rotate, vec16
 from .common import (depth_planes, Frame, OcclusionParams, OcclusionResult, derive_params, pattern_arrays, pattern_set,
                      sample_occluded, K0_INV)
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+
 
 @wp.kernel
 def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=wp.vec3),
