@@ -29,13 +29,14 @@ class Settings:
     touches more of the G-buffer (cache misses), no extra samples."""
     seed: int = 0
     """Seed of the interleaved pattern and the ground-truth rays, >= 0. Same seed: bit-identical output."""
-    distances: str = "sphere"
+    distances: str = "volume"
     """Where along each direction the sample point lies: "volume" (the paper: uniform in the
     hemisphere's volume, r = R u^(1/3)) or "sphere" (on the sphere of radius R, r = R). "sphere" tests
     the far end of the occlusion ray, which for a single occluding surface is exactly the ray test that
-    defines V; "volume" adds a distance falloff. Default "sphere", a deviation from the paper measured
-    in the README (inside corner, 256 samples: ao bias +0.053 -> +0.004 against the ray-traced truth).
-    Cost: 0."""
+    defines V, but misses occluders thinner than R that the sample passes through; "volume" catches
+    those and adds a distance falloff. Measured against the ray-traced truth (160x120, 16 samples,
+    filters on, ao RMSE volume / sphere): figure1 0.110 / 0.132, spheres 0.080 / 0.094, corner
+    0.050 / 0.041; so the paper's "volume" stays the default. Cost: 0."""
     range_check: bool = True
     """Ignore occluders more than R closer to the camera than the shaded point (a screen-space sample
     can land on a distant foreground object that does not really occlude). Off: dark halos around
