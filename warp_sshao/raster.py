@@ -356,37 +356,36 @@ def resolve_pixels(row0: int, p: RasterParams, key: wp.array2d(dtype=wp.int64), 
     b = to_camera(p.view, vertices[f[1]])
     c = to_camera(p.view, vertices[f[2]])
     d = pixel_ray(p, row, col)
-    # Exact hit of the pixel-centre ray with the triangle (Moller-Trumbore in float64). The
-    # barycentrics interpolate the normals; they may stray outside [0, 1] by rounding, so clamp.
-    e1 = wp.vec3d(b - a)
-    e2 = wp.vec3d(c - a)
-    dd = wp.vec3d(d)
-    pv = wp.cross(dd, e2)
+    # Exact hit of the pixel-centre ray with the triangle (Moller-Trumbore; float32 keeps the depth
+    # within ~1e-6 relative of a float64 ray cast). The barycentrics interpolate the normals; they may
+    # stray outside [0, 1] by rounding, so clamp.
+    e1 = b - a
+    e2 = c - a
+    pv = wp.cross(d, e2)
     det = wp.dot(e1, pv)
-    t = wp.float64(-1.0)
-    u = wp.float64(0.0)
-    v = wp.float64(0.0)
-    if det != wp.float64(0.0):
-        inv = wp.float64(1.0) / det
-        s = -wp.vec3d(a)
+    t = float(-1.0)
+    u = float(0.0)
+    v = float(0.0)
+    if det != 0.0:
+        inv = 1.0 / det
+        s = -a
         u = wp.dot(s, pv) * inv
         q = wp.cross(s, e1)
-        v = wp.dot(dd, q) * inv
+        v = wp.dot(d, q) * inv
         t = wp.dot(e2, q) * inv
-    if t <= wp.float64(0.0):
+    if t <= 0.0:
         # edge-on triangle (the ray lies in its plane): use the rasterized depth
-        t = wp.float64(bits_float(wp.int32(k >> wp.int64(32))))
-    u = wp.clamp(u, wp.float64(0.0), wp.float64(1.0))
-    v = wp.clamp(v, wp.float64(0.0), wp.float64(1.0) - u)
-    w = wp.float64(1.0) - u - v
-    pos = wp.vec3(dd * t)
+        t = bits_float(wp.int32(k >> wp.int64(32)))
+    u = wp.clamp(u, 0.0, 1.0)
+    v = wp.clamp(v, 0.0, 1.0 - u)
+    w = 1.0 - u - v
+    pos = d * t
 
     ng = wp.normalize(wp.cross(b - a, c - a))
     rot = wp.mat33(p.view[0, 0], p.view[0, 1], p.view[0, 2],
                    p.view[1, 0], p.view[1, 1], p.view[1, 2],
                    p.view[2, 0], p.view[2, 1], p.view[2, 2])
-    ns = rot * (corner_normals[3 * tri] * float(w) + corner_normals[3 * tri + 1] * float(u)
-                + corner_normals[3 * tri + 2] * float(v))
+    ns = rot * (corner_normals[3 * tri] * w + corner_normals[3 * tri + 1] * u + corner_normals[3 * tri + 2] * v)
     flip = wp.dot(ng, pos) > 0.0  # the camera sees the back face: both normals turn to it
     if flip:
         ng = -ng
