@@ -14,3 +14,7 @@ def register(name: str):
         METHODS[name] = fn
         return fn
     return deco
+
+from .raytraced import gt, reference  # noqa: E402  (ray-traced truth; imports common like the others)
+
+METHODS.update(gt=gt, reference=reference)
