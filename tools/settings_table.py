@@ -40,11 +40,9 @@ def table() -> str:
 
 
 def main(path: str) -> None:
-    p = Path(path)
-    text = p.read_text()
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    p.write_text(f"{head}{BEGIN}\n{table()}\n{END}{tail}")
+    from warp_sshao.validate import update_readme
+
+    update_readme(Path(path), table(), BEGIN, END)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,8 @@ def add_arguments(p, cli) -> None:
     p.add_argument("--stage", choices=("all", "raster"), default="all",
                    help="'raster': only the rasterizer on the stress scene (1M triangles)")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    p.add_argument("--readme", metavar="README.md",
+                   help="replace the section between <!-- bench:begin --> and <!-- bench:end --> with the table")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
     p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
 
@@ -151,9 +153,16 @@ def run(args) -> int:
         "raster_stress_mtris_per_s": stress_tris / (stress_ms * 1e-3) / 1e6,
         "thread_speedup": speedup, "gt_mrays_per_s": gt_rate, "embree_mrays_per_s": embree_rate,
     }
-    _print_table(out)
+    table = _format_table(out)
+    print(table)
     if args.json:
         _write_json(args.json, out)
+    if args.readme:
+        from .validate import update_readme
+        cmd = (f"warp-sshao bench {args.scene} --width {args.width} --height {args.height} --samples {args.samples} "
+               f"--bands {args.bands} --repeat {rep}")
+        update_readme(Path(args.readme), f"Measured by `{cmd}` on this machine ({out['device']}, "
+                      f"{out['threads']} threads):\n\n```\n{table}\n```", "<!-- bench:begin -->", "<!-- bench:end -->")
     return 0
 
 
@@ -164,7 +173,9 @@ def _write_json(path: str, data: dict) -> None:
         Path(tmp).write_text(json.dumps(data, indent=2) + "\n")
 
 
-def _print_table(out: dict) -> None:
+def _format_table(out: dict) -> str:
+    lines = []
+    print = lines.append  # noqa: A001  (collect the lines of the table)
     s = out["settings"]
     print(f"warp-sshao bench: {out['scene']} {s['width']}x{s['height']}, {s['samples']} samples, {s['bands']} bands, "
           f"device {out['device']}, {out['threads']} threads, median of {s['repeat']} after warm-up")
@@ -182,3 +193,4 @@ def _print_table(out: dict) -> None:
         emb = out["embree_mrays_per_s"]
         print(f"ground truth: {out['gt_mrays_per_s']:.2f} M rays/s" +
               (f"; Embree (embreex) on the same rays: {emb:.2f} M rays/s" if emb else "; Embree not installed"))
+    return "\n".join(lines)

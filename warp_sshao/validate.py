@@ -366,14 +366,15 @@ def summary_markdown(rows, claims, width, height, gt_rays, out: Path) -> str:
         _table(claims, ["claim", "measured", "holds"]), "", _table(summary_rows(rows), cols)])
 
 
-def update_readme(path: Path, body: str) -> None:
+def update_readme(path: Path, body: str, begin: str = README_BEGIN, end: str = README_END) -> None:
+    """Replace the text between the `begin` and `end` markers of `path` with `body`."""
     from .errors import InputError
     from .io import atomic_output
 
     text = path.read_text() if path.exists() else ""
-    if README_BEGIN not in text or README_END not in text:
-        raise InputError(f"--readme '{path}': markers {README_BEGIN} ... {README_END} not found")
-    head, rest = text.split(README_BEGIN, 1)
-    _, tail = rest.split(README_END, 1)
+    if begin not in text or end not in text:
+        raise InputError(f"--readme '{path}': markers {begin} ... {end} not found")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
     with atomic_output(path) as tmp:
-        Path(tmp).write_text(f"{head}{README_BEGIN}\n{body}\n{README_END}{tail}")
+        Path(tmp).write_text(f"{head}{begin}\n{body}\n{end}{tail}")

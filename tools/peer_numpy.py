@@ -1,0 +1,58 @@
+"""SSSHO sampling: the Warp kernel against the vectorised numpy twin of the same algorithm, same run.
+
+    python tools/peer_numpy.py [--width 1280 --height 720 --samples 16 --bands 3]
+"""
+import argparse
+import time
+
+import numpy as np
+import warp as wp
+
+from warp_sshao.occlusion import Frame
+from warp_sshao.occlusion.sshao import sshao
+from warp_sshao.occlusion.sshao_numpy import sshao_numpy
+from warp_sshao.parallel import quiet_warp
+from warp_sshao.pipeline import render_gbuffer
+from warp_sshao.raster import upload_scene
+from warp_sshao.sampling import interleaved_pattern
+from warp_sshao.scene import load_scene
+from warp_sshao.settings import Settings
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scene", default="figure1")
+    ap.add_argument("--width", type=int, default=1280)
+    ap.add_argument("--height", type=int, default=720)
+    ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--bands", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
+    a = ap.parse_args()
+    quiet_warp()
+    scene = load_scene(a.scene)
+    cam = scene.camera.with_size(a.width, a.height)
+    radius = float(scene.settings.get("radius", 0.5))
+    g = render_gbuffer(upload_scene(*scene.flatten(), device="cpu"), cam)
+    s = Settings(samples=a.samples, bands=a.bands)
+    frame = Frame(camera=cam, radius=radius, light_sh=np.zeros((a.bands ** 2, 3)), want_shv=True)
+    sshao(g, frame, s)  # compile
+    tw = []
+    for _ in range(a.repeat):
+        t0 = time.perf_counter()
+        res = sshao(g, frame, s)
+        wp.synchronize()
+        tw.append(time.perf_counter() - t0)
+    gb = g.numpy()
+    t0 = time.perf_counter()
+    _, _, sht = sshao_numpy(gb["position"], gb["sh_normal"], gb["geo_normal"], cam, radius,
+                            interleaved_pattern(a.samples, s.seed), a.samples, a.bands)
+    tn = time.perf_counter() - t0
+    nb = a.bands ** 2
+    agree = np.mean(np.abs(res.shT.numpy()[..., :nb] - sht).max(axis=-1) < 1e-4)
+    print(f"{a.scene} {a.width}x{a.height}, {a.samples} samples, {a.bands} bands: Warp kernel (shV+shT) "
+          f"{np.median(tw) * 1e3:.1f} ms (median of {a.repeat}), numpy twin {tn * 1e3:.1f} ms: "
+          f"numpy / Warp = {tn / np.median(tw):.1f}x; pixels agreeing to 1e-4: {agree:.4f}")
+
+
+if __name__ == "__main__":
+    main()
