@@ -14,6 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .meshio import MAX_COORD
+
+MAX_CAMERA_COORD = 10 * MAX_COORD  # eye/target (see meshio.MAX_COORD): distances^2 stay inside float32
+MIN_FRAMED_SIZE = 1e-9  # smallest scene (bounding-box diagonal) frame_bounds frames
 
 CAMERA_KEYS = ("eye", "target", "up", "fov_y_deg", "width", "height", "near", "far")
 REQUIRED_KEYS = ("eye", "target", "up", "fov_y_deg", "width", "height")
@@ -91,6 +95,8 @@ def _vec3(value, name: str, source: str) -> tuple[float, float, float]:
         raise InputError(f"{source}: '{name}' must be a list of 3 numbers, got {value!r}") from None
     if len(v) != 3 or not all(math.isfinite(x) for x in v):
         raise InputError(f"{source}: '{name}' must be a list of 3 finite numbers, got {value!r}")
+    if max(abs(x) for x in v) > MAX_CAMERA_COORD:
+        raise InputError(f"{source}: '{name}' coordinates must lie within +-{MAX_CAMERA_COORD:g}, got {list(v)}")
     return v
 
 
@@ -132,7 +138,10 @@ def camera_from_dict(d: dict, source: str) -> Camera:
     missing = [k for k in REQUIRED_KEYS if k not in d]
     if missing:
         raise InputError(f"{source}: missing camera key '{missing[0]}'")
-    return Camera(**{k: d[k] for k in CAMERA_KEYS if k in d})
+    try:
+        return Camera(**{k: d[k] for k in CAMERA_KEYS if k in d})
+    except InputError as e:  # Camera's own validation names only "camera": name the source instead
+        raise InputError(f"{source}: {str(e).removeprefix('camera: ')}") from None
 
 
 def load_camera(path: str | Path) -> Camera:
@@ -155,7 +164,13 @@ def frame_bounds(lo, hi, width: int = 320, height: int = 240, fov_y_deg: float =
     far enough that the bounding sphere fits the vertical and horizontal field of view."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     c = 0.5 * (lo + hi)
-    radius = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-3)
+    diag = float(np.linalg.norm(hi - lo))
+    if 0.0 < diag < MIN_FRAMED_SIZE:  # the float32 kernels underflow (cross products ~ length^4)
+        raise InputError(f"the geometry is too small to frame a camera on (bounding-box diagonal {diag:.3g}; "
+                         f"expected at least {MIN_FRAMED_SIZE:g}): scale it up")
+    radius = 0.5 * float(np.linalg.norm(hi - lo))
+    if not radius > 0.0:  # a single point: some small size relative to where it is
+        radius = 1e-3 * max(1.0, float(np.abs(c).max()))
     half = math.radians(fov_y_deg) * 0.5
     half = min(half, math.atan(math.tan(half) * width / height))
     dist = radius / math.sin(half) * 1.05
@@ -163,5 +178,5 @@ def frame_bounds(lo, hi, width: int = 320, height: int = 240, fov_y_deg: float =
     view /= np.linalg.norm(view)
     eye = c + view * dist
     return Camera(eye=tuple(eye), target=tuple(c), up=(0.0, 1.0, 0.0), fov_y_deg=fov_y_deg,
-                  width=width, height=height, near=max(dist - radius * 1.5, dist * 1e-3, 1e-4) * 0.5,
+                  width=width, height=height, near=max(dist - radius * 1.5, dist * 1e-3) * 0.5,
                   far=(dist + radius) * 4.0)

@@ -94,8 +94,16 @@ def _command_module(name: str):
     return importlib.import_module(f".{COMMANDS[name][0]}", __package__)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the CLI's error contract: exit 2 and ONE line on stderr (no usage block)."""
+
+    def error(self, message: str):
+        message = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def _build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="warp-sshao", description=__doc__.split("\n")[0],
+    ap = _Parser(prog="warp-sshao", description=__doc__.split("\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -148,22 +156,52 @@ def check_memory(pixels: int, triangles: int, what: str) -> None:
                          f"more than the {avail / 2**30:.1f} GiB available")
 
 
+def _init_capturing_stderr(wp) -> str:
+    """``wp.init()`` with file descriptor 2 redirected to a temporary file; returns what was written
+    there (Warp's native "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver" line, which
+    would otherwise break the one-line-error contract on machines without CUDA)."""
+    import tempfile
+
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # pragma: no cover - no usable fd 2
+        wp.init()
+        return ""
+    with tempfile.TemporaryFile() as tmp:
+        try:
+            os.dup2(tmp.fileno(), 2)
+            wp.init()
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+        tmp.seek(0)
+        return tmp.read().decode(errors="replace")
+
+
 def init_warp(device: str | None, threads: int | None):
+    if threads is not None and threads < 1:
+        raise InputError(f"--threads: expected >= 1, got {threads}")
     import warp as wp
 
-    wp.init()
+    captured = _init_capturing_stderr(wp)
+    wants_cuda = device is not None and str(device).startswith("cuda")
     if threads is not None:
-        if threads < 1:
-            raise InputError(f"--threads: expected >= 1, got {threads}")
         from .parallel import set_threads
         set_threads(threads)
-    if device is None:
+    if device is None:  # CPU fallback is the expected case: Warp's "no CUDA driver" line is noise
         return wp.get_device("cuda" if wp.is_cuda_available() else "cpu")
     try:
-        return wp.get_device(device)
+        dev = wp.get_device(device)
     except Exception:
         avail = ", ".join(str(d) for d in wp.get_devices())
-        raise InputError(f"--device: unknown Warp device '{device}' (available: {avail})") from None
+        why = " ".join(captured.split())
+        raise InputError(f"--device: unknown Warp device '{device}' (available: {avail})"
+                         + (f"; Warp said: {why}" if wants_cuda and why else "")) from None
+    if wants_cuda and captured:  # CUDA was asked for: pass on what Warp had to say about it
+        sys.stderr.write(captured)
+    return dev
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -35,6 +35,12 @@ def check_output_path(path: str | Path, formats=IMAGE_FORMATS) -> Path:
     return p
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | Path) -> Iterator[str]:
     """Yield a temporary path beside `path`; rename it to `path` only if the block succeeds."""
@@ -43,6 +49,7 @@ def atomic_output(path: str | Path) -> Iterator[str]:
     os.close(fd)
     try:
         yield tmp
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; an output gets the usual permissions
         os.replace(tmp, p)
     except BaseException:
         with contextlib.suppress(OSError):

@@ -40,6 +40,11 @@ TRIMESH_EXTENSIONS = (".ply", ".obj", ".stl", ".glb", ".gltf", ".off")
 USD_EXTENSIONS = (".usd", ".usda", ".usdc", ".usdz")
 SUPPORTED_EXTENSIONS = TRIMESH_EXTENSIONS + USD_EXTENSIONS
 DEFAULT_CREASE_DEG = 30.0
+# Largest accepted |coordinate| of a vertex. The float32 kernels form squared cross products of
+# edges (~length^4: geometric normals overflow from ~4e9) and cubes of camera-space distances (ray /
+# triangle determinants, ~7e12), then segfault on the resulting inf/NaN. Cameras may be 10x farther out
+# (camera.MAX_CAMERA_COORD), which leaves room for the automatic framing of the largest meshes.
+MAX_COORD = 1e8
 
 
 @dataclass
@@ -265,8 +270,9 @@ def _finish(parts: list[_Part], src: str, crease_deg: float | None) -> MeshData:
     if not np.isfinite(v).all():
         bad = int(np.flatnonzero(~np.isfinite(v).all(axis=1))[0])
         raise InputError(f"{src}: vertex {bad} is {v[bad].tolist()} (expected finite coordinates)")
-    if np.abs(v).max() > 1e30:
-        raise InputError(f"{src}: vertex coordinates exceed 1e30 (expected float32-representable values)")
+    if np.abs(v).max() > MAX_COORD:
+        raise InputError(f"{src}: vertex coordinates reach {np.abs(v).max():.3g}, beyond the supported "
+                         f"+-{MAX_COORD:g} (squared distances must fit float32)")
     if len(f) > np.iinfo(np.int32).max // 3 or len(v) > np.iinfo(np.int32).max:
         raise InputError(f"{src}: too many vertices/faces for int32 indices")
     v32 = v.astype(np.float32)

@@ -287,11 +287,18 @@ def load_scene(spec, width: int | None = None, height: int | None = None) -> Sce
     return scene
 
 
+def _frame(lo, hi, src: str) -> Camera:
+    try:
+        return frame_bounds(lo, hi, DEFAULT_WIDTH, DEFAULT_HEIGHT)
+    except InputError as e:
+        raise InputError(f"{src}: {e}") from None
+
+
 def _mesh_scene(p: Path) -> Scene:
     data = meshio.load_mesh(p)
     mesh = Mesh.from_data(p.stem, data, DEFAULT_ALBEDO)
     lo, hi = data.bounds()
-    cam = frame_bounds(lo, hi, DEFAULT_WIDTH, DEFAULT_HEIGHT)
+    cam = _frame(lo, hi, f"mesh file '{p}'")
     return Scene(p.stem, [mesh], DEFAULT_LIGHTING, cam, {}, str(p), f"mesh file {p.name}")
 
 
@@ -455,7 +462,7 @@ def _load_toml(path: Path) -> Scene:
     else:
         scene = Scene(name, meshes, lighting, None, settings, str(path), description)  # type: ignore[arg-type]
         lo, hi = scene.bounds()
-        scene.camera = frame_bounds(lo, hi, DEFAULT_WIDTH, DEFAULT_HEIGHT)
+        scene.camera = _frame(lo, hi, f"{r.src} (no [camera])")
     return scene
 
 
@@ -497,7 +504,15 @@ def _read_mesh(r: _Reader, m: dict, i: int) -> Mesh:
 
     mat = _trs_matrix(translate, rotate, scale)
     if not np.allclose(mat, np.eye(4)):
-        data = data.transformed(mat)
+        with np.errstate(over="ignore", invalid="ignore"):
+            try:
+                data = data.transformed(mat)
+            except InputError as e:
+                raise InputError(f"{r.src}: 'mesh[{i}]' (translate, rotate_deg, scale): {e}") from None
+        reach = float(np.abs(data.vertices).max()) if np.isfinite(data.vertices).all() else math.inf
+        if reach > meshio.MAX_COORD:
+            raise InputError(f"{r.src}: 'mesh[{i}]' (translate, rotate_deg, scale) puts vertices at {reach:.3g}, "
+                             f"beyond the supported +-{meshio.MAX_COORD:g}")
 
     anim = None
     if "animation" in m:
@@ -552,8 +567,9 @@ def _trs_matrix(translate, rotate_deg, scale) -> np.ndarray:
     Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
     m = np.eye(4)
-    m[:3, :3] = Rz @ Ry @ Rx @ np.diag(scale)
-    m[:3, :3][np.abs(m[:3, :3]) < 1e-15] = 0.0  # exact zeros for right angles (cos 90 = 6e-17)
+    rot = Rz @ Ry @ Rx
+    rot[np.abs(rot) < 1e-15] = 0.0  # exact zeros for right angles (cos 90 = 6e-17), before scaling
+    m[:3, :3] = rot @ np.diag(scale)
     m[:3, 3] = translate
     return m
 

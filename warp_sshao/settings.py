@@ -12,6 +12,7 @@ from .errors import InputError
 
 DISTANCES = ("volume", "sphere")
 METHODS = ("gbuffer", "ssao", "sshao", "ssdo", "gt", "reference")
+MAX_RADIUS = 1e30  # finite radii stay far inside float32
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,8 @@ def validate(s: Settings) -> None:
             raise InputError(f"setting 'radius': expected a number > 0 or 'inf', got {s.radius!r}") from None
         if not (r > 0.0) or math.isnan(r):
             raise InputError(f"setting 'radius': expected a number > 0 or 'inf', got {s.radius!r}")
+        if MAX_RADIUS < r < math.inf:  # beyond float32 range it would silently become inf in the kernels
+            raise InputError(f"setting 'radius': expected at most {MAX_RADIUS:g} or 'inf' (no limit), got {s.radius!r}")
         object.__setattr__(s, "radius", r)
     if s.distances not in DISTANCES:
         raise InputError(f"setting 'distances': expected one of {', '.join(DISTANCES)}, got {s.distances!r}")

@@ -22,7 +22,8 @@ cosine weights c_i = cos_i / sum_j cos_j):
     shV_k = H_k(n) - (2 pi / K) sum_{occluded i} Y_k(w_i)
     shT_k = C_k(n) - sum_{occluded i} c_i Y_k(w_i),      ao = shT_0 / Y0 = 1 - sum_{occluded} c_i
 so an unoccluded pixel gets the exact open-hemisphere / clamped-cosine projections in every band,
-ao lies in [0, 1], and the estimate is consistent (stratified MC error ~ K^-3/4 at smooth pixels).
+ao lies in [0, 1], and the estimate is consistent (stratified: error ~ K^-3/4 where the visibility
+has edges).
 
 Self-intersection. Rays start at x + eps * n_g (n_g the GEOMETRIC normal, towards the camera), with
     eps = EPS_REL * m + EPS_ABS * D,
@@ -31,9 +32,9 @@ of the camera-space mesh's bounding box. Why: x is a float64 ray/triangle hit ro
 the watertight (Woop) ray/triangle test works on vertex-minus-origin differences in float32, so both
 errors are a few ulps of the coordinates involved, ~6e-8 * m. EPS_REL = 1e-5 is ~170 such ulps:
 measured on tilted planes 40 to 10^4 units across (tessellated and not), self-hits appear with
-EPS_REL <= 1e-7 and never from 1e-6 up, so this is a 10x margin, and it is small enough (1e-5 of
-the distance to the camera) that no visible contact occlusion is lost. The absolute term only
-guards degenerate inputs (m ~ 0). The offset is along n_g, not n: it is the surface's plane that
+EPS_REL <= 1e-7 and never from 1e-6 up (absolute term off), so this is a 10x margin, and it is small enough (1e-5 of
+the distance to the camera) that no visible contact occlusion is lost. The absolute term (1e-7 of
+the scene's size) only guards degenerate inputs (m ~ 0). The offset is along n_g, not n: it is the surface's plane that
 must be left. (The mesh's vertices are bit-identical to the rasterizer's, so n_g and x refer to
 exactly the triangle the BVH holds.)
 
