@@ -1,0 +1,99 @@
+"""The render command end to end: EXR channels and header as CONVENTIONS.md fixes them, PNG,
+--compare, --orbit with an animated scene, --bands 1 equal to AO times the light's average."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from warp_sshao.cli import main
+from warp_sshao.io import read_exr
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+
+
+def run(*args):
+    from warp_sshao import parallel
+
+    try:
+        return main(list(args))
+    finally:
+        parallel.set_threads(None)
+
+
+@pytest.mark.parametrize("method", ["sshao", "ssao", "gbuffer"])
+def test_exr_channels_and_header(tmp_path, method):
+    out = tmp_path / "r.exr"
+    assert run("render", "figure1", "--method", method, "--width", "40", "--height", "30", "--samples", "4",
+               "--bands", "2", "--out", str(out), "--quiet") == 0
+    ch, hdr = read_exr(out)
+    base = {"A", "Z", "prim_index", *(f"{n}.{a}" for n in ("position", "sh_normal", "geo_normal") for a in "XYZ"),
+            "albedo.R", "albedo.G", "albedo.B"}
+    assert base <= set(ch)
+    if method == "sshao":
+        assert {"R", "G", "B", "ao", *(f"shV.{k}" for k in range(4)), *(f"shT.{k}" for k in range(4))} <= set(ch)
+        assert "shT.4" not in ch
+        y0 = 0.28209479177387814
+        cov = ch["A"] > 0
+        assert np.allclose(ch["ao"][cov], np.clip(ch["shT.0"][cov] / y0, 0, 1), atol=1e-5)
+    if method == "ssao":
+        assert {"R", "G", "B", "ao"} <= set(ch) and "shT.0" not in ch
+    for k in ch:
+        assert ch[k].shape == (30, 40) and ch[k].dtype == np.float32
+    bg = ch["A"] == 0
+    assert bg.any() and (~bg).any()
+    assert np.all(ch["Z"][bg] == 0) and np.all(ch["prim_index"][bg] == -1)
+    assert np.allclose(ch["Z"][~bg], -ch["position.Z"][~bg])
+    cam = json.loads(hdr["camera"])
+    assert cam["width"] == 40 and cam["height"] == 30 and set(cam) >= {"eye", "target", "up", "fov_y_deg"}
+    assert hdr["method"] == method and hdr["samples"] == "4" and hdr["bands"] == "2"
+    assert float(hdr["radius"]) == 0.5 and hdr["seed"] == "0"
+    assert not [p for p in tmp_path.iterdir() if p.name != "r.exr"]  # no temp file left
+
+
+def test_one_band_is_ao_times_light_average(tmp_path):
+    from warp_sshao.scene import load_scene
+
+    out = tmp_path / "b1.exr"
+    assert run("render", "figure1", "--bands", "1", "--width", "32", "--height", "24", "--samples", "8",
+               "--out", str(out), "--quiet") == 0
+    ch, _ = read_exr(out)
+    avg = load_scene("figure1").lighting.average()
+    rgb = np.stack([ch["R"], ch["G"], ch["B"]], -1)
+    alb = np.stack([ch["albedo.R"], ch["albedo.G"], ch["albedo.B"]], -1)
+    want = alb * ch["ao"][..., None] * avg
+    assert np.allclose(rgb, want, rtol=1e-4, atol=1e-6)
+
+
+def test_png_compare_and_orbit(tmp_path):
+    from PIL import Image
+
+    png = tmp_path / "a.png"
+    assert run("render", "corner", "--width", "32", "--height", "24", "--out", str(png), "--quiet") == 0
+    assert Image.open(png).size == (32, 24)
+    cmp_ = tmp_path / "cmp.png"
+    assert run("render", "figure1", "--compare", "ssao,sshao", "--width", "32", "--height", "24", "--samples", "4",
+               "--out", str(cmp_), "--quiet") == 0
+    w, h = Image.open(cmp_).size
+    assert h == 24 and w > 3 * 32  # two panels and the close-up
+    gif = tmp_path / "o.gif"
+    assert run("render", str(SCENES / "dynamic.toml"), "--orbit", "3", "--width", "32", "--height", "24",
+               "--samples", "4", "--out", str(gif), "--quiet") == 0
+    im = Image.open(gif)
+    frames = []
+    for k in range(im.n_frames):
+        im.seek(k)
+        frames.append(np.asarray(im.convert("RGB"), np.int32))
+    assert len(frames) == 3 and np.abs(frames[0] - frames[1]).max() > 0
+
+
+def test_animated_mesh_moves_its_shadow():
+    from warp_sshao.pipeline import render
+    from warp_sshao.scene import load_scene
+    from warp_sshao.settings import Settings
+
+    scene = load_scene(str(SCENES / "dynamic.toml"))
+    cam = scene.camera.with_size(48, 36)
+    a = render(scene, Settings(samples=8), cam, device="cpu", t=0.0).occlusion.ao.numpy()
+    b = render(scene, Settings(samples=8), cam, device="cpu", t=1.0).occlusion.ao.numpy()
+    assert np.abs(a - b).max() > 0.2  # the ball moved 90 degrees around the column, with its contact shadow
