@@ -142,3 +142,19 @@ def test_threaded_rasterization_equals_single_launch():
     finally:
         parallel.set_threads(None)
     assert np.array_equal(one, many)
+
+
+@pytest.mark.parametrize("name", ["figure1", "corner", "spheres", "bunny", "stress", "dynamic"])
+def test_builtin_scenes_match_raycast(name):
+    from pathlib import Path
+
+    from warp_sshao.scene import load_scene
+
+    spec = name if name != "dynamic" else str(Path(__file__).resolve().parent.parent / "scenes" / "dynamic.toml")
+    scene = load_scene(spec)
+    v, f, n, a = scene.flatten()
+    cam = scene.camera.with_size(64, 48)
+    ds = upload_scene(v, f, n, a, device="cpu")
+    g = resolve_gbuffer(rasterize(ds, cam), ds).numpy()
+    tri, cov, depth = compare_with_raycast(g, v, f, cam)
+    assert tri >= 0.995 and cov >= 0.995 and depth <= 1e-4, (tri, cov, depth)
