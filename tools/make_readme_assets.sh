@@ -4,7 +4,7 @@ set -euo pipefail
 mkdir -p docs out
 warp-sshao render figure1 --compare ssao,sshao,gt --width 320 --height 240 --out docs/figure1_compare.png
 warp-sshao render figure1 --method sshao --width 640 --height 480 --out docs/figure1_sshao.png
-warp-sshao inspect figure1 --pixel 160,200 --screenshot docs/inspect_figure1.png
+warp-sshao inspect figure1 --pixel 160,200 250,150 --lobe-scale 2.5 --screenshot docs/inspect_figure1.png
 warp-sshao validate figure1 corner --out out/val --readme README.md
 cp out/val/error_cost_figure1.png out/val/grid_figure1.png docs/
 warp-sshao bench --json docs/bench.json | tee docs/bench.txt

@@ -561,7 +561,7 @@ def run(args) -> int:
     data = inspect_data(scene, camera, settings, device=device, pixels=pixels, pixel_label=label)
     if out is not None:
         pl = build_plotter(data, pixels, lobe=args.lobe, color=args.color, window_size=args.window_size,
-                           off_screen=True)
+                           off_screen=True, lobe_scale=args.lobe_scale)
         try:
             screenshot(pl, out)
         finally:
@@ -571,7 +571,7 @@ def run(args) -> int:
               f"{' '.join(f'{i},{j}' for i, j in pixels)}; {'; '.join(data.ao_text(p) for p in pixels)})")
         return 0
     pl = build_plotter(data, pixels, lobe=args.lobe, color=args.color, window_size=args.window_size,
-                       off_screen=False, interactive=True)
+                       off_screen=False, interactive=True, lobe_scale=args.lobe_scale)
     for px in pixels:
         print(f"pixel {px[0]},{px[1]}: {data.ao_text(px)}")
     pl.show(title=f"warp-sshao inspect {scene.name}")
