@@ -168,7 +168,7 @@ def frame_bounds(lo, hi, width: int = 320, height: int = 240, fov_y_deg: float =
     if 0.0 < diag < MIN_FRAMED_SIZE:  # the float32 kernels underflow (cross products ~ length^4)
         raise InputError(f"the geometry is too small to frame a camera on (bounding-box diagonal {diag:.3g}; "
                          f"expected at least {MIN_FRAMED_SIZE:g}): scale it up")
-    radius = 0.5 * float(np.linalg.norm(hi - lo))
+    radius = 0.5 * diag
     if not radius > 0.0:  # a single point: some small size relative to where it is
         radius = 1e-3 * max(1.0, float(np.abs(c).max()))
     half = math.radians(fov_y_deg) * 0.5

@@ -16,8 +16,10 @@ from .errors import InputError
 from .settings import METHODS, Settings
 
 DEFAULT_SCENE = "figure1"
-# Per pixel the render keeps ~40 float32 buffers (G-buffer, SH vectors before and after filtering).
-BYTES_PER_PIXEL = 1200
+# Per pixel the render keeps ~40 float32 buffers (G-buffer, SH vectors before and after filtering);
+# measured peak ~420 B/px (sshao, 4 bands, EXR output, 1024x1024), plus a margin.
+BYTES_PER_PIXEL = 600
+BYTES_PER_GIF_PIXEL = 4  # --orbit keeps every frame: RGB uint8 + its palette image
 
 
 def _float_or_inf(text: str) -> float:
@@ -145,15 +147,30 @@ def load_inputs(args):
     return scene, camera, settings
 
 
-def check_memory(pixels: int, triangles: int, what: str) -> None:
-    need = pixels * BYTES_PER_PIXEL + triangles * 200
+def _available_memory() -> int | None:
+    """Bytes the process can still allocate: Linux's MemAvailable (free plus reclaimable page cache),
+    else the free physical pages (which ignore the cache and would refuse renders that fit)."""
     try:
-        avail = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
     except (ValueError, OSError, AttributeError):  # pragma: no cover
+        return None
+
+
+def check_memory(pixels: int, triangles: int, what: str, extra_bytes: int = 0) -> None:
+    need = pixels * BYTES_PER_PIXEL + triangles * 200 + extra_bytes
+    avail = _available_memory()
+    if avail is None:  # pragma: no cover
         return
     if need > 0.8 * avail:
         raise InputError(f"image size {what} with {triangles} triangles needs about {need / 2**30:.1f} GiB, "
-                         f"more than the {avail / 2**30:.1f} GiB available")
+                         f"more than 80% of the {avail / 2**30:.1f} GiB available; use a smaller --width/--height")
 
 
 def _init_capturing_stderr(wp) -> str:
@@ -205,7 +222,32 @@ def init_warp(device: str | None, threads: int | None):
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    as_program = argv is None
+    try:
+        return _main(sys.argv[1:] if argv is None else argv)
+    except KeyboardInterrupt:  # also during the imports and parsing before a command runs
+        print("warp-sshao: interrupted; no output written", file=sys.stderr)
+        if as_program:
+            _exit_now_if_busy(130)
+        return 130
+
+
+def _exit_now_if_busy(code: int) -> None:
+    """After an interrupt, worker threads may still be inside a long Warp launch (a tile of a
+    screen-space method); the interpreter would wait for them at exit (tens of seconds). Outputs are
+    already cleaned up (atomic_output ran its except clause on the way out), so exit right away."""
+    import threading
+
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except Exception:  # pragma: no cover
+                pass
+        os._exit(code)
+
+
+def _main(argv: list[str]) -> int:
     from .parallel import quiet_warp
 
     quiet_warp()  # the CLI owns the terminal
@@ -223,9 +265,6 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"warp-sshao: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("warp-sshao: interrupted; no output written", file=sys.stderr)
-        return 130
     except BrokenPipeError:  # pragma: no cover
         return 1
     except Exception as e:  # internal failure: one line, no traceback unless --debug

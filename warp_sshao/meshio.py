@@ -272,7 +272,7 @@ def _finish(parts: list[_Part], src: str, crease_deg: float | None) -> MeshData:
         raise InputError(f"{src}: vertex {bad} is {v[bad].tolist()} (expected finite coordinates)")
     if np.abs(v).max() > MAX_COORD:
         raise InputError(f"{src}: vertex coordinates reach {np.abs(v).max():.3g}, beyond the supported "
-                         f"+-{MAX_COORD:g} (squared distances must fit float32)")
+                         f"+-{MAX_COORD:g} (the float32 kernels would overflow)")
     if len(f) > np.iinfo(np.int32).max // 3 or len(v) > np.iinfo(np.int32).max:
         raise InputError(f"{src}: too many vertices/faces for int32 indices")
     v32 = v.astype(np.float32)

@@ -202,8 +202,8 @@ def raster_triangle(p: RasterParams, a: wp.vec3, b: wp.vec3, c: wp.vec3, tri: in
     cy = half_h - wp.float64(c[1]) / zc * p.sy
 
     area = edge_eval(ax, ay, bx, by, cx, cy)
-    if area == wp.float64(0.0):
-        return
+    if not (wp.abs(area) > wp.float64(0.0)):
+        return  # degenerate on screen, or not a number
     if area < wp.float64(0.0):  # both faces drawn: orient every triangle positively
         tx = bx
         ty = by
@@ -223,7 +223,7 @@ def raster_triangle(p: RasterParams, a: wp.vec3, b: wp.vec3, c: wp.vec3, tri: in
     # pixel centres i + 0.5 inside [min, max]
     lim_w = wp.float64(p.width)
     lim_h = wp.float64(p.height)
-    if fmax_x < wp.float64(0.0) or fmax_y < wp.float64(0.0) or fmin_x > lim_w or fmin_y > lim_h:
+    if not (fmax_x >= wp.float64(0.0) and fmax_y >= wp.float64(0.0) and fmin_x <= lim_w and fmin_y <= lim_h):
         return
     i0 = wp.max(int(wp.ceil(fmin_x - wp.float64(0.5))), 0)
     i1 = wp.min(int(wp.floor(fmax_x - wp.float64(0.5))), p.width - 1)

@@ -82,6 +82,10 @@ def run(args) -> int:
         raise InputError(f"--fps: expected a positive frame rate, got {args.fps}")
     methods = _compare_methods(args.compare) if args.compare else None
     scene, camera, settings = cli.load_inputs(args)
+    if args.orbit:  # every frame stays in memory until the GIF is written
+        px = camera.width * camera.height
+        cli.check_memory(px, scene.n_triangles, f"{camera.width}x{camera.height} x {args.orbit} frames",
+                         extra_bytes=px * args.orbit * cli.BYTES_PER_GIF_PIXEL)
     out = _output_path(args)
     device = cli.init_warp(args.device, args.threads)
     t0 = time.perf_counter()

@@ -185,8 +185,8 @@ def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=wp.vec3), x: wp
         return False  # behind the camera: no screen information
     fc = 0.5 * float(p.width) + s[0] / ds * p.sx
     fr = 0.5 * float(p.height) - s[1] / ds * p.sy
-    if fc < 0.0 or fr < 0.0 or fc >= float(p.width) or fr >= float(p.height):
-        return False  # off screen: no information, counted open
+    if not (fc >= 0.0 and fr >= 0.0 and fc < float(p.width) and fr < float(p.height)):
+        return False  # off screen (or not a number): no information, counted open
     ic = int(fc)
     ir = int(fr)
     pl = planes[ir, ic]
