@@ -27,9 +27,9 @@ README_END = "<!-- validate:end -->"
 def add_arguments(p, cli) -> None:
     p.add_argument("scenes", nargs="*", default=["figure1", "corner"],
                    help="built-in scene names, scene .toml files or mesh files (default: figure1 corner)")
-    p.add_argument("--out", default="out/val", help="output folder (created; default out/val)")
+    p.add_argument("--out", default="out/val", help="output folder, created with its parents (default out/val)")
     p.add_argument("--full", action="store_true",
-                   help="the complete sweep: 320x240, 1024 truth rays, filter settings on/off/blur/lowpass, "
+                   help="the complete sweep: 320x240, 1024 truth rays, "
                         "both sample distances, range check on/off")
     p.add_argument("--width", type=int, help="image width (default 160, --full 320)")
     p.add_argument("--height", type=int, help="image height (default 120, --full 240)")
@@ -88,12 +88,13 @@ def run(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out '{out}' exists and is not a directory")
-    if not out.parent.is_dir():
-        raise InputError(f"--out '{out}': parent directory '{out.parent}' does not exist")
-    out.mkdir(exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
     device = cli.init_warp(args.device, args.threads)
 
-    filters = list(FILTERS) if args.full else ["on", "off"]
+    filters = list(FILTERS)
     distances = ["sphere", "volume"] if args.full else [Settings().distances]
     ranges = [True, False] if args.full else [True]
     rows, grids = [], {}
@@ -101,8 +102,9 @@ def run(args) -> int:
         cam = (camera_override or scene.camera).with_size(width, height)
         truth = trace_truth(scene, cam, gt_rays, device, progress=not args.quiet)
         grid = {"reference": truth["ref_rgb"], "gt (3 bands)": truth["gt_rgb"][3]}
+        # blur == on and lowpass == off for the methods without SH vectors: those rows would repeat
         combos = [(m, n, b, f, d, r) for m in methods for n in samples for b in bands for f in filters
-                  for d in distances for r in ranges]
+                  for d in distances for r in ranges if m == "sshao" or f in ("on", "off")]
         for m, n, b, f, d, r in tqdm(combos, desc=f"validate {scene.name}", disable=args.quiet, leave=False):
             settings = Settings(method=m, samples=n, bands=b, distances=d, range_check=r, seed=0,
                                 **{k: v for k, v in FILTERS[f].items() if v is not None})
@@ -236,22 +238,28 @@ def evaluate_claims(rows: list[dict]) -> list[dict]:
         claims.append({"claim": "SSSHO's shaded error below SSAO+SH lighting's on figure1 (3 bands)",
                        "measured": "; ".join(f"N={n}: {x:.4f} vs {y:.4f}" for n, x, y in pairs),
                        "holds": all(x < y for _, x, y in pairs)})
-    low = []
-    for r in _find(rows, method="sshao", samples=4, filter="lowpass", distances=d, range_check=True):
-        o = _find(rows, method="sshao", samples=4, filter="off", scene=r["scene"], bands=r["bands"], distances=d,
-                  range_check=True)
-        if o and r["bands"] > 1:
-            low.append((r["scene"], r["bands"], r["rgb_rmse"], o[0]["rgb_rmse"]))
-    if not low:  # quick sweep: lowpass only together with the blur
-        for r in _find(rows, method="sshao", samples=4, filter="on", distances=d, range_check=True):
-            o = _find(rows, method="sshao", samples=4, filter="off", scene=r["scene"], bands=r["bands"],
+    for with_, without, what in (("lowpass", "off", "alone lowers the shaded error of noisy (unblurred)"),
+                                 ("on", "blur", "after the blur lowers the shaded error of")):
+        low = []
+        for r in _find(rows, method="sshao", samples=4, filter=with_, distances=d, range_check=True):
+            o = _find(rows, method="sshao", samples=4, filter=without, scene=r["scene"], bands=r["bands"],
                       distances=d, range_check=True)
             if o and r["bands"] > 1:
                 low.append((r["scene"], r["bands"], r["rgb_rmse"], o[0]["rgb_rmse"]))
-    if low:
-        claims.append({"claim": "filtering (blur + SH low-pass) lowers the error of 4-sample renders",
-                       "measured": "; ".join(f"{s} L={b}: {x:.4f} vs {y:.4f} unfiltered" for s, b, x, y in low),
-                       "holds": all(x < y for *_, x, y in low)})
+        if low:
+            claims.append({"claim": f"the SH low-pass {what} 4-sample renders",
+                           "measured": "; ".join(f"{s} L={b}: {x:.4f} vs {y:.4f} without" for s, b, x, y in low),
+                           "holds": all(x < y for *_, x, y in low)})
+    filt = []
+    for r in _find(rows, method="sshao", samples=4, filter="on", distances=d, range_check=True):
+        o = _find(rows, method="sshao", samples=4, filter="off", scene=r["scene"], bands=r["bands"], distances=d,
+                  range_check=True)
+        if o:
+            filt.append((r["scene"], r["bands"], r["rgb_rmse"], o[0]["rgb_rmse"]))
+    if filt:
+        claims.append({"claim": "both filters (blur + SH low-pass) lower the shaded error of 4-sample renders",
+                       "measured": "; ".join(f"{s} L={b}: {x:.4f} vs {y:.4f} unfiltered" for s, b, x, y in filt),
+                       "holds": all(x < y for *_, x, y in filt)})
     one = []
     for r in _find(rows, method="sshao", bands=1, **base):
         a = _find(rows, method="ssao", scene=r["scene"], samples=r["samples"], bands=1, **base)
@@ -333,7 +341,7 @@ def _table(rows: list[dict], cols: list[str]) -> str:
         return str(v)
 
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
+    lines += ["| " + " | ".join(fmt(r[c]).replace("|", "\\|") for c in cols) + " |" for r in rows]
     return "\n".join(lines)
 
 
@@ -342,7 +350,8 @@ def summary_rows(rows: list[dict]) -> list[dict]:
 
     d = Settings().distances
     return [r for r in rows if r["method"].startswith("gt") or
-            (r["bands"] == 3 and r["distances"] == d and r["range_check"] is True and r["samples"] in (4, 16))]
+            (r["bands"] == 3 and r["distances"] == d and r["range_check"] is True and r["samples"] in (4, 16)
+             and r["filter"] in ("on", "off"))]
 
 
 def make_report(rows, claims, plots, images, width, height, gt_rays, device) -> str:
