@@ -57,10 +57,12 @@ def split(n: int, parts: int) -> list[tuple[int, int]]:
     return [(bounds[k], bounds[k + 1]) for k in range(parts) if bounds[k + 1] > bounds[k]]
 
 
-def run_tiles(fn: Callable[[int, int, int], None], n: int, device) -> None:
-    """Call fn(tile_index, begin, end) for each tile of range(n), concurrently on CPU."""
+def run_tiles(fn: Callable[[int, int, int], None], n: int, device, per_thread: int = 1) -> None:
+    """Call fn(tile_index, begin, end) for each tile of range(n), concurrently on CPU.
+    `per_thread` > 1 cuts more tiles than workers so that uneven tiles (sky rows next to dense
+    geometry) balance over the pool; tile_index then exceeds the worker count."""
     global _POOL
-    tiles = split(n, tile_count(device))
+    tiles = split(n, tile_count(device) * (per_thread if wp.get_device(device).is_cpu else 1))
     if len(tiles) <= 1:
         for k, (b, e) in enumerate(tiles):
             fn(k, b, e)
@@ -71,6 +73,10 @@ def run_tiles(fn: Callable[[int, int, int], None], n: int, device) -> None:
     for f in futures:
         f.result()
 
+
+# Row tiles per worker for per-pixel kernels: enough to balance uneven rows, few enough that the
+# per-launch cost (~20 us) stays negligible.
+ROW_TILES_PER_THREAD = 8
 
 _LOADED: set[tuple[str, str]] = set()
 
@@ -92,4 +98,4 @@ def launch_rows(kernel, shape: tuple[int, int], inputs: list, device) -> None:
     def work(_k: int, r0: int, r1: int) -> None:
         wp.launch(kernel, dim=(r1 - r0, width), inputs=[r0, *inputs], device=device)
 
-    run_tiles(work, height, device)
+    run_tiles(work, height, device, per_thread=ROW_TILES_PER_THREAD)
