@@ -161,3 +161,21 @@ def test_warp_kernel_equals_numpy_twin(bands, range_check):
     dv = np.abs(res.shV.numpy()[..., :nb] - shv).max(axis=-1)
     assert np.mean(dv < 1e-3) > 0.995
     assert np.mean(np.abs(res.ao.numpy() - ao) < 1e-4) > 0.995
+
+
+@pytest.mark.parametrize("deinterleave,lowpass", [(True, 12.0), (False, 20.0), (True, 0.0)])
+def test_fused_frame_equals_sh_buffer_path(deinterleave, lowpass):
+    """Shading in the sampling kernel and filtering (irradiance, ao) gives the image and ao of
+    filtering the SH buffers and shading them (blur, low-pass and the dot product are linear)."""
+    from warp_sshao.pipeline import render
+    from warp_sshao.scene import load_scene
+
+    scene = load_scene("figure1")
+    cam = scene.camera.with_size(64, 48)
+    s = Settings(method="sshao", samples=8, bands=3, deinterleave=deinterleave, lowpass_sigma_deg=lowpass)
+    a = render(scene, s, cam, device="cpu", want_sh=True)
+    b = render(scene, s, cam, device="cpu", want_sh=False)
+    assert b.occlusion.shT is None and a.occlusion.shT is not None
+    ra, rb = a.rgb.numpy(), b.rgb.numpy()
+    assert np.abs(ra - rb).max() <= 1e-5 * max(1.0, ra.max())
+    assert np.abs(a.occlusion.ao.numpy() - b.occlusion.ao.numpy()).max() < 1e-5

@@ -32,7 +32,7 @@ def render_orbit(scene, camera, settings, device, out, frames: int, fps: float, 
     for k in tqdm(range(frames), desc="frames", disable=not progress, leave=False):
         cam = orbit_camera(camera, 2.0 * math.pi * k / frames)
         t0 = time.perf_counter()
-        res = render(scene, settings, cam, device=device, t=k / fps)
+        res = render(scene, settings, cam, device=device, t=k / fps, want_sh=False)
         images.append(to_display(res.display_image(), tone=res.rgb is not None))
         times.append(time.perf_counter() - t0)
     write_animation(out, images, fps)

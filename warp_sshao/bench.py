@@ -40,6 +40,24 @@ def median_time(fn, repeat: int, sync) -> float:
     return float(np.median(times))
 
 
+def median_times_interleaved(fns: dict, repeat: int, sync) -> dict:
+    """Median wall time of each fn, the fns run in turn within each repetition so that every one sees
+    the same machine state (turbo, other load): their ratios are taken in the same run."""
+    import numpy as np
+
+    for fn in fns.values():
+        fn()
+    sync()
+    times = {k: [] for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            sync()
+            times[k].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
 def run(args) -> int:
     import numpy as np
     import warp as wp
@@ -48,11 +66,11 @@ def run(args) -> int:
     from .errors import InputError
     from .filtering import deinterleave, lowpass_vector
     from .occlusion import METHODS, Frame
-    from .pipeline import camera_light_sh, render_gbuffer
+    from .pipeline import camera_light_sh, render, render_gbuffer
     from .raster import rasterize, resolve_gbuffer, upload_scene
     from .scene import load_scene
     from .settings import Settings, resolve_radius
-    from .shading import shade_ambient_occlusion, shade_transfer
+    from .shading import shade_fused
 
     if not 1 <= args.repeat <= 1000:
         raise InputError(f"--repeat: expected 1..1000, got {args.repeat}")
@@ -92,33 +110,32 @@ def run(args) -> int:
     light_sh = camera_light_sh(scene.lighting, cam, settings.bands)
     g = render_gbuffer(ds, cam)
     vis = rasterize(ds, cam)
-    # the frame an engine runs: shading needs shT only (shV is an output for inspection/EXR)
-    frame = Frame(camera=cam, radius=radius, light_sh=light_sh, scene=ds, lighting=scene.lighting,
-                  world_to_camera=cam.view_rotation(), want_shv=False)
+    nb = settings.bands ** 2
     g_l = lowpass_vector(settings.bands, math.radians(settings.lowpass_sigma_deg))
+    # The frame an engine runs (pipeline.render with want_sh=False): SSSHO shades in its sampling
+    # kernel and the filters run on (irradiance, ao). "sshao_sh_buffers" is the kernel writing the
+    # shT and shV buffers instead (EXR output, inspection).
+    frame = Frame(camera=cam, radius=radius, light_sh=light_sh, scene=ds, lighting=scene.lighting,
+                  world_to_camera=cam.view_rotation(), want_shv=False,
+                  fused_light=light_sh * np.array(g_l)[:nb, None])
+    from dataclasses import replace
+    frame_sh = replace(frame, want_shv=True, fused_light=None)
 
     ms["raster"] = median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3
     ms["resolve"] = median_time(lambda: resolve_gbuffer(vis, ds), rep, sync) * 1e3
-    for m in ("ssao", "sshao", "ssdo"):
-        ms[m] = median_time(lambda m=m: METHODS[m](g, frame, settings), rep, sync) * 1e3
-    from dataclasses import replace
-    ms["sshao_with_shv"] = median_time(lambda: METHODS["sshao"](g, replace(frame, want_shv=True), settings), rep, sync) * 1e3
+    methods = {m: (lambda m=m: METHODS[m](g, frame, settings)) for m in ("ssao", "sshao", "ssdo")}
+    methods["sshao_sh_buffers"] = lambda: METHODS["sshao"](g, frame_sh, settings)
+    ms.update({k: v * 1e3 for k, v in median_times_interleaved(methods, rep, sync).items()})
     occ = METHODS["sshao"](g, frame, settings)
-    ms["filter"] = median_time(lambda: deinterleave(occ.shT, g, radius, g_l), rep, sync) * 1e3
-    ms["shade"] = median_time(lambda: shade_transfer(occ.shT, g, light_sh, settings.bands), rep, sync) * 1e3
+    ms["filter"] = median_time(lambda: deinterleave(occ.lit, g, radius), rep, sync) * 1e3
+    ms["shade"] = median_time(lambda: shade_fused(occ.lit, g), rep, sync) * 1e3
 
-    def frame_ssao():
-        gb = resolve_gbuffer(rasterize(ds, cam), ds)
-        o = METHODS["ssao"](gb, frame, settings)
-        shade_ambient_occlusion(deinterleave(o.ao, gb, radius), gb, light_sh, settings.bands)
+    def frame_of(method):
+        return lambda: render(scene, settings.with_(method=method), cam, device=device, dscene=ds, want_sh=False)
 
-    def frame_sshao():
-        gb = resolve_gbuffer(rasterize(ds, cam), ds)
-        o = METHODS["sshao"](gb, frame, settings)
-        shade_transfer(deinterleave(o.shT, gb, radius, g_l), gb, light_sh, settings.bands)
-
-    ms["frame_ssao"] = median_time(frame_ssao, rep, sync) * 1e3
-    ms["frame_sshao"] = median_time(frame_sshao, rep, sync) * 1e3
+    frame_sshao = frame_of("sshao")
+    frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao}, rep, sync)
+    ms.update({k: v * 1e3 for k, v in frames.items()})
     threads = parallel.tile_count(device)
     speedup = None
     if wp.get_device(device).is_cpu and threads > 1:
@@ -148,7 +165,7 @@ def run(args) -> int:
         "stages_ms": ms,
         "ratios": {"sshao_over_ssao": ms["sshao"] / ms["ssao"], "frame_sshao_over_frame_ssao": ms["frame_sshao"] / ms["frame_ssao"],
                    "ssdo_over_sshao": ms["ssdo"] / ms["sshao"],
-                   "sshao_with_shv_over_ssao": ms["sshao_with_shv"] / ms["ssao"]},
+                   "sshao_sh_buffers_over_ssao": ms["sshao_sh_buffers"] / ms["ssao"]},
         "raster_stress_ms": stress_ms, "stress_triangles": stress_tris,
         "raster_stress_mtris_per_s": stress_tris / (stress_ms * 1e-3) / 1e6,
         "thread_speedup": speedup, "gt_mrays_per_s": gt_rate, "embree_mrays_per_s": embree_rate,

@@ -68,7 +68,7 @@ def _add_settings_args(p: argparse.ArgumentParser, method_default: str | None = 
                    help=f"sample points uniform in the hemisphere's volume (the paper) or on its sphere of "
                         f"radius R (default {d.distances})")
     p.add_argument("--no-range-check", dest="range_check", action="store_false", default=None,
-                   help="count occluders farther than R from the pixel too (default: range check on)")
+                   help="count occluders more than R in front of the pixel too (default: range check on)")
     p.add_argument("--no-interleave", dest="interleave", action="store_false", default=None,
                    help="every pixel uses the same direction set (default: 4x4 interleaved pattern)")
     p.add_argument("--no-deinterleave", dest="deinterleave", action="store_false", default=None,

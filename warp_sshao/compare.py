@@ -42,7 +42,7 @@ def render_comparison(scene, camera, settings, methods, device, out, progress=Tr
     results, timings = {}, {}
     for m in tqdm(methods, desc="methods", disable=not progress, leave=False):
         t0 = time.perf_counter()
-        results[m] = render(scene, settings.with_(method=m), camera, device=device, progress=progress)
+        results[m] = render(scene, settings.with_(method=m), camera, device=device, progress=progress, want_sh=False)
         timings[m] = time.perf_counter() - t0
     panels = [_label(to_display(r.display_image()), LABELS.get(m, m)) for m, r in results.items()]
     first = results[methods[0]]

@@ -39,6 +39,11 @@ def apply_scale(v: wp.vec3, s: wp.vec3) -> wp.vec3:
 
 
 @wp.func(inline=True)
+def apply_scale(v: wp.vec4, s: wp.vec4) -> wp.vec4:
+    return wp.cw_mul(v, s)
+
+
+@wp.func(inline=True)
 def apply_scale(v: vec16, s: vec16) -> vec16:
     return wp.cw_mul(v, s)
 
@@ -98,7 +103,7 @@ def scale_sh(row0: int, factors: vec16, src: wp.array2d(dtype=vec16), out: wp.ar
 
 
 # Explicit overloads so the module compiles once for every buffer type it filters.
-for _t in (float, wp.vec3, vec16):
+for _t in (float, wp.vec3, wp.vec4, vec16):
     wp.overload(blur_pass, {"src": wp.array2d(dtype=_t), "scale": _t, "out": wp.array2d(dtype=_t)})
 
 
@@ -109,11 +114,12 @@ def lowpass_vector(bands: int, sigma_rad: float) -> vec16:
 
 
 def _unit(dtype):
-    return {wp.float32: 1.0, wp.vec3: wp.vec3(1.0, 1.0, 1.0), vec16: vec16(*([1.0] * 16))}[dtype]
+    return {wp.float32: 1.0, wp.vec3: wp.vec3(1.0, 1.0, 1.0), wp.vec4: wp.vec4(1.0, 1.0, 1.0, 1.0),
+            vec16: vec16(*([1.0] * 16))}[dtype]
 
 
 def deinterleave(src: wp.array, gbuffer: GBuffer, radius: float, scale=None) -> wp.array:
-    """Geometry-aware 4x4 blur of a per-pixel buffer (float, vec3 or vec16); returns a new array.
+    """Geometry-aware 4x4 blur of a per-pixel buffer (float, vec3, vec4 or vec16); returns a new array.
     `scale` (same type as the elements, e.g. ``lowpass_vector``) multiplies the result."""
     device = src.device
     ensure_loaded(__name__, device)

@@ -161,7 +161,7 @@ def inspect_data(scene, camera, settings, device=None, pixels=None, with_gt: boo
         check_pixels(pixels, camera, label=pixel_label)
     timings = {}
     t0 = time.perf_counter()
-    res = render(scene, settings, camera, device=device, want_shv=True)
+    res = render(scene, settings, camera, device=device, want_sh=True)
     timings[settings.method] = time.perf_counter() - t0
     g = res.gbuffer.numpy()
     coverage = g["coverage"] > 0
@@ -174,7 +174,7 @@ def inspect_data(scene, camera, settings, device=None, pixels=None, with_gt: boo
         gt = method
     elif with_gt:
         t0 = time.perf_counter()
-        res_gt = render(scene, settings.with_(method="gt"), camera, device=device, want_shv=True)
+        res_gt = render(scene, settings.with_(method="gt"), camera, device=device, want_sh=True)
         timings["gt"] = time.perf_counter() - t0
         gt = _occ_numpy("gt", res_gt, bands)
     rot = camera.view_rotation()

@@ -18,7 +18,7 @@ from .filtering import deinterleave, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
 from .raster import DeviceScene, GBuffer, rasterize, resolve_gbuffer, upload_scene
 from .settings import Settings, resolve_radius
-from .shading import bent_normals, shade_ambient_occlusion, shade_transfer
+from .shading import bent_normals, shade_ambient_occlusion, shade_fused, shade_transfer
 
 
 @dataclass
@@ -104,9 +104,13 @@ def render_gbuffer(dscene: DeviceScene, camera: Camera, timings: dict | None = N
 
 
 def render(scene, settings: Settings, camera: Camera | None = None, device=None, t: float = 0.0,
-           dscene: DeviceScene | None = None, progress: bool = False, want_shv: bool = True) -> RenderResult:
+           dscene: DeviceScene | None = None, progress: bool = False, want_sh: bool = True) -> RenderResult:
     """Render `scene` (a ``scene.Scene``) with `settings`; `camera` defaults to the scene's.
-    `want_shv` False skips the shV buffer (and the bent normal) that shading does not need."""
+
+    `want_sh` False is for frames whose SH buffers nobody reads (PNG, animation, benchmark): shV and
+    the bent normal are skipped, and SSSHO shades in its sampling kernel and filters the resulting
+    (irradiance, ao) instead of the SH vectors. Blur, low-pass and the SH dot product are linear, so
+    the image equals the SH-buffer path's (tested); only the stored shT is missing."""
     camera = camera or scene.camera
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -123,21 +127,26 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
         return result
 
     t0 = time.perf_counter()
+    screen_space = settings.method in ("ssao", "sshao", "ssdo")
+    nb = settings.bands * settings.bands
+    lowpass = screen_space and settings.method == "sshao" and settings.lowpass_sigma_deg > 0.0
+    g_l = lowpass_vector(settings.bands, math.radians(settings.lowpass_sigma_deg)) if lowpass else None
     light_sh = camera_light_sh(scene.lighting, camera, settings.bands)
+    fused = None
+    if settings.method == "sshao" and not want_sh:
+        fused = light_sh * (np.array(g_l)[:nb, None] if lowpass else 1.0)
     frame = Frame(camera=camera, radius=radius, light_sh=light_sh, scene=dscene, lighting=scene.lighting,
-                  world_to_camera=camera.view_rotation(), progress=progress,
-                  want_shv=want_shv)
+                  world_to_camera=camera.view_rotation(), progress=progress, want_shv=want_sh, fused_light=fused)
     occ = METHODS[settings.method](g, frame, settings)
     _sync(device)
     timings["sample"] = time.perf_counter() - t0
     result.occlusion = occ
 
-    screen_space = settings.method in ("ssao", "sshao", "ssdo")
     t0 = time.perf_counter()
-    lowpass = screen_space and occ.shT is not None and settings.lowpass_sigma_deg > 0.0
-    g_l = lowpass_vector(occ.bands, math.radians(settings.lowpass_sigma_deg)) if lowpass else None
     if screen_space and settings.deinterleave:
-        if occ.shT is not None:  # ao follows from the filtered shT (band 0) when shading
+        if occ.lit is not None:
+            occ.lit = deinterleave(occ.lit, g, radius)
+        elif occ.shT is not None:  # ao follows from the filtered shT (band 0) when shading
             occ.shT = deinterleave(occ.shT, g, radius, g_l)
             if occ.shV is not None:
                 occ.shV = deinterleave(occ.shV, g, radius, g_l)
@@ -145,7 +154,7 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
             occ.ao = deinterleave(occ.ao, g, radius)
         if occ.radiance is not None:
             occ.radiance = deinterleave(occ.radiance, g, radius)
-    elif lowpass:
+    elif lowpass and occ.shT is not None:
         sigma = math.radians(settings.lowpass_sigma_deg)
         occ.shT = sh_lowpass(occ.shT, occ.bands, sigma)
         if occ.shV is not None:
@@ -156,6 +165,8 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     t0 = time.perf_counter()
     if occ.radiance is not None:
         result.rgb = occ.radiance
+    elif occ.lit is not None:
+        result.rgb, occ.ao = shade_fused(occ.lit, g)
     elif occ.shT is not None:
         result.rgb, occ.ao = shade_transfer(occ.shT, g, light_sh, occ.bands)
     else:

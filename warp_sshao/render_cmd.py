@@ -14,13 +14,14 @@ def add_arguments(p, cli) -> None:
     cli._add_settings_args(p)
     p.add_argument("--out", default="out/render.png",
                    help="output file: .exr (all channels, CONVENTIONS.md) or .png (tone-mapped sRGB); "
-                        ".gif with --orbit; .png with --compare. The folder must exist (out/ is created)")
+                        ".gif with --orbit; .png with --compare. The folder must exist (out/ is created) "
+                        "(default out/render.png)")
     p.add_argument("--compare", metavar="M1,M2,...",
                    help="render these methods (e.g. ssao,sshao,gt) into one labelled side-by-side PNG with a close-up")
     p.add_argument("--orbit", type=int, metavar="FRAMES",
                    help="render FRAMES frames (2..3600) of the camera orbiting the scene's target, with animated "
                         "meshes moving, to a .gif")
-    p.add_argument("--fps", type=float, default=24.0, help="frame rate of --orbit and of mesh animations")
+    p.add_argument("--fps", type=float, default=24.0, help="frame rate of --orbit and of mesh animations (default 24)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
 
 
@@ -103,7 +104,7 @@ def run(args) -> int:
         from .pipeline import render
 
         result = render(scene, settings, camera, device=device, progress=not args.quiet,
-                        want_shv=out.suffix.lower() == ".exr")
+                        want_sh=out.suffix.lower() == ".exr")
         write_result(result, out)
         timings = result.timings
         what = f"{settings.method}, {camera.width}x{camera.height}, {settings.samples} samples, {settings.bands} bands, " \

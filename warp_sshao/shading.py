@@ -31,6 +31,17 @@ def shade_sh_transfer(row0: int, sht: wp.array2d(dtype=vec16), gb_albedo: wp.arr
 
 
 @wp.kernel
+def shade_lit(row0: int, lit: wp.array2d(dtype=wp.vec4), gb_albedo: wp.array2d(dtype=wp.vec3),
+              out_rgb: wp.array2d(dtype=wp.vec3), out_ao: wp.array2d(dtype=float)):
+    # (filtered shT . L, filtered shT_0 / Y0) from the fused SSSHO kernel: the same clamps as shade_sh_transfer
+    r, col = wp.tid()
+    row = row0 + r
+    v = lit[row, col]
+    out_rgb[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(wp.vec3(v[0], v[1], v[2]), wp.vec3(0.0)))
+    out_ao[row, col] = wp.clamp(v[3], 0.0, 1.0)
+
+
+@wp.kernel
 def shade_ao(row0: int, ao: wp.array2d(dtype=float), gb_position: wp.array2d(dtype=wp.vec3),
              gb_normal: wp.array2d(dtype=wp.vec3), gb_albedo: wp.array2d(dtype=wp.vec3),
              light: wp.array(dtype=vec16), open_t: wp.vec4, bands: int, out_rgb: wp.array2d(dtype=wp.vec3)):
@@ -67,6 +78,16 @@ def shade_transfer(sht: wp.array, gbuffer: GBuffer, light_sh: np.ndarray, bands:
     ao = wp.empty(gbuffer.shape, dtype=float, device=device)
     light = wp.array(np.ascontiguousarray(light_sh, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
     launch_rows(shade_sh_transfer, gbuffer.shape, [sht, gbuffer.albedo, light, bands * bands, out, ao], device)
+    return out, ao
+
+
+def shade_fused(lit: wp.array, gbuffer: GBuffer) -> tuple[wp.array, wp.array]:
+    """Exit radiance and ao from the fused SSSHO output (see ``Frame.fused_light``)."""
+    device = lit.device
+    ensure_loaded(__name__, device)
+    out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=device)
+    ao = wp.empty(gbuffer.shape, dtype=float, device=device)
+    launch_rows(shade_lit, gbuffer.shape, [lit, gbuffer.albedo, out, ao], device)
     return out, ao
 
 

@@ -63,6 +63,9 @@ class Frame:
     world_to_camera: np.ndarray | None = None  # 3x3 view rotation
     progress: bool = False
     want_shv: bool = True  # shading needs only shT; shV is for outputs (EXR, bent normal, inspection)
+    # (bands^2, 3) camera-space lighting SH with the low-pass folded in: SSSHO then shades in its
+    # sampling kernel and returns `lit` instead of shT (for frames whose SH buffers nobody reads)
+    fused_light: np.ndarray | None = None
 
 
 @dataclass
@@ -72,12 +75,14 @@ class OcclusionResult:
     ao        float32  ambient occlusion in [0, 1] (1 = open)
     shV, shT  vec16    SH of V and of the transfer T = V max(0, n.w)/pi; entries >= bands^2 are 0
     radiance  vec3     set by methods that shade per sample (ssdo, reference); else None
+    lit       vec4     SSSHO with ``Frame.fused_light``: (shT . L as RGB, shT_0 / Y0), unclamped; else None
     """
     ao: wp.array
     bands: int
     shV: wp.array | None = None
     shT: wp.array | None = None
     radiance: wp.array | None = None
+    lit: wp.array | None = None
     timings: dict = field(default_factory=dict)
 
 

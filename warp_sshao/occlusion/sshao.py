@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 import warp as wp
 
 from ..parallel import ensure_loaded, launch_rows
@@ -24,10 +26,12 @@ wp.set_module_options({"enable_backward": False})  # forward-only kernels: half 
 
 
 @wp.kernel
-def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=wp.vec3),
-                        gb_normal: wp.array2d(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec4),
-                        weights: wp.array2d(dtype=float), want_shv: int, out_ao: wp.array2d(dtype=float),
-                        out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16)):
+def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
+                        planes: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
+                        pattern: wp.array2d(dtype=wp.vec4), weights: wp.array2d(dtype=float), want_shv: int,
+                        fused: int, light: wp.array(dtype=wp.vec3), out_ao: wp.array2d(dtype=float),
+                        out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16),
+                        out_lit: wp.array2d(dtype=wp.vec4)):
     r, col = wp.tid()
     row = row0 + r
     x = gb_position[row, col]
@@ -35,7 +39,10 @@ def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(d
         out_ao[row, col] = 0.0
         if want_shv != 0:
             out_shv[row, col] = vec16()
-        out_sht[row, col] = vec16()
+        if fused != 0:
+            out_lit[row, col] = wp.vec4(0.0)
+        else:
+            out_sht[row, col] = vec16()
         return
     n = gb_normal[row, col]
     frame = tangent_frame(n)
@@ -53,26 +60,48 @@ def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(d
     sht = sh_zonal_rotate(p.open_t, n, p.bands) - occ_t
     if want_shv != 0:
         out_shv[row, col] = sh_zonal_rotate(p.open_v, n, p.bands) - occ_v * p.two_pi_over_n
-    out_sht[row, col] = sht
-    out_ao[row, col] = wp.clamp(sht[0] * K0_INV, 0.0, 1.0)
+    ao = sht[0] * K0_INV
+    out_ao[row, col] = wp.clamp(ao, 0.0, 1.0)
+    if fused != 0:
+        # paper step 4 taken early: shT . L (L already low-passed) while shT is in registers; blur and
+        # low-pass are linear, so filtering (e, ao) afterwards equals shading the filtered shT
+        e = wp.vec3(0.0)
+        for k in range(p.bands * p.bands):
+            e += sht[k] * light[k]
+        out_lit[row, col] = wp.vec4(e[0], e[1], e[2], ao)
+    else:
+        out_sht[row, col] = sht
 
 
 def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern=None) -> OcclusionResult:
     """`pattern`: optional (pattern, weights) device arrays replacing the seeded 4x4 pattern (tests
-    use it to run one set, or one large set, at every pixel)."""
+    use it to run one set, or one large set, at every pixel). With ``frame.fused_light`` set the
+    result carries ``lit`` (unclamped irradiance and ao, before filtering) instead of shT."""
     device = gbuffer.device
     ensure_loaded(__name__, device)
     params = derive_params(settings, frame)
     pattern, weights = pattern or pattern_arrays(settings.samples, settings.seed, device, settings.distances)
     shape = gbuffer.shape
+    fused = frame.fused_light is not None
+    one = (1, 1)  # placeholder for an output this mode does not write
     res = OcclusionResult(ao=wp.empty(shape, dtype=float, device=device), bands=settings.bands,
-                          shV=wp.empty(shape if frame.want_shv else (1, 1), dtype=vec16, device=device),
-                          shT=wp.empty(shape, dtype=vec16, device=device))
+                          shV=wp.empty(shape if frame.want_shv else one, dtype=vec16, device=device),
+                          shT=wp.empty(one if fused else shape, dtype=vec16, device=device),
+                          lit=wp.empty(shape if fused else one, dtype=wp.vec4, device=device))
+    light = np.zeros((16, 3), np.float32)
+    if fused:
+        light[: settings.bands ** 2] = frame.fused_light
     t0 = time.perf_counter()
-    launch_rows(sample_sh_occlusion, shape, [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal, pattern, weights,
-                                             int(frame.want_shv), res.ao, res.shV, res.shT], device)
+    launch_rows(sample_sh_occlusion, shape,
+                [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal, pattern, weights,
+                 int(frame.want_shv), int(fused), wp.array(light, dtype=wp.vec3, device=device),
+                 res.ao, res.shV, res.shT, res.lit], device)
     if not frame.want_shv:
         res.shV = None
+    if fused:
+        res.shT = None
+    else:
+        res.lit = None
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res
