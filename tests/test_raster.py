@@ -64,7 +64,7 @@ def coverage_counts(v, f, cam):
     counts = np.zeros((cam.height, cam.width), np.int32)
     for t in range(len(f)):
         key = wp.full((cam.height, cam.width), value=wp.int64(EMPTY_KEY), dtype=wp.int64, device="cpu")
-        wp.launch(rasterize_triangles, dim=1, inputs=[params, ds.vertices, ds.faces, t, key], device="cpu")
+        wp.launch(rasterize_triangles, dim=1, inputs=[params, ds.vertices, ds.faces, t, 1, key], device="cpu")
         counts += key.numpy() != EMPTY_KEY
     return counts
 

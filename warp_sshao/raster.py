@@ -266,8 +266,10 @@ def raster_triangle(p: RasterParams, a: wp.vec3, b: wp.vec3, c: wp.vec3, tri: in
 
 @wp.kernel
 def rasterize_triangles(p: RasterParams, vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i),
-                        first: int, out_key: wp.array2d(dtype=wp.int64)):
-    tri = first + wp.tid()
+                        first: int, stride: int, out_key: wp.array2d(dtype=wp.int64)):
+    # triangles first, first + stride, ...: worker k of T takes every T-th triangle, so a mesh of a
+    # few huge triangles (a floor) is shared between workers instead of landing on one
+    tri = first + wp.tid() * stride
     f = faces[tri]
     a = to_camera(p.view, vertices[f[0]])
     b = to_camera(p.view, vertices[f[1]])
@@ -419,16 +421,16 @@ def rasterize(scene: DeviceScene, camera: Camera) -> VisBuffer:
     out = wp.full(shape, value=wp.int64(EMPTY_KEY), dtype=wp.int64, device=device)
     if tiles == 1 or n < 4096:
         if n:
-            wp.launch(rasterize_triangles, dim=n, inputs=[params, scene.vertices, scene.faces, 0, out], device=device)
+            wp.launch(rasterize_triangles, dim=n, inputs=[params, scene.vertices, scene.faces, 0, 1, out], device=device)
         return VisBuffer(out, camera)
     private = [out] + [wp.full(shape, value=wp.int64(EMPTY_KEY), dtype=wp.int64, device=device)
                        for _ in range(tiles - 1)]
 
-    def work(k: int, begin: int, end: int) -> None:
-        wp.launch(rasterize_triangles, dim=end - begin, inputs=[params, scene.vertices, scene.faces, begin, private[k]],
-                  device=device)
+    def work(k: int, _b: int, _e: int) -> None:
+        wp.launch(rasterize_triangles, dim=(n - k + tiles - 1) // tiles,
+                  inputs=[params, scene.vertices, scene.faces, k, tiles, private[k]], device=device)
 
-    run_tiles(work, n, device)
+    run_tiles(work, tiles, device)
     for buf in private[1:]:
         wp.launch(merge_keys, dim=shape, inputs=[buf, out], device=device)
     return VisBuffer(out, camera)
