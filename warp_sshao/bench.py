@@ -10,14 +10,16 @@ from pathlib import Path
 
 def add_arguments(p, cli) -> None:
     p.add_argument("scene", nargs="?", default="figure1", help="scene to time (default figure1)")
-    p.add_argument("--width", type=int, default=1280, help="image width")
-    p.add_argument("--height", type=int, default=720, help="image height")
-    p.add_argument("--samples", type=int, default=16, help="screen-space samples per pixel")
-    p.add_argument("--bands", type=int, default=3, help="SH bands")
-    p.add_argument("--repeat", type=int, default=7, help="timed repetitions per stage (median reported), 1..1000")
-    p.add_argument("--gt-rays", type=int, default=16, dest="gt_rays", help="rays per pixel for the ground-truth rate")
+    p.add_argument("--width", type=int, default=1280, help="image width, 1..16384 (default 1280)")
+    p.add_argument("--height", type=int, default=720, help="image height, 1..16384 (default 720)")
+    p.add_argument("--samples", type=int, default=16, help="screen-space samples per pixel, 1..4096 (default 16)")
+    p.add_argument("--bands", type=int, default=3, help="SH bands, 1..4 (default 3)")
+    p.add_argument("--repeat", type=int, default=7, help="timed repetitions per stage (median reported), 1..1000 (default 7)")
+    p.add_argument("--gt-rays", type=int, default=256, dest="gt_rays",
+                   help="rays per pixel of the ground-truth rate, traced at a quarter of the width and height "
+                        "(default 256)")
     p.add_argument("--stage", choices=("all", "raster"), default="all",
-                   help="'raster': only the rasterizer on the stress scene (1M triangles)")
+                   help="'raster': only the rasterizer on the stress scene (1M triangles) (default all)")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.add_argument("--readme", metavar="README.md",
                    help="replace the section between <!-- bench:begin --> and <!-- bench:end --> with the table")
@@ -151,17 +153,16 @@ def run(args) -> int:
         gg = render_gbuffer(ds, gcam)
         gframe = Frame(camera=gcam, radius=radius, light_sh=light_sh, scene=ds, lighting=scene.lighting,
                        world_to_camera=gcam.view_rotation())
-        n_rays = float(gg.coverage.numpy().sum()) * settings.gt_rays * 16
-        gsettings = settings.with_(gt_rays=settings.gt_rays * 16)
-        t = median_time(lambda: METHODS["gt"](gg, gframe, gsettings), max(1, rep // 2), sync)
+        n_rays = float(gg.coverage.numpy().sum()) * settings.gt_rays
+        t = median_time(lambda: METHODS["gt"](gg, gframe, settings), max(1, rep // 2), sync)
         gt_rate = n_rays / t / 1e6
         from .peers import embree_rate_on_gbuffer
-        embree_rate = embree_rate_on_gbuffer(gg, gframe, gsettings, ds)
+        embree_rate = embree_rate_on_gbuffer(gg, gframe, settings, ds)
 
     out = {
         "device": str(device), "threads": threads, "scene": args.scene,
         "settings": {"width": args.width, "height": args.height, "samples": args.samples, "bands": args.bands,
-                     "repeat": rep, "radius": radius, "gt_rays_per_pixel": settings.gt_rays * 16},
+                     "repeat": rep, "radius": radius, "gt_rays_per_pixel": settings.gt_rays},
         "stages_ms": ms,
         "ratios": {"sshao_over_ssao": ms["sshao"] / ms["ssao"], "frame_sshao_over_frame_ssao": ms["frame_sshao"] / ms["frame_ssao"],
                    "ssdo_over_sshao": ms["ssdo"] / ms["sshao"],
