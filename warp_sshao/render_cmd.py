@@ -107,7 +107,8 @@ def run(args) -> int:
                         want_sh=out.suffix.lower() == ".exr")
         write_result(result, out)
         timings = result.timings
-        what = f"{settings.method}, {camera.width}x{camera.height}, {settings.samples} samples, {settings.bands} bands, " \
+        count = f"{settings.gt_rays} rays" if settings.method in ("gt", "reference") else f"{settings.samples} samples"
+        what = f"{settings.method}, {camera.width}x{camera.height}, {count}, {settings.bands} bands, " \
                f"R={result.radius:.3g}, device {device}"
         empty = result.gbuffer.coverage.numpy().sum() == 0
         if empty and not args.quiet:
