@@ -36,7 +36,7 @@ def ray_ao_near_walls(d1, d2, radius, n=400):
     th = (np.arange(n) + 0.5) / n * (math.pi / 2)
     ph = (np.arange(4 * n) + 0.5) / (4 * n) * 2 * math.pi
     T, P = np.meshgrid(th, ph, indexing="ij")
-    wx, wz, wy = np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)
+    wx, wz = np.sin(T) * np.cos(P), np.sin(T) * np.sin(P)  # floor normal +y; walls at x = 0 and z = 0
     with np.errstate(divide="ignore"):
         t1 = np.where(wx < 0, d1 / -wx, np.inf)
         t2 = np.where(wz < 0, d2 / -wz, np.inf)

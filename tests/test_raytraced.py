@@ -20,7 +20,6 @@ import math
 import numpy as np
 import pytest
 import trimesh
-import warp as wp
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from warp_sshao import parallel, sh

@@ -1,5 +1,4 @@
 """Tests of warp_sshao.sampling: warps, pdfs, tangent frames and the interleaved pattern."""
-import math
 
 import numpy as np
 import pytest

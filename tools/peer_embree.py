@@ -3,7 +3,6 @@
     python tools/peer_embree.py [--width 320 --height 240 --rays 64]
 """
 import argparse
-import math
 
 import numpy as np
 

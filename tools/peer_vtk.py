@@ -4,7 +4,6 @@ llvmpipe here), same run: time per frame and depth agreement.
     python tools/peer_vtk.py [--scene stress --width 1280 --height 720]
 """
 import argparse
-import math
 import time
 
 import numpy as np

@@ -6,11 +6,8 @@ Exit codes: 0 success, 2 bad input (one line on stderr), 1 internal failure, 130
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
-import time
-from pathlib import Path
 
 from .errors import InputError
 from .settings import METHODS, Settings
@@ -41,8 +38,8 @@ def _pixels(text: str) -> list[tuple[int, int]]:
     return out
 
 
-def _add_scene_args(p: argparse.ArgumentParser, default_scene: bool = True) -> None:
-    p.add_argument("scene", nargs="?" if default_scene else "*", default=DEFAULT_SCENE if default_scene else None,
+def _add_scene_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scene", nargs="?", default=DEFAULT_SCENE,
                    help=f"built-in scene name (see 'warp-sshao scenes'), scene .toml, or mesh file "
                         f"(PLY/OBJ/STL/GLB/OFF/USD) (default: {DEFAULT_SCENE})")
     p.add_argument("--camera", metavar="FILE.json", help="camera JSON overriding the scene's camera")

@@ -374,7 +374,6 @@ def pixel_layers(data: InspectData, pixel, lobe: str = "V", lobe_scale: float = 
     """The world-space meshes drawn for one pixel: dict name -> PolyData ("lobe_method", "lobe_gt",
     "normal", "bent_method", "bent_gt", "ray"); lobes missing where a method has no SH."""
     import numpy as np
-    import pyvista as pv
 
     i, j = pixel
     p = data.position[j, i]

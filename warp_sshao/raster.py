@@ -17,7 +17,6 @@ one launch into one buffer with real atomics.
 """
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 
 import numpy as np

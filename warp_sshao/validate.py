@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import math
-import time
 from pathlib import Path
 
 FILTERS = {
@@ -59,7 +58,6 @@ def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
 
 
 def run(args) -> int:
-    import numpy as np
     from tqdm import tqdm
 
     from . import cli

@@ -1,6 +1,6 @@
 """Occlusion methods, registered by name with one signature:
 ``METHODS[name](gbuffer, frame, settings) -> OcclusionResult``."""
-from .common import Frame, OcclusionResult
+from .common import Frame, OcclusionResult  # noqa: F401  (re-exported)
 from .raytraced import gt, reference
 from .ssao import ssao
 from .ssdo import ssdo
