@@ -119,7 +119,8 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     device = dscene.vertices.device
     timings["upload"] = time.perf_counter() - t0
     lo, hi = scene.bounds()
-    radius = resolve_radius(settings, float(np.linalg.norm(np.subtract(hi, lo))), (scene.settings or {}).get("radius"))
+    diag = float(np.linalg.norm(np.subtract(hi, lo)))
+    radius = resolve_radius(settings, diag, (scene.settings or {}).get("radius"))
     g = render_gbuffer(dscene, camera, timings)
     result = RenderResult(settings=settings, camera=camera, radius=radius, gbuffer=g, occlusion=None, rgb=None,
                           timings=timings)
@@ -136,7 +137,8 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     if settings.method == "sshao" and not want_sh:
         fused = light_sh * (np.array(g_l)[:nb, None] if lowpass else 1.0)
     frame = Frame(camera=camera, radius=radius, light_sh=light_sh, scene=dscene, lighting=scene.lighting,
-                  world_to_camera=camera.view_rotation(), progress=progress, want_shv=want_sh, fused_light=fused)
+                  world_to_camera=camera.view_rotation(), progress=progress, scene_extent=diag, want_shv=want_sh,
+                  fused_light=fused)
     occ = METHODS[settings.method](g, frame, settings)
     _sync(device)
     timings["sample"] = time.perf_counter() - t0

@@ -62,6 +62,7 @@ class Frame:
     lighting: object = None  # lights.Lighting (reference)
     world_to_camera: np.ndarray | None = None  # 3x3 view rotation
     progress: bool = False
+    scene_extent: float | None = None  # bounding-box diagonal: the sample distance when R is infinite
     want_shv: bool = True  # shading needs only shT; shV is for outputs (EXR, bent normal, inspection)
     # (bands^2, 3) camera-space lighting SH with the low-pass folded in: SSSHO then shades in its
     # sampling kernel and returns `lit` instead of shT (for frames whose SH buffers nobody reads)
@@ -101,10 +102,13 @@ def derive_params(settings: Settings, frame: Frame) -> OcclusionParams:
     p.sx = cam.width / (2.0 * p.tan_x)
     p.sy = cam.height / (2.0 * p.tan_y)
     r = float(frame.radius)
-    # An infinite radius still needs finite sample distances on screen: use the view's far plane.
-    p.radius = r if math.isfinite(r) else float(cam.far)
+    # An infinite radius still needs finite sample distances on screen: the scene's extent (points
+    # farther than the whole scene cannot land behind any of it), else the view's far plane.
+    extent = frame.scene_extent if frame.scene_extent and math.isfinite(frame.scene_extent) else float(cam.far)
+    p.radius = r if math.isfinite(r) else min(extent, float(cam.far))
     p.radius_sq = p.radius * p.radius if math.isfinite(r) else 3.0e38
-    p.bias = DEPTH_BIAS * p.radius if math.isfinite(r) else 1e-4 * float(cam.far)
+    # the bias of the default radius (10% of the scene's diagonal) when R is infinite
+    p.bias = DEPTH_BIAS * (p.radius if math.isfinite(r) else 0.1 * p.radius)
     p.range_check = int(settings.range_check and math.isfinite(r))
     p.samples = settings.samples
     p.bands = settings.bands
