@@ -97,3 +97,26 @@ def test_animated_mesh_moves_its_shadow():
     a = render(scene, Settings(samples=8), cam, device="cpu", t=0.0).occlusion.ao.numpy()
     b = render(scene, Settings(samples=8), cam, device="cpu", t=1.0).occlusion.ao.numpy()
     assert np.abs(a - b).max() > 0.2  # the ball moved 90 degrees around the column, with its contact shadow
+
+
+def test_prim_index_names_the_files_triangles_when_degenerate_ones_are_skipped(tmp_path):
+    import trimesh
+
+    from raycast import raycast_camera
+    from warp_sshao.camera import load_camera
+
+    # a box whose face list starts and ends with degenerate triangles
+    box = trimesh.creation.box((1, 1, 1))
+    faces = np.concatenate([[[0, 0, 1]], box.faces[:6], [[2, 3, 3]], box.faces[6:], [[4, 4, 4]]])
+    path = tmp_path / "box.obj"
+    trimesh.Trimesh(box.vertices, faces, process=False).export(path)
+    cam_file = tmp_path / "cam.json"
+    cam_file.write_text(json.dumps({"eye": [1.6, 1.3, 2.2], "target": [0, 0, 0], "up": [0, 1, 0], "fov_y_deg": 40,
+                                    "width": 40, "height": 30}))
+    out = tmp_path / "b.exr"
+    assert run("render", str(path), "--camera", str(cam_file), "--method", "gbuffer", "--out", str(out), "--quiet") == 0
+    ch, _ = read_exr(out)
+    ref, _ = raycast_camera(box.vertices, faces, load_camera(cam_file))
+    prim = ch["prim_index"].astype(int)
+    assert (ref >= 0).sum() > 100
+    assert np.mean(prim == ref) > 0.995

@@ -53,6 +53,16 @@ class MeshData:
     faces: np.ndarray           # (F, 3) int32
     corner_normals: np.ndarray  # (F, 3, 3) float32, unit shading normal per face corner
     n_degenerate_skipped: int = 0
+    # (F,) int32: each kept triangle's index among the file's triangles (None: the same order, nothing
+    # skipped), so prim_index outputs can name the file's triangles
+    source_faces: np.ndarray | None = None
+
+    def source_face_index(self) -> np.ndarray:
+        return np.arange(len(self.faces), dtype=np.int32) if self.source_faces is None else self.source_faces
+
+    @property
+    def n_source_faces(self) -> int:
+        return len(self.faces) + self.n_degenerate_skipped
 
     @property
     def n_triangles(self) -> int:
@@ -66,7 +76,7 @@ class MeshData:
         """Apply a 4x4 (column-vector) affine transform; normals use the inverse transpose and the
         winding is flipped for mirroring transforms so geometric and shading normals stay aligned."""
         v, f, n = transform_arrays(self.vertices, self.faces, self.corner_normals, matrix)
-        return MeshData(v, f, n, self.n_degenerate_skipped)
+        return MeshData(v, f, n, self.n_degenerate_skipped, self.source_faces)
 
 
 # --------------------------------------------------------------------------------------------
@@ -299,7 +309,8 @@ def _finish(parts: list[_Part], src: str, crease_deg: float | None) -> MeshData:
         cn = crease_normals(welded_v, wf, DEFAULT_CREASE_DEG if crease_deg is None else crease_deg)
         n = np.where(ok[..., None], n, cn)
     return MeshData(np.ascontiguousarray(v32), np.ascontiguousarray(f, dtype=np.int32),
-                    np.ascontiguousarray(n, dtype=np.float32), n_deg)
+                    np.ascontiguousarray(n, dtype=np.float32), n_deg,
+                    np.nonzero(keep)[0].astype(np.int32) if n_deg else None)
 
 
 def from_arrays(vertices, faces, corner_normals=None, source: str = "mesh", crease_deg: float | None = None) -> MeshData:
@@ -673,7 +684,11 @@ def heightfield(center=(0.0, 0.0, 0.0), size=1.0, subdivisions: int = 64,
 
 def concatenate(meshes: list[MeshData]) -> MeshData:
     offs = np.cumsum([0] + [len(m.vertices) for m in meshes])[:-1]
+    src_offs = np.cumsum([0] + [m.n_source_faces for m in meshes])[:-1]
+    skipped = any(m.source_faces is not None for m in meshes)
     return MeshData(np.concatenate([m.vertices for m in meshes]).astype(np.float32),
                     np.concatenate([m.faces + o for m, o in zip(meshes, offs)]).astype(np.int32),
                     np.concatenate([m.corner_normals for m in meshes]).astype(np.float32),
-                    int(sum(m.n_degenerate_skipped for m in meshes)))
+                    int(sum(m.n_degenerate_skipped for m in meshes)),
+                    np.concatenate([m.source_face_index() + o for m, o in zip(meshes, src_offs)]).astype(np.int32)
+                    if skipped else None)

@@ -31,6 +31,7 @@ class RenderResult:
     rgb: wp.array | None  # (H, W) vec3 linear radiance; None for the G-buffer method
     bent_normal: wp.array | None = None
     timings: dict = field(default_factory=dict)  # stage -> seconds
+    prim_map: np.ndarray | None = None  # flattened triangle -> the scene files' triangle index (Scene.source_face_index)
 
     def channels(self) -> dict[str, np.ndarray]:
         """EXR channels named as in CONVENTIONS.md (camera space)."""
@@ -46,7 +47,10 @@ class RenderResult:
                 ch[f"{name}.{axis}"] = g[name][..., k]
         for k, c in enumerate("RGB"):
             ch[f"albedo.{c}"] = g["albedo"][..., k]
-        ch["prim_index"] = g["prim_index"].astype(np.float32)
+        prim = g["prim_index"]
+        if self.prim_map is not None:  # name the file's triangles, counting the skipped degenerate ones
+            prim = np.where(prim >= 0, self.prim_map[np.maximum(prim, 0)], -1)
+        ch["prim_index"] = prim.astype(np.float32)
         occ = self.occlusion
         if occ is not None:
             ch["ao"] = occ.ao.numpy()
@@ -123,7 +127,7 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     radius = resolve_radius(settings, diag, (scene.settings or {}).get("radius"))
     g = render_gbuffer(dscene, camera, timings)
     result = RenderResult(settings=settings, camera=camera, radius=radius, gbuffer=g, occlusion=None, rgb=None,
-                          timings=timings)
+                          timings=timings, prim_map=scene.source_face_index())
     if settings.method == "gbuffer":
         return result
 

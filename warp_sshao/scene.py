@@ -143,6 +143,8 @@ class Mesh:
     corner_normals: np.ndarray  # (F, 3, 3) float32, world, unit
     albedo: np.ndarray = field(default_factory=lambda: np.array(DEFAULT_ALBEDO, np.float32))
     animation: Animation | None = None
+    source_faces: np.ndarray | None = None  # meshio.MeshData.source_faces: file index of each triangle
+    n_source_faces: int | None = None       # triangles in the file, degenerate ones included
 
     def __post_init__(self):
         self.vertices = np.ascontiguousarray(self.vertices, np.float32).reshape(-1, 3)
@@ -156,7 +158,8 @@ class Mesh:
 
     @classmethod
     def from_data(cls, name: str, data: meshio.MeshData, albedo=DEFAULT_ALBEDO, animation=None) -> "Mesh":
-        return cls(name, data.vertices, data.faces, data.corner_normals, np.asarray(albedo, np.float32), animation)
+        return cls(name, data.vertices, data.faces, data.corner_normals, np.asarray(albedo, np.float32), animation,
+                   data.source_faces, data.n_source_faces)
 
     @property
     def n_triangles(self) -> int:
@@ -203,6 +206,18 @@ class Scene:
         normals = np.concatenate([m.corner_normals for m in meshes])
         albedo = np.concatenate([np.broadcast_to(m.albedo, (m.n_triangles, 3)) for m in meshes]).astype(np.float32)
         return vertices, faces, normals, albedo
+
+    def source_face_index(self) -> np.ndarray | None:
+        """(F,) int32: for each flattened triangle its index among the scene files' triangles taken in
+        mesh order (degenerate triangles, skipped on loading, keep their numbers); None when nothing
+        was skipped and the flattened index is that index already."""
+        if all(m.source_faces is None for m in self.meshes):
+            return None
+        out, base = [], 0
+        for m in self.meshes:
+            out.append(base + (np.arange(m.n_triangles) if m.source_faces is None else m.source_faces))
+            base += m.n_source_faces if m.n_source_faces is not None else m.n_triangles
+        return np.concatenate(out).astype(np.int32)
 
     def bounds(self, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) float64 world bounds of the referenced vertices at time t."""
