@@ -330,3 +330,26 @@ def test_procedural_geometry():
     t = meshio.box().transformed(m)
     gn, _ = meshio.face_normals(t.vertices, t.faces)
     assert np.allclose(t.corner_normals, gn[:, None, :], atol=1e-6)
+
+
+def test_usd_z_up_stage_is_turned_to_y_up(tmp_path):
+    pxr = pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom
+
+    from warp_sshao.meshio import load_mesh
+
+    def write(path, up):
+        stage = Usd.Stage.CreateNew(str(path))
+        UsdGeom.SetStageUpAxis(stage, up)
+        m = UsdGeom.Mesh.Define(stage, "/tri")
+        m.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 0, 2)])  # 2 units along the stage's up when Z-up
+        m.CreateFaceVertexCountsAttr([3])
+        m.CreateFaceVertexIndicesAttr([0, 1, 2])
+        stage.GetRootLayer().Save()
+
+    write(tmp_path / "z.usda", UsdGeom.Tokens.z)
+    write(tmp_path / "y.usda", UsdGeom.Tokens.y)
+    vz = load_mesh(tmp_path / "z.usda").vertices
+    vy = load_mesh(tmp_path / "y.usda").vertices
+    assert np.allclose(vz.max(axis=0), [1, 2, 0]) and np.allclose(vz.min(axis=0), [0, 0, 0])  # Z-up's z became +Y
+    assert np.allclose(vy.max(axis=0), [1, 0, 2])

@@ -451,6 +451,9 @@ def _read_usd(p: Path, src: str) -> list[_Part]:
     if stage is None:
         raise InputError(f"{src}: unreadable or corrupt USD file")
     time = Usd.TimeCode.EarliestTime()
+    # the project's scenes are +Y up (CONVENTIONS.md): a Z-up stage is turned by -90 degrees about X
+    z_up = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], np.float64)
+    to_y_up = z_up if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z else np.eye(4)
     parts = []
     try:
         for prim in stage.Traverse(Usd.TraverseInstanceProxies()):
@@ -485,7 +488,7 @@ def _read_usd(p: Path, src: str) -> list[_Part]:
                 faces = faces[:, ::-1]
                 if cn is not None:
                     cn = cn[:, ::-1]
-            m = np.asarray(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time), np.float64).T
+            m = to_y_up @ np.asarray(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time), np.float64).T
             if not np.allclose(m, np.eye(4)):
                 pts, faces, cn = _transform64(pts, faces, cn, m, where)
             parts.append(_Part(pts, faces, cn))
