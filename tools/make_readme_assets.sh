@@ -7,5 +7,5 @@ warp-sshao render figure1 --method sshao --width 640 --height 480 --out docs/fig
 warp-sshao inspect figure1 --pixel 160,200 250,150 --lobe-scale 2.5 --screenshot docs/inspect_figure1.png
 warp-sshao validate figure1 corner --out out/val --readme README.md
 cp out/val/error_cost_figure1.png out/val/grid_figure1.png docs/
-warp-sshao bench --json docs/bench.json | tee docs/bench.txt
+warp-sshao bench --json docs/bench.json --readme README.md | tee docs/bench.txt
 python tools/settings_table.py README.md
