@@ -11,7 +11,7 @@ from warp_sshao.errors import InputError
 from warp_sshao.lights import DistantLight, Lighting
 from warp_sshao.scene import (DEFAULT_LIGHTING, Animation, Mesh, Scene, list_scenes, load_scene)
 
-BUILTINS = ["figure1", "corner", "spheres", "bunny", "stress"]
+BUILTINS = ["figure1", "corner", "spheres", "bunny", "stress", "dynamic"]
 
 
 def _toml_error(tmp_path, text, *fragments, name="s.toml"):

@@ -264,6 +264,8 @@ BUILTIN_SCENES: dict[str, tuple[str, Path | Callable[[], Scene]]] = {
               SCENES_DIR / "bunny.toml"),
     "stress": ("over 1,000,000 triangles: tessellated wavy terrain with a sphere, torus and boxes",
                _build_stress),
+    "dynamic": ("animated: a ball circling a column and a turning slab, blue and yellow lights (try --orbit)",
+                SCENES_DIR / "dynamic.toml"),
 }
 
 
