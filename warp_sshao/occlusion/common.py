@@ -36,6 +36,10 @@ class OcclusionParams:
     """Derived per-frame parameters seen by the occlusion kernels."""
     width: int
     height: int
+    fwidth: float  # width and height as floats, and their halves (the screen centre)
+    fheight: float
+    half_width: float
+    half_height: float
     sx: float  # pixels per unit of x/(-z)
     sy: float
     tan_x: float
@@ -97,6 +101,8 @@ def derive_params(settings: Settings, frame: Frame) -> OcclusionParams:
     cam = frame.camera
     p = OcclusionParams()
     p.width, p.height = cam.width, cam.height
+    p.fwidth, p.fheight = float(cam.width), float(cam.height)
+    p.half_width, p.half_height = 0.5 * cam.width, 0.5 * cam.height
     p.tan_y = cam.tan_half_fov
     p.tan_x = cam.tan_half_fov * cam.aspect
     p.sx = cam.width / (2.0 * p.tan_x)
@@ -192,9 +198,10 @@ def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=wp.vec3), x: wp
     ds = -s[2]
     if ds <= 0.0:
         return False  # behind the camera: no screen information
-    fc = 0.5 * float(p.width) + s[0] / ds * p.sx
-    fr = 0.5 * float(p.height) - s[1] / ds * p.sy
-    if not (fc >= 0.0 and fr >= 0.0 and fc < float(p.width) and fr < float(p.height)):
+    inv_ds = 1.0 / ds  # the loop's one division: the depth tests below compare inverse depths
+    fc = p.half_width + s[0] * inv_ds * p.sx
+    fr = p.half_height - s[1] * inv_ds * p.sy
+    if not (fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight):
         return False  # off screen (or not a number): no information, counted open
     ic = int(fc)
     ir = int(fr)
@@ -204,11 +211,12 @@ def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=wp.vec3), x: wp
     inv = pl[0] + pl[1] * (fc - float(ic) - 0.5) + pl[2] * (fr - float(ir) - 0.5)
     if inv <= 0.0:
         inv = pl[0]
-    dg = 1.0 / inv
-    if dg >= ds - p.bias:
+    # occluded iff depth_g = 1/inv < ds - bias, i.e. inv * (ds - bias) > 1 (inv > 0)
+    if inv * (ds - p.bias) <= 1.0:
         return False
     if p.range_check != 0:
-        if -x[2] - dg > p.radius:
+        # drop occluders more than R in front of x: depth_g < depth_x - R, i.e. inv * (depth_x - R) > 1
+        if inv * (-x[2] - p.radius) > 1.0:
             return False
     return True
 
