@@ -83,23 +83,25 @@ def read_exr(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
 def tonemap(rgb: np.ndarray, exposure: float = 1.0) -> np.ndarray:
     """Linear radiance -> display [0, 1]: extended Reinhard with white point 4 (keeps values
     below ~0.5 nearly linear, rolls highlights off instead of clipping)."""
-    x = np.maximum(np.asarray(rgb, np.float64) * exposure, 0.0)
-    white2 = 16.0
-    return np.clip(x * (1.0 + x / white2) / (1.0 + x), 0.0, 1.0)
+    x = np.maximum(np.asarray(rgb, np.float32) * np.float32(exposure), np.float32(0.0))
+    return np.clip(x * (1.0 + x * np.float32(1.0 / 16.0)) / (1.0 + x), 0.0, 1.0)
 
 
 def srgb_encode(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+    x = np.clip(np.asarray(x, np.float32), 0.0, 1.0)
+    out = x * np.float32(12.92)
+    hi = x > 0.0031308
+    out[hi] = np.float32(1.055) * np.power(x[hi], np.float32(1.0 / 2.4)) - np.float32(0.055)
+    return out
 
 
 def to_display(img: np.ndarray, tone: bool = True) -> np.ndarray:
     """(H, W[, 3]) linear -> (H, W, 3) uint8 sRGB."""
-    a = np.asarray(img, np.float64)
+    a = np.asarray(img, np.float32)
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=2)
     a = tonemap(a) if tone else a
-    return (srgb_encode(a) * 255.0 + 0.5).astype(np.uint8)
+    return (srgb_encode(a) * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
 
 
 def write_png(path: str | Path, rgb8: np.ndarray) -> None:

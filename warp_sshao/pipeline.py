@@ -108,13 +108,17 @@ def render_gbuffer(dscene: DeviceScene, camera: Camera, timings: dict | None = N
 
 
 def render(scene, settings: Settings, camera: Camera | None = None, device=None, t: float = 0.0,
-           dscene: DeviceScene | None = None, progress: bool = False, want_sh: bool = True) -> RenderResult:
+           dscene: DeviceScene | None = None, progress: bool = False, want_sh: bool = True,
+           on_stage=None) -> RenderResult:
     """Render `scene` (a ``scene.Scene``) with `settings`; `camera` defaults to the scene's.
 
     `want_sh` False is for frames whose SH buffers nobody reads (PNG, animation, benchmark): shV and
     the bent normal are skipped, and SSSHO shades in its sampling kernel and filters the resulting
     (irradiance, ao) instead of the SH vectors. Blur, low-pass and the SH dot product are linear, so
-    the image equals the SH-buffer path's (tested); only the stored shT is missing."""
+    the image equals the SH-buffer path's (tested); only the stored shT is missing.
+    `on_stage(name)` is called after each stage ("gbuffer", "sample", "filter", "shade"), e.g. to
+    drive a progress bar."""
+    done = on_stage or (lambda _name: None)
     camera = camera or scene.camera
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -126,6 +130,7 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     diag = float(np.linalg.norm(np.subtract(hi, lo)))
     radius = resolve_radius(settings, diag, (scene.settings or {}).get("radius"))
     g = render_gbuffer(dscene, camera, timings)
+    done("gbuffer")
     result = RenderResult(settings=settings, camera=camera, radius=radius, gbuffer=g, occlusion=None, rgb=None,
                           timings=timings, prim_map=scene.source_face_index())
     if settings.method == "gbuffer":
@@ -146,6 +151,7 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     occ = METHODS[settings.method](g, frame, settings)
     _sync(device)
     timings["sample"] = time.perf_counter() - t0
+    done("sample")
     result.occlusion = occ
 
     t0 = time.perf_counter()
@@ -167,6 +173,7 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
             occ.shV = sh_lowpass(occ.shV, occ.bands, sigma)
     _sync(device)
     timings["filter"] = time.perf_counter() - t0
+    done("filter")
 
     t0 = time.perf_counter()
     if occ.radiance is not None:
@@ -181,4 +188,5 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
         result.bent_normal = bent_normals(occ.shV, g)
     _sync(device)
     timings["shade"] = time.perf_counter() - t0
+    done("shade")
     return result

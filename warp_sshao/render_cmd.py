@@ -101,10 +101,15 @@ def run(args) -> int:
         timings = render_orbit(scene, camera, settings, device, out, args.orbit, args.fps, progress=not args.quiet)
         what = f"{args.orbit} frames of {settings.method}, median frame {timings['frame'] * 1e3:.1f} ms"
     else:
+        from tqdm import tqdm
+
         from .pipeline import render
 
-        result = render(scene, settings, camera, device=device, progress=not args.quiet,
-                        want_sh=out.suffix.lower() == ".exr")
+        # shown only when the render takes over a second (big images, ray-traced methods)
+        with tqdm(total=1 if settings.method == "gbuffer" else 4, desc=settings.method, delay=1.0,
+                  disable=args.quiet, leave=False) as bar:
+            result = render(scene, settings, camera, device=device, progress=not args.quiet,
+                            want_sh=out.suffix.lower() == ".exr", on_stage=lambda _stage: bar.update(1))
         write_result(result, out)
         timings = result.timings
         count = f"{settings.gt_rays} rays" if settings.method in ("gt", "reference") else f"{settings.samples} samples"
