@@ -105,11 +105,19 @@ def run(args) -> int:
 
         from .pipeline import render
 
-        # shown only when the render takes over a second (big images, ray-traced methods)
-        with tqdm(total=1 if settings.method == "gbuffer" else 4, desc=settings.method, delay=1.0,
-                  disable=args.quiet, leave=False) as bar:
-            result = render(scene, settings, camera, device=device, progress=not args.quiet,
-                            want_sh=out.suffix.lower() == ".exr", on_stage=lambda _stage: bar.update(1))
+        # A stage bar, shown only when the render takes over a second; the ray-traced methods draw
+        # their own per-pixel bar instead.
+        t_start = time.perf_counter()
+        staged = not args.quiet and settings.method not in ("gt", "reference")
+        try:
+            with tqdm(total=1 if settings.method == "gbuffer" else 4, desc=settings.method, delay=1.0,
+                      disable=not staged, leave=False) as bar:
+                result = render(scene, settings, camera, device=device, progress=not args.quiet,
+                                want_sh=out.suffix.lower() == ".exr", on_stage=lambda _stage: bar.update(1))
+        except KeyboardInterrupt:
+            if staged and time.perf_counter() - t_start > 1.0:
+                sys.stderr.write("\n")  # end the bar's line before the CLI's one-line message
+            raise
         write_result(result, out)
         timings = result.timings
         count = f"{settings.gt_rays} rays" if settings.method in ("gt", "reference") else f"{settings.samples} samples"
