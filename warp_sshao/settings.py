@@ -47,9 +47,12 @@ class Settings:
     directions per block). Off: every pixel uses set 0 (structured but noise-free banding). Cost: 0."""
     deinterleave: bool = True
     """Geometry-aware 4x4 blur that merges the 16 sets (paper step 3). Cost: one 16-tap pass."""
-    lowpass_sigma_deg: float = 12.0
+    lowpass_sigma_deg: float = 8.0
     """Angular std. dev. (degrees, 0..90) of the SH-domain Gaussian low-pass; 0 switches it off.
-    Band l is scaled by exp(-l(l+1) sigma^2 / 2). Cost: L^2 multiplies per pixel."""
+    Band l is scaled by exp(-l(l+1) sigma^2 / 2). Default from a sweep against the ray-traced truth
+    (figure1, corner, spheres; 4 and 16 samples; 2-4 bands; blur on): shaded RMSE relative to no
+    low-pass, mean (worst) 4 deg 0.990 (1.007), 8 deg 0.988 (1.122), 12 deg 1.059 (1.532), 18 deg
+    1.379 (2.904). Cost: none (folded into the blur's last pass or the lighting vector)."""
     gt_rays: int = 256
     """Rays per pixel of the ray-traced truth (1..65536), stratified. Cost: linear."""
 
