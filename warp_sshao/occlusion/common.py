@@ -45,7 +45,6 @@ class OcclusionParams:
     tan_x: float
     tan_y: float
     radius: float  # R, camera space == world units (the view is a rigid transform)
-    radius_sq: float
     bias: float
     range_check: int
     samples: int
@@ -112,7 +111,6 @@ def derive_params(settings: Settings, frame: Frame) -> OcclusionParams:
     # farther than the whole scene cannot land behind any of it), else the view's far plane.
     extent = frame.scene_extent if frame.scene_extent and math.isfinite(frame.scene_extent) else float(cam.far)
     p.radius = r if math.isfinite(r) else min(extent, float(cam.far))
-    p.radius_sq = p.radius * p.radius if math.isfinite(r) else 3.0e38
     # the bias of the default radius (10% of the scene's diagonal) when R is infinite
     p.bias = DEPTH_BIAS * (p.radius if math.isfinite(r) else 0.1 * p.radius)
     p.range_check = int(settings.range_check and math.isfinite(r))
