@@ -8,9 +8,10 @@ import numpy as np
 
 from warp_sshao.parallel import quiet_warp, tile_count
 from warp_sshao.peers import camera_space_triangles, embree_trace, hemisphere_rays, warp_trace
-from warp_sshao.pipeline import render_gbuffer
+from warp_sshao.pipeline import render_gbuffer, scene_radius
 from warp_sshao.raster import upload_scene
 from warp_sshao.scene import load_scene
+from warp_sshao.settings import Settings
 
 
 def main():
@@ -25,7 +26,7 @@ def main():
     cam = scene.camera.with_size(a.width, a.height)
     ds = upload_scene(*scene.flatten(), device="cpu")
     g = render_gbuffer(ds, cam)
-    radius = float(scene.settings.get("radius", 0.5))
+    radius = scene_radius(scene, Settings())
     v, f = camera_space_triangles(ds, cam)
     o, d = hemisphere_rays(g, a.rays, seed=0)
     hw, tw = warp_trace(v, f, o, d, radius)

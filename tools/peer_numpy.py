@@ -12,7 +12,7 @@ from warp_sshao.occlusion import Frame
 from warp_sshao.occlusion.sshao import sshao
 from warp_sshao.occlusion.sshao_numpy import sshao_numpy
 from warp_sshao.parallel import quiet_warp
-from warp_sshao.pipeline import render_gbuffer
+from warp_sshao.pipeline import render_gbuffer, scene_radius
 from warp_sshao.raster import upload_scene
 from warp_sshao.sampling import interleaved_pattern
 from warp_sshao.scene import load_scene
@@ -31,7 +31,7 @@ def main():
     quiet_warp()
     scene = load_scene(a.scene)
     cam = scene.camera.with_size(a.width, a.height)
-    radius = float(scene.settings.get("radius", 0.5))
+    radius = scene_radius(scene, Settings())
     g = render_gbuffer(upload_scene(*scene.flatten(), device="cpu"), cam)
     s = Settings(samples=a.samples, bands=a.bands)
     frame = Frame(camera=cam, radius=radius, light_sh=np.zeros((a.bands ** 2, 3)), want_shv=True)

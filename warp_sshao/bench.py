@@ -68,10 +68,10 @@ def run(args) -> int:
     from .errors import InputError
     from .filtering import deinterleave, lowpass_vector
     from .occlusion import METHODS, Frame
-    from .pipeline import camera_light_sh, render, render_gbuffer
+    from .pipeline import camera_light_sh, render, render_gbuffer, scene_radius
     from .raster import rasterize, resolve_gbuffer, upload_scene
     from .scene import load_scene
-    from .settings import Settings, resolve_radius
+    from .settings import Settings
     from .shading import shade_fused
 
     if not 1 <= args.repeat <= 1000:
@@ -107,8 +107,7 @@ def run(args) -> int:
     scene = load_scene(args.scene)
     cam = scene.camera.with_size(args.width, args.height)
     ds = upload_scene(*scene.flatten(), device=device)
-    lo, hi = scene.bounds()
-    radius = resolve_radius(settings, float(np.linalg.norm(np.subtract(hi, lo))), scene.settings.get("radius"))
+    radius = scene_radius(scene, settings)
     light_sh = camera_light_sh(scene.lighting, cam, settings.bands)
     g = render_gbuffer(ds, cam)
     vis = rasterize(ds, cam)

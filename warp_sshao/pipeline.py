@@ -84,6 +84,17 @@ class RenderResult:
         return (0.5 * n + 0.5) * g["coverage"][..., None] ** 2.2
 
 
+def scene_diagonal(scene) -> float:
+    lo, hi = scene.bounds()
+    return float(np.linalg.norm(np.subtract(hi, lo)))
+
+
+def scene_radius(scene, settings: Settings) -> float:
+    """The occlusion radius R for `scene`: the setting, else the scene file's, else 10% of the
+    bounding-box diagonal (settings.resolve_radius)."""
+    return resolve_radius(settings, scene_diagonal(scene), (scene.settings or {}).get("radius"))
+
+
 def _sync(device) -> None:
     wp.synchronize_device(device)
 
@@ -126,9 +137,8 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
         dscene = upload_scene(*scene.flatten(t), device=device)
     device = dscene.vertices.device
     timings["upload"] = time.perf_counter() - t0
-    lo, hi = scene.bounds()
-    diag = float(np.linalg.norm(np.subtract(hi, lo)))
-    radius = resolve_radius(settings, diag, (scene.settings or {}).get("radius"))
+    diag = scene_diagonal(scene)
+    radius = scene_radius(scene, settings)
     g = render_gbuffer(dscene, camera, timings)
     done("gbuffer")
     result = RenderResult(settings=settings, camera=camera, radius=radius, gbuffer=g, occlusion=None, rgb=None,
