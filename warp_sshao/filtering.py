@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
+from . import buffers
 from .parallel import ensure_loaded, launch_rows
 from .raster import GBuffer
 from .sh import lowpass_factors, vec16
@@ -124,8 +125,8 @@ def deinterleave(src: wp.array, gbuffer: GBuffer, radius: float, scale=None) -> 
     device = src.device
     ensure_loaded(__name__, device)
     tol = PLANE_TOLERANCE * radius if math.isfinite(radius) else 1.0e30
-    tmp = wp.empty_like(src)
-    out = wp.empty_like(src)
+    tmp = buffers.empty(src.shape, src.dtype, src.device)
+    out = buffers.empty(src.shape, src.dtype, src.device)
     unit = _unit(src.dtype)
     common = [gbuffer.position, gbuffer.sh_normal, float(1.0 / tol)]
     launch_rows(blur_pass, gbuffer.shape, [src, *common, 1, unit, tmp], device)
@@ -139,6 +140,6 @@ def sh_lowpass(src: wp.array, bands: int, sigma_rad: float) -> wp.array:
         return src
     device = src.device
     ensure_loaded(__name__, device)
-    out = wp.empty_like(src)
+    out = buffers.empty(src.shape, src.dtype, src.device)
     launch_rows(scale_sh, src.shape, [lowpass_vector(bands, sigma_rad), src, out], device)
     return out

@@ -12,6 +12,15 @@ from typing import Callable
 
 import warp as wp
 
+# Module options of the kernels with per-sample loops. -mreassociate lets clang's loop vectorizer
+# reorder the loops' float sums, and with branch-free loop bodies it then runs 8 samples per AVX
+# instruction (figure1 1280x720, 16 samples: SSAO kernel 88 -> 39 ms). Sums differ from the
+# sequential order by rounding only (~1e-7). -march=native is Warp's own default; CUDA ignores these.
+SIMD_OPTIONS = {
+    "enable_backward": False,
+    "cpu_compiler_flags": f"{getattr(wp.config, 'cpu_compiler_flags', None) or '-march=native'} -mreassociate -mllvm -force-vector-interleave=1",
+}
+
 _POOL: ThreadPoolExecutor | None = None
 _THREADS: int | None = None
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from . import buffers
 from .camera import Camera
 from .parallel import ensure_loaded, launch_rows, run_tiles, tile_count
 
@@ -417,12 +418,12 @@ def rasterize(scene: DeviceScene, camera: Camera) -> VisBuffer:
     shape = (camera.height, camera.width)
     n = scene.n_triangles
     tiles = tile_count(device)
-    out = wp.full(shape, value=wp.int64(EMPTY_KEY), dtype=wp.int64, device=device)
+    out = buffers.full(shape, wp.int64(EMPTY_KEY), wp.int64, device)
     if tiles == 1 or n < 4096:
         if n:
             wp.launch(rasterize_triangles, dim=n, inputs=[params, scene.vertices, scene.faces, 0, 1, out], device=device)
         return VisBuffer(out, camera)
-    private = [out] + [wp.full(shape, value=wp.int64(EMPTY_KEY), dtype=wp.int64, device=device)
+    private = [out] + [buffers.full(shape, wp.int64(EMPTY_KEY), wp.int64, device)
                        for _ in range(tiles - 1)]
 
     def work(k: int, _b: int, _e: int) -> None:
@@ -443,13 +444,13 @@ def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
     shape = (cam.height, cam.width)
     params = raster_params(cam)
     g = GBuffer(
-        position=wp.empty(shape, dtype=wp.vec3, device=device),
-        sh_normal=wp.empty(shape, dtype=wp.vec3, device=device),
-        geo_normal=wp.empty(shape, dtype=wp.vec3, device=device),
-        depth=wp.empty(shape, dtype=float, device=device),
-        albedo=wp.empty(shape, dtype=wp.vec3, device=device),
-        prim_index=wp.empty(shape, dtype=wp.int32, device=device),
-        coverage=wp.empty(shape, dtype=float, device=device),
+        position=buffers.empty(shape, wp.vec3, device),
+        sh_normal=buffers.empty(shape, wp.vec3, device),
+        geo_normal=buffers.empty(shape, wp.vec3, device),
+        depth=buffers.empty(shape, float, device),
+        albedo=buffers.empty(shape, wp.vec3, device),
+        prim_index=buffers.empty(shape, wp.int32, device),
+        coverage=buffers.empty(shape, float, device),
         camera=cam,
     )
     launch_rows(resolve_pixels, shape, [params, vis.key, scene.vertices, scene.faces, scene.corner_normals,

@@ -6,10 +6,11 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from . import buffers
+from .occlusion.common import K0_INV, light_vectors, zonal_vec4
 from .parallel import ensure_loaded, launch_rows
 from .raster import GBuffer
 from .sh import clamped_cosine_zonal, sh_dot, sh_zonal_rotate, vec16
-from .occlusion.common import K0_INV, light_vectors, zonal_vec4
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
 
@@ -74,8 +75,8 @@ def shade_transfer(sht: wp.array, gbuffer: GBuffer, light_sh: np.ndarray, bands:
     """Exit radiance albedo * (shT . L) per channel, and ao = shT_0 / Y0 of the same (filtered) shT."""
     device = sht.device
     ensure_loaded(__name__, device)
-    out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=device)
-    ao = wp.empty(gbuffer.shape, dtype=float, device=device)
+    out = buffers.empty(gbuffer.shape, wp.vec3, device)
+    ao = buffers.empty(gbuffer.shape, float, device)
     light = wp.array(np.ascontiguousarray(light_sh, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
     launch_rows(shade_sh_transfer, gbuffer.shape, [sht, gbuffer.albedo, light, bands * bands, out, ao], device)
     return out, ao
@@ -85,8 +86,8 @@ def shade_fused(lit: wp.array, gbuffer: GBuffer) -> tuple[wp.array, wp.array]:
     """Exit radiance and ao from the fused SSSHO output (see ``Frame.fused_light``)."""
     device = lit.device
     ensure_loaded(__name__, device)
-    out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=device)
-    ao = wp.empty(gbuffer.shape, dtype=float, device=device)
+    out = buffers.empty(gbuffer.shape, wp.vec3, device)
+    ao = buffers.empty(gbuffer.shape, float, device)
     launch_rows(shade_lit, gbuffer.shape, [lit, gbuffer.albedo, out, ao], device)
     return out, ao
 
@@ -94,7 +95,7 @@ def shade_fused(lit: wp.array, gbuffer: GBuffer) -> tuple[wp.array, wp.array]:
 def shade_ambient_occlusion(ao: wp.array, gbuffer: GBuffer, light_sh: np.ndarray, bands: int) -> wp.array:
     device = ao.device
     ensure_loaded(__name__, device)
-    out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=device)
+    out = buffers.empty(gbuffer.shape, wp.vec3, device)
     launch_rows(shade_ao, gbuffer.shape, [ao, gbuffer.position, gbuffer.sh_normal, gbuffer.albedo,
                                           light_vectors(light_sh, device), zonal_vec4(clamped_cosine_zonal(bands)),
                                           bands, out], device)
@@ -104,6 +105,6 @@ def shade_ambient_occlusion(ao: wp.array, gbuffer: GBuffer, light_sh: np.ndarray
 def bent_normals(shv: wp.array, gbuffer: GBuffer) -> wp.array:
     device = shv.device
     ensure_loaded(__name__, device)
-    out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=device)
+    out = buffers.empty(gbuffer.shape, wp.vec3, device)
     launch_rows(bent_normal_from_sh, gbuffer.shape, [shv, gbuffer.sh_normal, out], device)
     return out

@@ -18,13 +18,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from .. import buffers
 from ..camera import Camera
+from ..parallel import SIMD_OPTIONS
 from ..raster import GBuffer
 from ..sampling import interleaved_pattern
 from ..settings import Settings
 from ..sh import clamped_cosine_zonal, hemisphere_zonal, vec16
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+wp.set_module_options(SIMD_OPTIONS)
 
 # Depth bias of the occlusion test as a fraction of R: a sample must be this much behind the
 # G-buffer surface to count, which keeps flat tessellated surfaces from occluding themselves.
@@ -125,10 +127,15 @@ def derive_params(settings: Settings, frame: Frame) -> OcclusionParams:
 
 _PATTERN_CACHE: dict = {}
 
+# Rows of the pattern table (``upload_pattern``): tangent-space direction, distance fraction of R, and
+# the cosine weight c_i normalised per set. Structure of arrays, so that the CPU sample loops load
+# plain floats and run in SIMD lanes.
+PAT_X, PAT_Y, PAT_Z, PAT_R, PAT_C = 0, 1, 2, 3, 4
 
-def pattern_arrays(samples: int, seed: int, device, distances: str = "volume") -> tuple[wp.array, wp.array]:
-    """The 4x4 interleaved pattern on the device: (16, N) vec4 (tangent direction xyz, distance
-    fraction) and (16, N) float cosine weights c_i normalised per set. Cached per (N, seed, device)."""
+
+def pattern_arrays(samples: int, seed: int, device, distances: str = "volume") -> wp.array:
+    """The seeded 4x4 interleaved pattern on the device (``upload_pattern``), cached per
+    (N, seed, distances, device)."""
     key = (samples, seed, distances, str(wp.get_device(device)))
     if key not in _PATTERN_CACHE:
         pat = interleaved_pattern(samples, seed)
@@ -138,12 +145,16 @@ def pattern_arrays(samples: int, seed: int, device, distances: str = "volume") -
     return _PATTERN_CACHE[key]
 
 
-def upload_pattern(pattern: np.ndarray, device) -> tuple[wp.array, wp.array]:
-    """(S, N, 4) pattern -> device arrays (pattern, per-set normalised cosine weights)."""
-    pat = np.ascontiguousarray(pattern, np.float32)
-    cos = pat[..., 2].astype(np.float64)
-    weights = (cos / cos.sum(axis=1, keepdims=True)).astype(np.float32)
-    return wp.array(pat, dtype=wp.vec4, device=device), wp.array(weights, dtype=float, device=device)
+def upload_pattern(pattern: np.ndarray, device) -> wp.array:
+    """(S, N, 4) pattern (direction xyz, distance fraction) -> (5, S*N) float32 device table with
+    rows PAT_X..PAT_C; sample i of set s is column s*N + i."""
+    pat = np.asarray(pattern, np.float64)
+    sets, n = pat.shape[:2]
+    cos = pat[..., 2]
+    table = np.empty((5, sets * n), np.float32)
+    table[:4] = pat.reshape(sets * n, 4).T
+    table[PAT_C] = (cos / cos.sum(axis=1, keepdims=True)).reshape(-1)
+    return wp.array(table, dtype=float, device=device)
 
 
 def light_vectors(light_sh: np.ndarray, device) -> wp.array:
@@ -151,6 +162,17 @@ def light_vectors(light_sh: np.ndarray, device) -> wp.array:
     out = np.zeros((3, 16), np.float32)
     out[:, : light_sh.shape[0]] = np.asarray(light_sh, np.float32).T
     return wp.array(out, dtype=vec16, device=device)
+
+
+LightMatrix = wp.types.matrix(shape=(16, 3), dtype=wp.float32)
+
+
+def light_matrix(light_sh: np.ndarray, device) -> wp.array:
+    """(1,) mat(16, 3): the lighting SH, one RGB row per coefficient, zero-padded to 16 rows. Kernels
+    load it once into registers (a struct load inside a sample loop would keep it scalar)."""
+    out = np.zeros((1, 16, 3), np.float32)
+    out[0, : light_sh.shape[0]] = light_sh
+    return wp.array(out, dtype=LightMatrix, device=device)
 
 
 @wp.func(inline=True)
@@ -162,69 +184,79 @@ def pattern_set(p: OcclusionParams, row: int, col: int) -> int:
 
 @wp.kernel
 def fit_depth_planes(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
-                     gb_geo_normal: wp.array2d(dtype=wp.vec3), out_plane: wp.array2d(dtype=wp.vec3)):
+                     gb_geo_normal: wp.array2d(dtype=wp.vec3), out_plane: wp.array2d(dtype=float)):
     """Per pixel, inverse depth of its triangle's plane as an affine function of the screen position:
     (1/depth at the pixel centre, d/dcol, d/drow). For a plane n.x = n.P the point on the ray
     (x tan_x, y tan_y, -1) t has 1/t = (n.(x tan_x, y tan_y, -1)) / (n.P), affine in x and y."""
     r, col = wp.tid()
     row = row0 + r
+    k = row * p.width + col
     x = gb_position[row, col]
-    if x[2] >= 0.0:
-        out_plane[row, col] = wp.vec3(0.0)
-        return
     n = gb_geo_normal[row, col]
     npd = wp.dot(n, x)
-    inv = -1.0 / x[2]
-    if wp.abs(npd) < 1.0e-12:
-        out_plane[row, col] = wp.vec3(inv, 0.0, 0.0)
-        return
-    out_plane[row, col] = wp.vec3(inv, n[0] * p.tan_x * 2.0 / float(p.width) / npd,
-                                  -n[1] * p.tan_y * 2.0 / float(p.height) / npd)
+    inv = float(0.0)
+    dc = float(0.0)
+    dr = float(0.0)
+    if x[2] < 0.0:
+        inv = -1.0 / x[2]
+        if wp.abs(npd) >= 1.0e-12:
+            dc = n[0] * p.tan_x * 2.0 / p.fwidth / npd
+            dr = -n[1] * p.tan_y * 2.0 / p.fheight / npd
+    out_plane[k, 0] = inv
+    out_plane[k, 1] = dc
+    out_plane[k, 2] = dr
+    out_plane[k, 3] = 0.0
 
 
 @wp.func(inline=True)
-def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=wp.vec3), x: wp.vec3, s: wp.vec3) -> bool:
+def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=float), s: wp.vec3, near_limit: float) -> float:
     """Paper step 2: project the sample point s to the screen and compare with the G-buffer there.
-    Occluded when the G-buffer surface is closer to the camera than s (by more than the bias) and,
-    with the range check, is at most R closer to the camera than the shaded point x (a depth range
-    check: a 3D distance check |g - x| < R would wrongly drop walls whose visible point along the
-    sample's line of sight is farther than R, while the ray from x to s crosses them within R).
+    1.0 when the G-buffer surface is closer to the camera than s (by more than the bias) and, with
+    the range check, at most R closer than the shaded point x (a depth range check: a 3D distance
+    check |g - x| < R would wrongly drop walls whose visible point along the sample's line of sight
+    is farther than R, while the ray from x to s crosses them within R); else 0.0. Off screen,
+    behind the camera, background or not a number: 0.0 (no information, counted open).
+    `near_limit`: depth(x) - R with the range check, else -1 (the check always passes).
 
     The G-buffer depth is read at the sample's exact sub-pixel position from the pixel's depth plane
     (``fit_depth_planes``) instead of at the pixel centre: on a surface seen at a grazing angle the
-    half-pixel offset would otherwise put the surface in front of samples just above it."""
+    half-pixel offset would otherwise put the surface in front of samples just above it.
+
+    Branch-free on purpose: every lane computes every test and reads a clamped, valid pixel, so
+    the CPU compiler runs the sample loops in SIMD lanes (``parallel.SIMD_OPTIONS``); a data-dependent
+    branch per sample would also mispredict about as often as samples are occluded."""
     ds = -s[2]
-    if ds <= 0.0:
-        return False  # behind the camera: no screen information
     inv_ds = 1.0 / ds  # the loop's one division: the depth tests below compare inverse depths
     fc = p.half_width + s[0] * inv_ds * p.sx
     fr = p.half_height - s[1] * inv_ds * p.sy
-    if not (fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight):
-        return False  # off screen (or not a number): no information, counted open
-    ic = int(fc)
-    ir = int(fr)
-    pl = planes[ir, ic]
-    if pl[0] <= 0.0:
-        return False  # background
-    inv = pl[0] + pl[1] * (fc - float(ic) - 0.5) + pl[2] * (fr - float(ir) - 0.5)
-    if inv <= 0.0:
-        inv = pl[0]
-    # occluded iff depth_g = 1/inv < ds - bias, i.e. inv * (ds - bias) > 1 (inv > 0)
-    if inv * (ds - p.bias) <= 1.0:
-        return False
-    if p.range_check != 0:
-        # drop occluders more than R in front of x: depth_g < depth_x - R, i.e. inv * (depth_x - R) > 1
-        if inv * (-x[2] - p.radius) > 1.0:
-            return False
-    return True
+    on_screen = ds > 0.0 and fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight
+    # clamp to a valid pixel (NaN -> 0) so that the read is safe in every lane
+    ic = int(wp.min(wp.where(fc > 0.0, fc, 0.0), p.fwidth - 1.0))
+    ir = int(wp.min(wp.where(fr > 0.0, fr, 0.0), p.fheight - 1.0))
+    k = ir * p.width + ic
+    inv0 = planes[k, 0]
+    inv = inv0 + planes[k, 1] * (fc - float(ic) - 0.5) + planes[k, 2] * (fr - float(ir) - 0.5)
+    inv = wp.where(inv > 0.0, inv, inv0)
+    # occluded iff depth_g = 1/inv < ds - bias, i.e. inv * (ds - bias) > 1 (inv > 0); the range
+    # check drops occluders with depth_g < depth_x - R, i.e. inv * (depth_x - R) > 1
+    hit = on_screen and inv0 > 0.0 and inv * (ds - p.bias) > 1.0 and inv * near_limit <= 1.0
+    return wp.where(hit, 1.0, 0.0)
+
+
+@wp.func(inline=True)
+def near_limit(p: OcclusionParams, x: wp.vec3) -> float:
+    """The range check's bound for shaded point x (``sample_occluded``)."""
+    return wp.where(p.range_check != 0, -x[2] - p.radius, -1.0)
 
 
 def depth_planes(gbuffer: GBuffer, params: OcclusionParams) -> wp.array:
-    """(height, width) vec3 inverse-depth planes of the visible triangles; 0 on empty pixels."""
+    """(height * width, 4) float32 inverse-depth planes of the visible triangles, row-major pixels:
+    (1/depth at the centre, d/dcol, d/drow, 0); all 0 on empty pixels."""
     from ..parallel import ensure_loaded, launch_rows
 
     ensure_loaded(__name__, gbuffer.device)
-    out = wp.empty(gbuffer.shape, dtype=wp.vec3, device=gbuffer.device)
+    h, w = gbuffer.shape
+    out = buffers.empty((h * w, 4), float, gbuffer.device)
     launch_rows(fit_depth_planes, gbuffer.shape, [params, gbuffer.position, gbuffer.geo_normal, out], gbuffer.device)
     return out
 

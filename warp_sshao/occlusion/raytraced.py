@@ -76,10 +76,21 @@ import warp as wp
 
 from ..parallel import ensure_loaded, run_tiles, tile_count
 from ..raster import GBuffer, raster_params, to_camera
-from ..sampling import coarse_grid, square_to_uniform_cone, square_to_uniform_hemisphere, tangent_frame
+from ..sampling import (
+    coarse_grid,
+    square_to_uniform_cone,
+    square_to_uniform_hemisphere,
+    tangent_frame,
+)
 from ..settings import Settings
-from ..sh import clamped_cosine_zonal, hemisphere_zonal, sh_basis, sh_zonal_rotate, vec16
-from .common import Frame, OcclusionResult, K0_INV, zonal_vec4
+from ..sh import (
+    clamped_cosine_zonal,
+    hemisphere_zonal,
+    sh_basis,
+    sh_zonal_rotate,
+    vec16,
+)
+from .common import K0_INV, Frame, OcclusionResult, zonal_vec4
 
 EPS_REL = 1.0e-5  # ray-origin offset per unit of coordinate magnitude (see module docstring)
 EPS_ABS = 1.0e-7  # ... plus this fraction of the mesh's bounding-box diagonal

@@ -12,62 +12,92 @@ import time
 
 import warp as wp
 
-from ..parallel import ensure_loaded, launch_rows
+from .. import buffers
+from ..parallel import SIMD_OPTIONS, ensure_loaded, launch_rows
 from ..raster import GBuffer
 from ..sampling import tangent_frame
 from ..settings import Settings
-from ..sh import sh_basis, sh_dot, vec16
-from .common import (depth_planes, Frame, OcclusionParams, OcclusionResult, derive_params, light_vectors, pattern_arrays,
-                     pattern_set, sample_occluded)
+from ..sh import sh_basis
+from .common import (
+    PAT_C,
+    PAT_R,
+    PAT_X,
+    PAT_Y,
+    PAT_Z,
+    Frame,
+    LightMatrix,
+    OcclusionParams,
+    OcclusionResult,
+    depth_planes,
+    derive_params,
+    light_matrix,
+    near_limit,
+    pattern_arrays,
+    pattern_set,
+    sample_occluded,
+)
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+wp.set_module_options(SIMD_OPTIONS)
 
 
-@wp.kernel
-def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=wp.vec3),
-                        gb_normal: wp.array2d(dtype=wp.vec3), gb_albedo: wp.array2d(dtype=wp.vec3),
-                        pattern: wp.array2d(dtype=wp.vec4), weights: wp.array2d(dtype=float),
-                        light: wp.array(dtype=vec16), out_ao: wp.array2d(dtype=float),
-                        out_radiance: wp.array2d(dtype=wp.vec3)):
-    r, col = wp.tid()
-    row = row0 + r
-    x = gb_position[row, col]
-    if x[2] >= 0.0:
-        out_ao[row, col] = 0.0
-        out_radiance[row, col] = wp.vec3(0.0)
-        return
-    frame = tangent_frame(gb_normal[row, col])
-    s = pattern_set(p, row, col)
-    nb = p.bands * p.bands
-    lr = light[0]
-    lg = light[1]
-    lb = light[2]
-    occ = float(0.0)
-    acc = wp.vec3(0.0)
-    for i in range(p.samples):
-        q = pattern[s, i]
-        w = frame * wp.vec3(q[0], q[1], q[2])
-        c = weights[s, i]
-        if sample_occluded(p, planes, x, x + w * (q[3] * p.radius)):
-            occ += c
-        else:
-            y = sh_basis(w, p.bands)
-            acc += c * wp.vec3(sh_dot(y, lr, nb), sh_dot(y, lg, nb), sh_dot(y, lb, nb))
-    out_ao[row, col] = wp.clamp(1.0 - occ, 0.0, 1.0)
-    out_radiance[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(acc, wp.vec3(0.0)))
+def _make_sampler(bands: int):
+    """The SSDO sampling kernel for one band count (the SH sums unroll at compile time, which keeps
+    the sample loop free of inner loops and in SIMD lanes on CPU)."""
+    nb = bands * bands
+
+    def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
+                            planes: wp.array2d(dtype=float), gb_normal: wp.array2d(dtype=wp.vec3),
+                            gb_albedo: wp.array2d(dtype=wp.vec3), pattern: wp.array2d(dtype=float),
+                            light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
+                            out_radiance: wp.array2d(dtype=wp.vec3)):
+        r, col = wp.tid()
+        row = row0 + r
+        x = gb_position[row, col]
+        if x[2] >= 0.0:
+            out_ao[row, col] = 0.0
+            out_radiance[row, col] = wp.vec3(0.0)
+            return
+        frame = tangent_frame(gb_normal[row, col])
+        near = near_limit(p, x)
+        lm = light[0]
+        occ = float(0.0)
+        acc_r = float(0.0)
+        acc_g = float(0.0)
+        acc_b = float(0.0)
+        i = pattern_set(p, row, col) * p.samples
+        end = i + p.samples
+        while i < end:  # branch-free body over plain float loads: runs in SIMD lanes on CPU
+            w = frame * wp.vec3(pattern[PAT_X, i], pattern[PAT_Y, i], pattern[PAT_Z, i])
+            c = pattern[PAT_C, i]
+            h = sample_occluded(p, planes, x + w * (pattern[PAT_R, i] * p.radius), near)
+            occ += c * h
+            y = sh_basis(w, wp.static(bands))
+            co = c * (1.0 - h)  # open samples gather the light from their direction
+            for k in range(wp.static(nb)):
+                acc_r += co * y[k] * lm[k, 0]
+                acc_g += co * y[k] * lm[k, 1]
+                acc_b += co * y[k] * lm[k, 2]
+            i += 1
+        out_ao[row, col] = wp.clamp(1.0 - occ, 0.0, 1.0)
+        out_radiance[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(wp.vec3(acc_r, acc_g, acc_b), wp.vec3(0.0)))
+
+    return wp.Kernel(sample_direct_light, key=f"sample_direct_light_{bands}", module=wp.get_module(__name__))
+
+
+SAMPLERS = {bands: _make_sampler(bands) for bands in range(1, 5)}
 
 
 def ssdo(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
     device = gbuffer.device
     ensure_loaded(__name__, device)
     params = derive_params(settings, frame)
-    pattern, weights = pattern_arrays(settings.samples, settings.seed, device, settings.distances)
-    light = light_vectors(frame.light_sh, device)
-    res = OcclusionResult(ao=wp.empty(gbuffer.shape, dtype=float, device=device), bands=settings.bands,
-                          radiance=wp.empty(gbuffer.shape, dtype=wp.vec3, device=device))
+    pattern = pattern_arrays(settings.samples, settings.seed, device, settings.distances)
+    res = OcclusionResult(ao=buffers.empty(gbuffer.shape, float, device), bands=settings.bands,
+                          radiance=buffers.empty(gbuffer.shape, wp.vec3, device))
     t0 = time.perf_counter()
-    launch_rows(sample_direct_light, gbuffer.shape, [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal, gbuffer.albedo,
-                                                     pattern, weights, light, res.ao, res.radiance], device)
+    launch_rows(SAMPLERS[settings.bands], gbuffer.shape,
+                [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal, gbuffer.albedo, pattern,
+                 light_matrix(frame.light_sh, device), res.ao, res.radiance], device)
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res

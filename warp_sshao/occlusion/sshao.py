@@ -12,32 +12,48 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
 import warp as wp
 
-from ..parallel import ensure_loaded, launch_rows
+from .. import buffers
+from ..parallel import SIMD_OPTIONS, ensure_loaded, launch_rows
 from ..raster import GBuffer
 from ..sampling import tangent_frame
 from ..settings import Settings
 from ..sh import sh_basis, sh_zonal_rotate, vec16
-from .common import (depth_planes, Frame, OcclusionParams, OcclusionResult, derive_params, pattern_arrays, pattern_set,
-                     sample_occluded, K0_INV)
+from .common import (
+    K0_INV,
+    PAT_C,
+    PAT_R,
+    PAT_X,
+    PAT_Y,
+    PAT_Z,
+    Frame,
+    LightMatrix,
+    OcclusionParams,
+    OcclusionResult,
+    depth_planes,
+    derive_params,
+    light_matrix,
+    near_limit,
+    pattern_arrays,
+    pattern_set,
+    sample_occluded,
+)
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+wp.set_module_options(SIMD_OPTIONS)
 
 
-def _make_sampler(bands: int):
-    """The sampling kernel for one band count. The accumulators are vectors of exactly bands^2
-    floats (the occluded samples' SH sums are the loop's only per-sample cost beyond SSAO's, so
-    16-wide vectors for 9 live coefficients would cost ~15% of the kernel), and the SH polynomial's
-    band branches fold at compile time."""
+def _make_sampler(bands: int, want_shv: bool):
+    """The sampling kernel for one band count, with or without shV. The accumulators are vectors of
+    exactly bands^2 floats and the SH polynomial's band branches fold at compile time: the SH sums
+    are the loop's only per-sample cost beyond SSAO's."""
     nb = bands * bands
     vecn = wp.types.vector(length=nb, dtype=wp.float32)
 
     def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
-                            planes: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
-                            pattern: wp.array2d(dtype=wp.vec4), weights: wp.array2d(dtype=float), want_shv: int,
-                            fused: int, light: wp.array(dtype=wp.vec3), out_ao: wp.array2d(dtype=float),
+                            planes: wp.array2d(dtype=float), gb_normal: wp.array2d(dtype=wp.vec3),
+                            pattern: wp.array2d(dtype=float), fused: int,
+                            light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
                             out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16),
                             out_lit: wp.array2d(dtype=wp.vec4)):
         r, col = wp.tid()
@@ -45,7 +61,7 @@ def _make_sampler(bands: int):
         x = gb_position[row, col]
         if x[2] >= 0.0:
             out_ao[row, col] = 0.0
-            if want_shv != 0:
+            if wp.static(want_shv):
                 out_shv[row, col] = vec16()
             if fused != 0:
                 out_lit[row, col] = wp.vec4(0.0)
@@ -54,25 +70,26 @@ def _make_sampler(bands: int):
             return
         n = gb_normal[row, col]
         frame = tangent_frame(n)
-        s = pattern_set(p, row, col)
+        near = near_limit(p, x)
         occ_v = vecn()
         occ_t = vecn()
-        for i in range(p.samples):
-            q = pattern[s, i]
-            w = frame * wp.vec3(q[0], q[1], q[2])
-            if sample_occluded(p, planes, x, x + w * (q[3] * p.radius)):
-                y = sh_basis(w, wp.static(bands))
-                c = weights[s, i]
-                for k in range(wp.static(nb)):
-                    occ_t[k] += y[k] * c
-                if want_shv != 0:
-                    for k in range(wp.static(nb)):
-                        occ_v[k] += y[k]
+        i = pattern_set(p, row, col) * p.samples
+        end = i + p.samples
+        while i < end:  # branch-free body over plain float loads: runs in SIMD lanes on CPU
+            w = frame * wp.vec3(pattern[PAT_X, i], pattern[PAT_Y, i], pattern[PAT_Z, i])
+            h = sample_occluded(p, planes, x + w * (pattern[PAT_R, i] * p.radius), near)
+            y = sh_basis(w, wp.static(bands))
+            hc = h * pattern[PAT_C, i]
+            for k in range(wp.static(nb)):
+                occ_t[k] += y[k] * hc
+                if wp.static(want_shv):
+                    occ_v[k] += y[k] * h
+            i += 1
         open_t = sh_zonal_rotate(p.open_t, n, wp.static(bands))
         sht = vec16()
         for k in range(wp.static(nb)):
             sht[k] = open_t[k] - occ_t[k]
-        if want_shv != 0:
+        if wp.static(want_shv):
             open_v = sh_zonal_rotate(p.open_v, n, wp.static(bands))
             shv = vec16()
             for k in range(wp.static(nb)):
@@ -83,41 +100,41 @@ def _make_sampler(bands: int):
         if fused != 0:
             # paper step 4 taken early: shT . L (L already low-passed) while shT is in registers; blur
             # and low-pass are linear, so filtering (e, ao) afterwards equals shading the filtered shT
+            lm = light[0]
             e = wp.vec3(0.0)
             for k in range(wp.static(nb)):
-                e += sht[k] * light[k]
+                e += sht[k] * wp.vec3(lm[k, 0], lm[k, 1], lm[k, 2])
             out_lit[row, col] = wp.vec4(e[0], e[1], e[2], ao)
         else:
             out_sht[row, col] = sht
 
-    return wp.Kernel(sample_sh_occlusion, key=f"sample_sh_occlusion_{bands}", module=wp.get_module(__name__))
+    return wp.Kernel(sample_sh_occlusion, key=f"sample_sh_occlusion_{bands}_{int(want_shv)}",
+                     module=wp.get_module(__name__))
 
 
-SAMPLERS = {bands: _make_sampler(bands) for bands in range(1, 5)}
+SAMPLERS = {(bands, want_shv): _make_sampler(bands, want_shv) for bands in range(1, 5) for want_shv in (False, True)}
 
 
 def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern=None) -> OcclusionResult:
-    """`pattern`: optional (pattern, weights) device arrays replacing the seeded 4x4 pattern (tests
+    """`pattern`: optional ``common.upload_pattern`` table replacing the seeded 4x4 pattern (tests
     use it to run one set, or one large set, at every pixel). With ``frame.fused_light`` set the
     result carries ``lit`` (unclamped irradiance and ao, before filtering) instead of shT."""
     device = gbuffer.device
     ensure_loaded(__name__, device)
     params = derive_params(settings, frame)
-    pattern, weights = pattern or pattern_arrays(settings.samples, settings.seed, device, settings.distances)
+    if pattern is None:
+        pattern = pattern_arrays(settings.samples, settings.seed, device, settings.distances)
     shape = gbuffer.shape
     fused = frame.fused_light is not None
     one = (1, 1)  # placeholder for an output this mode does not write
-    res = OcclusionResult(ao=wp.empty(shape, dtype=float, device=device), bands=settings.bands,
-                          shV=wp.empty(shape if frame.want_shv else one, dtype=vec16, device=device),
-                          shT=wp.empty(one if fused else shape, dtype=vec16, device=device),
-                          lit=wp.empty(shape if fused else one, dtype=wp.vec4, device=device))
-    light = np.zeros((16, 3), np.float32)
-    if fused:
-        light[: settings.bands ** 2] = frame.fused_light
+    res = OcclusionResult(ao=buffers.empty(shape, float, device), bands=settings.bands,
+                          shV=buffers.empty(shape if frame.want_shv else one, vec16, device),
+                          shT=buffers.empty(one if fused else shape, vec16, device),
+                          lit=buffers.empty(shape if fused else one, wp.vec4, device))
     t0 = time.perf_counter()
-    launch_rows(SAMPLERS[settings.bands], shape,
-                [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal, pattern, weights,
-                 int(frame.want_shv), int(fused), wp.array(light, dtype=wp.vec3, device=device),
+    launch_rows(SAMPLERS[settings.bands, frame.want_shv], shape,
+                [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal, pattern,
+                 int(fused), light_matrix(frame.fused_light if fused else np.zeros((0, 3)), device),
                  res.ao, res.shV, res.shT, res.lit], device)
     if not frame.want_shv:
         res.shV = None

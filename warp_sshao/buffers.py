@@ -1,0 +1,75 @@
+"""Frame buffers that are recycled instead of allocated anew.
+
+A 1280x720 frame writes about 120 MB of buffers. Freshly allocated host memory is paid for again in
+page faults on first touch (about 0.4 ms per MB here, 50 ms a frame), so the stages take their
+outputs from this pool: a buffer comes back once nothing outside the pool refers to it any more
+(the frame that used it was dropped). A buffer someone still holds is never handed out again.
+"""
+from __future__ import annotations
+
+import sys
+import threading
+
+import warp as wp
+
+# Released buffers kept beyond this many bytes are let go (oldest shapes first).
+POOL_BYTES = 1 << 30
+
+_POOL: dict[tuple, list[wp.array]] = {}
+_LOCK = threading.Lock()
+# references to a pooled array while _take inspects it: the pool's list, the loop variable and
+# getrefcount's own argument
+_IDLE_REFS = 3
+
+
+def _key(shape, dtype, device) -> tuple:
+    shape = (shape,) if isinstance(shape, int) else tuple(int(s) for s in shape)
+    return shape, dtype, str(wp.get_device(device))
+
+
+def _take(key) -> wp.array | None:
+    for a in _POOL.get(key, ()):
+        if sys.getrefcount(a) <= _IDLE_REFS:
+            return a
+    return None
+
+
+def empty(shape, dtype, device=None) -> wp.array:
+    """Like ``wp.empty``: contents undefined. The buffer may be one an earlier, dropped frame used."""
+    key = _key(shape, dtype, device)
+    with _LOCK:
+        a = _take(key)
+        if a is None:
+            a = wp.empty(key[0], dtype=dtype, device=device)
+            _POOL.setdefault(key, []).append(a)
+            _trim()
+        return a
+
+
+def full(shape, value, dtype, device=None) -> wp.array:
+    a = empty(shape, dtype, device)
+    a.fill_(value)
+    return a
+
+
+def _trim() -> None:
+    total = sum(a.capacity for lst in _POOL.values() for a in lst)
+    for key in list(_POOL):
+        if total <= POOL_BYTES:
+            return
+        keep = []
+        for a in _POOL[key]:
+            if sys.getrefcount(a) <= _IDLE_REFS:
+                total -= a.capacity
+            else:
+                keep.append(a)
+        if keep:
+            _POOL[key] = keep
+        else:
+            del _POOL[key]
+
+
+def clear() -> None:
+    """Let go of every pooled buffer (those still in use stay alive with their users)."""
+    with _LOCK:
+        _POOL.clear()
