@@ -5,7 +5,8 @@ import warp as wp
 
 from raycast import compare_with_raycast
 from warp_sshao.camera import Camera
-from warp_sshao.raster import EMPTY_KEY, rasterize, rasterize_triangles, raster_params, resolve_gbuffer, upload_scene
+from warp_sshao.raster import (EMPTY_KEY, camera_vertices, rasterize, rasterize_triangles, raster_params, resolve_gbuffer,
+                               upload_scene)
 
 
 def gbuffer_of(vertices, faces, camera, normals=None, albedo=None):
@@ -61,10 +62,11 @@ def coverage_counts(v, f, cam):
     production kernel, keys turned into 0/1 masks and summed."""
     ds = upload_scene(v, f, np.zeros((len(f), 3, 3), np.float32), np.zeros((len(f), 3), np.float32), device="cpu")
     params = raster_params(cam)
+    verts = camera_vertices(ds, params)
     counts = np.zeros((cam.height, cam.width), np.int32)
     for t in range(len(f)):
         key = wp.full((cam.height, cam.width), value=wp.int64(EMPTY_KEY), dtype=wp.int64, device="cpu")
-        wp.launch(rasterize_triangles, dim=1, inputs=[params, ds.vertices, ds.faces, t, 1, key], device="cpu")
+        wp.launch(rasterize_triangles, dim=1, inputs=[params, verts, ds.faces, t, 1, key], device="cpu")
         counts += key.numpy() != EMPTY_KEY
     return counts
 

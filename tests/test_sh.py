@@ -124,6 +124,28 @@ def test_warp_matches_numpy(bands):
     np.testing.assert_allclose(dot.numpy(), (sh.sh_basis_np(d, bands) ** 2).sum(1), rtol=1e-5)
 
 
+@wp.kernel
+def _monomial_sum_kernel(dirs: wp.array(dtype=wp.vec3), weights: wp.array(dtype=float), bands: int,
+                         out: wp.array(dtype=vec16)):
+    acc = vec16()
+    for i in range(dirs.shape[0]):
+        acc += sh.sh_monomials(dirs[i], bands) * weights[i]
+    out[0] = sh.sh_from_monomials(acc, bands)
+
+
+@pytest.mark.parametrize("bands", [1, 2, 3, 4])
+def test_monomial_sums_equal_basis_sums(bands):
+    """What the SSSHO loop accumulates (constants applied after the sum) is the weighted basis sum."""
+    d = random_dirs(200, 11)
+    w = np.random.default_rng(12).uniform(-1.0, 1.0, len(d))
+    out = wp.zeros(1, dtype=vec16)
+    wp.launch(_monomial_sum_kernel, dim=1, inputs=[wp.array(d, dtype=wp.vec3), wp.array(w, dtype=float), bands, out])
+    k = bands * bands
+    ref = (sh.sh_basis_np(d, bands) * w[:, None]).sum(0)
+    np.testing.assert_allclose(out.numpy()[0, :k], ref, atol=2e-5)
+    assert np.all(out.numpy()[0, k:] == 0.0)
+
+
 # --- project / eval -----------------------------------------------------------------------------
 def test_project_eval_roundtrip():
     rng = np.random.default_rng(4)

@@ -87,9 +87,19 @@ def upload_scene(vertices, faces, corner_normals, face_albedo, device=None) -> D
 
 @dataclass
 class VisBuffer:
-    """key: (height, width) int64; (float bits of depth << 32) | triangle id, EMPTY_KEY where empty."""
-    key: wp.array
+    """keys: (workers, height, width) int64, one private depth buffer per raster worker, each entry
+    (float bits of depth << 32) | triangle id, EMPTY_KEY where empty. A pixel's visible triangle is
+    the minimum over the workers (``key``); ``resolve_gbuffer`` takes it on the fly."""
+    keys: wp.array
     camera: Camera
+    vertices: wp.array  # (V,) vec3 the scene's vertices in camera space (``camera_vertices``)
+
+    @property
+    def key(self) -> wp.array:
+        """(height, width) int64: the merged visibility, EMPTY_KEY where empty."""
+        out = wp.empty(self.keys.shape[1:], dtype=wp.int64, device=self.keys.device)
+        wp.launch(merge_keys, dim=out.shape, inputs=[self.keys, out], device=self.keys.device)
+        return out
 
 
 @dataclass
@@ -103,6 +113,10 @@ class GBuffer:
     albedo     vec3     linear RGB; 0 if empty
     prim_index int32    triangle index into the flattened scene; -1 if empty
     coverage   float32  1 where a triangle covers the pixel centre, else 0
+    plane      float32  (height * width, 4), row-major pixels: the visible triangle's inverse depth
+                        as an affine function of the screen position, (1/depth at the pixel centre,
+                        d/dcol, d/drow, 0); 0 if empty. The occlusion test reads it at sub-pixel
+                        positions; a flat float table so that SIMD sample loops can gather from it.
     """
     position: wp.array
     sh_normal: wp.array
@@ -111,6 +125,7 @@ class GBuffer:
     albedo: wp.array
     prim_index: wp.array
     coverage: wp.array
+    plane: wp.array
     camera: Camera
 
     @property
@@ -265,15 +280,21 @@ def raster_triangle(p: RasterParams, a: wp.vec3, b: wp.vec3, c: wp.vec3, tri: in
 
 
 @wp.kernel
-def rasterize_triangles(p: RasterParams, vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i),
+def transform_vertices(first: int, view: wp.mat44, vertices: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec3)):
+    i = first + wp.tid()
+    out[i] = to_camera(view, vertices[i])
+
+
+@wp.kernel
+def rasterize_triangles(p: RasterParams, cam_vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i),
                         first: int, stride: int, out_key: wp.array2d(dtype=wp.int64)):
     # triangles first, first + stride, ...: worker k of T takes every T-th triangle, so a mesh of a
     # few huge triangles (a floor) is shared between workers instead of landing on one
     tri = first + wp.tid() * stride
     f = faces[tri]
-    a = to_camera(p.view, vertices[f[0]])
-    b = to_camera(p.view, vertices[f[1]])
-    c = to_camera(p.view, vertices[f[2]])
+    a = cam_vertices[f[0]]
+    b = cam_vertices[f[1]]
+    c = cam_vertices[f[2]]
     # signed distance in front of the near plane (z = -near); > 0 is visible
     da = -a[2] - p.near
     db = -b[2] - p.near
@@ -319,10 +340,31 @@ def rasterize_triangles(p: RasterParams, vertices: wp.array(dtype=wp.vec3), face
         raster_triangle(p, v1, q2, q1, tri, out_key)
 
 
+@wp.func(inline=True)
+def visible_key(keys: wp.array3d(dtype=wp.int64), row: int, col: int) -> wp.int64:
+    k = keys[0, row, col]
+    for t in range(1, keys.shape[0]):
+        k = wp.min(k, keys[t, row, col])
+    return k
+
+
 @wp.kernel
-def merge_keys(src: wp.array2d(dtype=wp.int64), out_key: wp.array2d(dtype=wp.int64)):
+def merge_keys(keys: wp.array3d(dtype=wp.int64), out_key: wp.array2d(dtype=wp.int64)):
     row, col = wp.tid()
-    out_key[row, col] = wp.min(out_key[row, col], src[row, col])
+    out_key[row, col] = visible_key(keys, row, col)
+
+
+@wp.func(inline=True)
+def depth_plane(p: RasterParams, pos: wp.vec3, ng: wp.vec3) -> wp.vec3:
+    """Inverse depth of the plane through pos with normal ng as an affine function of the screen
+    position: (1/depth at pos, d/dcol, d/drow). For the plane n.x = n.P the point on the ray
+    (x tan_x, y tan_y, -1) t has 1/t = (n.(x tan_x, y tan_y, -1)) / (n.P), affine in x and y; an
+    edge-on plane (n.P = 0) gets zero slopes."""
+    npd = wp.dot(ng, pos)
+    inv = -1.0 / pos[2]
+    if wp.abs(npd) < 1.0e-12:
+        return wp.vec3(inv, 0.0, 0.0)
+    return wp.vec3(inv, ng[0] * p.tan_x * 2.0 / float(p.width) / npd, -ng[1] * p.tan_y * 2.0 / float(p.height) / npd)
 
 
 @wp.func(inline=True)
@@ -333,16 +375,17 @@ def pixel_ray(p: RasterParams, row: int, col: int) -> wp.vec3:
 
 
 @wp.kernel
-def resolve_pixels(row0: int, p: RasterParams, key: wp.array2d(dtype=wp.int64), vertices: wp.array(dtype=wp.vec3),
+def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64), cam_vertices: wp.array(dtype=wp.vec3),
                    faces: wp.array(dtype=wp.vec3i), corner_normals: wp.array(dtype=wp.vec3),
                    face_albedo: wp.array(dtype=wp.vec3),
                    out_position: wp.array2d(dtype=wp.vec3), out_sh_normal: wp.array2d(dtype=wp.vec3),
                    out_geo_normal: wp.array2d(dtype=wp.vec3), out_depth: wp.array2d(dtype=float),
                    out_albedo: wp.array2d(dtype=wp.vec3), out_prim: wp.array2d(dtype=wp.int32),
-                   out_coverage: wp.array2d(dtype=float)):
+                   out_coverage: wp.array2d(dtype=float), out_plane: wp.array2d(dtype=float)):
     r, col = wp.tid()
     row = row0 + r
-    k = key[row, col]
+    pix = row * p.width + col
+    k = visible_key(keys, row, col)
     if k == _EMPTY_KEY:
         out_position[row, col] = wp.vec3(0.0)
         out_sh_normal[row, col] = wp.vec3(0.0)
@@ -351,12 +394,14 @@ def resolve_pixels(row0: int, p: RasterParams, key: wp.array2d(dtype=wp.int64), 
         out_albedo[row, col] = wp.vec3(0.0)
         out_prim[row, col] = -1
         out_coverage[row, col] = 0.0
+        for j in range(4):
+            out_plane[pix, j] = 0.0
         return
     tri = int(k & _TRI_MASK)
     f = faces[tri]
-    a = to_camera(p.view, vertices[f[0]])
-    b = to_camera(p.view, vertices[f[1]])
-    c = to_camera(p.view, vertices[f[2]])
+    a = cam_vertices[f[0]]
+    b = cam_vertices[f[1]]
+    c = cam_vertices[f[2]]
     d = pixel_ray(p, row, col)
     # Exact hit of the pixel-centre ray with the triangle (Moller-Trumbore; float32 keeps the depth
     # within ~1e-6 relative of a float64 ray cast). The barycentrics interpolate the normals; they may
@@ -404,10 +449,28 @@ def resolve_pixels(row0: int, p: RasterParams, key: wp.array2d(dtype=wp.int64), 
     out_albedo[row, col] = face_albedo[tri]
     out_prim[row, col] = tri
     out_coverage[row, col] = 1.0
+    plane = depth_plane(p, pos, ng)
+    out_plane[pix, 0] = plane[0]
+    out_plane[pix, 1] = plane[1]
+    out_plane[pix, 2] = plane[2]
+    out_plane[pix, 3] = 0.0
 
 
 # ------------------------------------------------------------------------------------------------
 # Python wrappers
+
+
+def camera_vertices(scene: DeviceScene, params: RasterParams) -> wp.array:
+    """The scene's vertices in camera space, transformed once per frame: every triangle that shares
+    a vertex then sees the bit-identical point, and neither rasterizer nor resolve transforms."""
+    device = scene.vertices.device
+    out = buffers.empty(scene.vertices.shape[0], wp.vec3, device)
+
+    def work(_k: int, b: int, e: int) -> None:
+        wp.launch(transform_vertices, dim=e - b, inputs=[b, params.view, scene.vertices, out], device=device)
+
+    run_tiles(work, scene.vertices.shape[0], device)
+    return out
 
 
 def rasterize(scene: DeviceScene, camera: Camera) -> VisBuffer:
@@ -417,28 +480,23 @@ def rasterize(scene: DeviceScene, camera: Camera) -> VisBuffer:
     params = raster_params(camera)
     shape = (camera.height, camera.width)
     n = scene.n_triangles
-    tiles = tile_count(device)
-    out = buffers.full(shape, wp.int64(EMPTY_KEY), wp.int64, device)
-    if tiles == 1 or n < 4096:
-        if n:
-            wp.launch(rasterize_triangles, dim=n, inputs=[params, scene.vertices, scene.faces, 0, 1, out], device=device)
-        return VisBuffer(out, camera)
-    private = [out] + [buffers.full(shape, wp.int64(EMPTY_KEY), wp.int64, device)
-                       for _ in range(tiles - 1)]
+    tiles = 1 if n < 4096 else tile_count(device)
+    keys = buffers.full((tiles, *shape), wp.int64(EMPTY_KEY), wp.int64, device)
+    verts = camera_vertices(scene, params)
+    if n == 0:
+        return VisBuffer(keys, camera, verts)
 
     def work(k: int, _b: int, _e: int) -> None:
         wp.launch(rasterize_triangles, dim=(n - k + tiles - 1) // tiles,
-                  inputs=[params, scene.vertices, scene.faces, k, tiles, private[k]], device=device)
+                  inputs=[params, verts, scene.faces, k, tiles, keys[k]], device=device)
 
     run_tiles(work, tiles, device)
-    for buf in private[1:]:
-        wp.launch(merge_keys, dim=shape, inputs=[buf, out], device=device)
-    return VisBuffer(out, camera)
+    return VisBuffer(keys, camera, verts)
 
 
 def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
     """Per pixel: exact camera-space surface point, normals, depth, albedo and triangle id."""
-    device = vis.key.device
+    device = vis.keys.device
     ensure_loaded(__name__, device)
     cam = vis.camera
     shape = (cam.height, cam.width)
@@ -451,9 +509,10 @@ def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
         albedo=buffers.empty(shape, wp.vec3, device),
         prim_index=buffers.empty(shape, wp.int32, device),
         coverage=buffers.empty(shape, float, device),
+        plane=buffers.empty((shape[0] * shape[1], 4), float, device),
         camera=cam,
     )
-    launch_rows(resolve_pixels, shape, [params, vis.key, scene.vertices, scene.faces, scene.corner_normals,
+    launch_rows(resolve_pixels, shape, [params, vis.keys, vis.vertices, scene.faces, scene.corner_normals,
                                         scene.face_albedo, g.position, g.sh_normal, g.geo_normal, g.depth,
-                                        g.albedo, g.prim_index, g.coverage], device)
+                                        g.albedo, g.prim_index, g.coverage, g.plane], device)
     return g

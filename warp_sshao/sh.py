@@ -95,6 +95,67 @@ def sh_basis(d: wp.vec3, bands: int) -> vec16:
 
 
 @wp.func(inline=True)
+def sh_monomials(d: wp.vec3, bands: int) -> vec16:
+    """The polynomials of ``sh_basis`` without their constants: a sum of sh_basis(d_i) over many
+    directions is ``sh_from_monomials`` of the sum of sh_monomials(d_i), and a sample loop that
+    accumulates these pays 1-2 operations per coefficient instead of 2-4."""
+    x = d[0]
+    y = d[1]
+    z = d[2]
+    r = vec16()
+    r[0] = 1.0
+    if bands > 1:
+        r[1] = y
+        r[2] = z
+        r[3] = x
+    if bands > 2:
+        xx = x * x
+        yy = y * y
+        r[4] = x * y
+        r[5] = y * z
+        r[6] = z * z
+        r[7] = x * z
+        r[8] = xx - yy
+    if bands > 3:
+        z2 = z * z
+        r[9] = y * (3.0 * x * x - y * y)
+        r[10] = x * y * z
+        r[11] = y * z2
+        r[12] = z * z2
+        r[13] = x * z2
+        r[14] = z * (x * x - y * y)
+        r[15] = x * (x * x - 3.0 * y * y)
+    return r
+
+
+@wp.func(inline=True)
+def sh_from_monomials(m: vec16, bands: int) -> vec16:
+    """SH coefficients from (sums of) ``sh_monomials``: the constants, and the lower-order terms of
+    Y6 = K6 (3z^2 - 1), Y11, Y12 and Y13 (m[0] counts the directions)."""
+    r = vec16()
+    r[0] = K0 * m[0]
+    if bands > 1:
+        r[1] = K1 * m[1]
+        r[2] = K1 * m[2]
+        r[3] = K1 * m[3]
+    if bands > 2:
+        r[4] = K4 * m[4]
+        r[5] = K4 * m[5]
+        r[6] = K6 * (3.0 * m[6] - m[0])
+        r[7] = K4 * m[7]
+        r[8] = K8 * m[8]
+    if bands > 3:
+        r[9] = K9 * m[9]
+        r[10] = K10 * m[10]
+        r[11] = K11 * (5.0 * m[11] - m[1])
+        r[12] = K12 * (5.0 * m[12] - 3.0 * m[2])
+        r[13] = K11 * (5.0 * m[13] - m[3])
+        r[14] = K14 * m[14]
+        r[15] = K9 * m[15]
+    return r
+
+
+@wp.func(inline=True)
 def sh_zonal_rotate(z: wp.vec4, d: wp.vec3, bands: int) -> vec16:
     """Coefficients of the function symmetric about unit axis d with zonal coefficients z[l]:
     f_k = sqrt(4 pi/(2l+1)) z_l Y_k(d), formula (Z)."""

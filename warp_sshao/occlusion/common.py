@@ -18,10 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .. import buffers
 from ..camera import Camera
 from ..parallel import SIMD_OPTIONS
-from ..raster import GBuffer
 from ..sampling import interleaved_pattern
 from ..settings import Settings
 from ..sh import clamped_cosine_zonal, hemisphere_zonal, vec16
@@ -182,32 +180,6 @@ def pattern_set(p: OcclusionParams, row: int, col: int) -> int:
     return 0
 
 
-@wp.kernel
-def fit_depth_planes(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
-                     gb_geo_normal: wp.array2d(dtype=wp.vec3), out_plane: wp.array2d(dtype=float)):
-    """Per pixel, inverse depth of its triangle's plane as an affine function of the screen position:
-    (1/depth at the pixel centre, d/dcol, d/drow). For a plane n.x = n.P the point on the ray
-    (x tan_x, y tan_y, -1) t has 1/t = (n.(x tan_x, y tan_y, -1)) / (n.P), affine in x and y."""
-    r, col = wp.tid()
-    row = row0 + r
-    k = row * p.width + col
-    x = gb_position[row, col]
-    n = gb_geo_normal[row, col]
-    npd = wp.dot(n, x)
-    inv = float(0.0)
-    dc = float(0.0)
-    dr = float(0.0)
-    if x[2] < 0.0:
-        inv = -1.0 / x[2]
-        if wp.abs(npd) >= 1.0e-12:
-            dc = n[0] * p.tan_x * 2.0 / p.fwidth / npd
-            dr = -n[1] * p.tan_y * 2.0 / p.fheight / npd
-    out_plane[k, 0] = inv
-    out_plane[k, 1] = dc
-    out_plane[k, 2] = dr
-    out_plane[k, 3] = 0.0
-
-
 @wp.func(inline=True)
 def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=float), s: wp.vec3, near_limit: float) -> float:
     """Paper step 2: project the sample point s to the screen and compare with the G-buffer there.
@@ -219,7 +191,7 @@ def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=float), s: wp.v
     `near_limit`: depth(x) - R with the range check, else -1 (the check always passes).
 
     The G-buffer depth is read at the sample's exact sub-pixel position from the pixel's depth plane
-    (``fit_depth_planes``) instead of at the pixel centre: on a surface seen at a grazing angle the
+    (``GBuffer.plane``) instead of at the pixel centre: on a surface seen at a grazing angle the
     half-pixel offset would otherwise put the surface in front of samples just above it.
 
     Branch-free on purpose: every lane computes every test and reads a clamped, valid pixel, so
@@ -248,16 +220,5 @@ def near_limit(p: OcclusionParams, x: wp.vec3) -> float:
     """The range check's bound for shaded point x (``sample_occluded``)."""
     return wp.where(p.range_check != 0, -x[2] - p.radius, -1.0)
 
-
-def depth_planes(gbuffer: GBuffer, params: OcclusionParams) -> wp.array:
-    """(height * width, 4) float32 inverse-depth planes of the visible triangles, row-major pixels:
-    (1/depth at the centre, d/dcol, d/drow, 0); all 0 on empty pixels."""
-    from ..parallel import ensure_loaded, launch_rows
-
-    ensure_loaded(__name__, gbuffer.device)
-    h, w = gbuffer.shape
-    out = buffers.empty((h * w, 4), float, gbuffer.device)
-    launch_rows(fit_depth_planes, gbuffer.shape, [params, gbuffer.position, gbuffer.geo_normal, out], gbuffer.device)
-    return out
 
 K0_INV = wp.constant(1.0 / (0.5 * math.sqrt(1.0 / math.pi)))  # 1 / Y0: ao = shT_0 / Y0

@@ -20,7 +20,6 @@ from .common import (
     Frame,
     OcclusionParams,
     OcclusionResult,
-    depth_planes,
     derive_params,
     near_limit,
     pattern_arrays,
@@ -59,7 +58,7 @@ def ssao(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
     pattern = pattern_arrays(settings.samples, settings.seed, device, settings.distances)
     res = OcclusionResult(ao=buffers.empty(gbuffer.shape, float, device), bands=1)
     t0 = time.perf_counter()
-    launch_rows(sample_ao, gbuffer.shape, [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal,
+    launch_rows(sample_ao, gbuffer.shape, [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal,
                                            pattern, res.ao], device)
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0

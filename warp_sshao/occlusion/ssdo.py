@@ -28,7 +28,6 @@ from .common import (
     LightMatrix,
     OcclusionParams,
     OcclusionResult,
-    depth_planes,
     derive_params,
     light_matrix,
     near_limit,
@@ -96,7 +95,7 @@ def ssdo(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
                           radiance=buffers.empty(gbuffer.shape, wp.vec3, device))
     t0 = time.perf_counter()
     launch_rows(SAMPLERS[settings.bands], gbuffer.shape,
-                [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal, gbuffer.albedo, pattern,
+                [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal, gbuffer.albedo, pattern,
                  light_matrix(frame.light_sh, device), res.ao, res.radiance], device)
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0

@@ -19,7 +19,7 @@ from ..parallel import SIMD_OPTIONS, ensure_loaded, launch_rows
 from ..raster import GBuffer
 from ..sampling import tangent_frame
 from ..settings import Settings
-from ..sh import sh_basis, sh_zonal_rotate, vec16
+from ..sh import sh_from_monomials, sh_monomials, sh_zonal_rotate, vec16
 from .common import (
     K0_INV,
     PAT_C,
@@ -31,7 +31,6 @@ from .common import (
     LightMatrix,
     OcclusionParams,
     OcclusionResult,
-    depth_planes,
     derive_params,
     light_matrix,
     near_limit,
@@ -78,7 +77,7 @@ def _make_sampler(bands: int, want_shv: bool):
         while i < end:  # branch-free body over plain float loads: runs in SIMD lanes on CPU
             w = frame * wp.vec3(pattern[PAT_X, i], pattern[PAT_Y, i], pattern[PAT_Z, i])
             h = sample_occluded(p, planes, x + w * (pattern[PAT_R, i] * p.radius), near)
-            y = sh_basis(w, wp.static(bands))
+            y = sh_monomials(w, wp.static(bands))  # constants applied once, after the loop
             hc = h * pattern[PAT_C, i]
             for k in range(wp.static(nb)):
                 occ_t[k] += y[k] * hc
@@ -86,14 +85,22 @@ def _make_sampler(bands: int, want_shv: bool):
                     occ_v[k] += y[k] * h
             i += 1
         open_t = sh_zonal_rotate(p.open_t, n, wp.static(bands))
+        sum_t = vec16()
+        for k in range(wp.static(nb)):
+            sum_t[k] = occ_t[k]
+        sum_t = sh_from_monomials(sum_t, wp.static(bands))
         sht = vec16()
         for k in range(wp.static(nb)):
-            sht[k] = open_t[k] - occ_t[k]
+            sht[k] = open_t[k] - sum_t[k]
         if wp.static(want_shv):
             open_v = sh_zonal_rotate(p.open_v, n, wp.static(bands))
+            sum_v = vec16()
+            for k in range(wp.static(nb)):
+                sum_v[k] = occ_v[k]
+            sum_v = sh_from_monomials(sum_v, wp.static(bands))
             shv = vec16()
             for k in range(wp.static(nb)):
-                shv[k] = open_v[k] - occ_v[k] * p.two_pi_over_n
+                shv[k] = open_v[k] - sum_v[k] * p.two_pi_over_n
             out_shv[row, col] = shv
         ao = sht[0] * K0_INV
         out_ao[row, col] = wp.clamp(ao, 0.0, 1.0)
@@ -133,7 +140,7 @@ def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern=None) -> O
                           lit=buffers.empty(shape if fused else one, wp.vec4, device))
     t0 = time.perf_counter()
     launch_rows(SAMPLERS[settings.bands, frame.want_shv], shape,
-                [params, gbuffer.position, depth_planes(gbuffer, params), gbuffer.sh_normal, pattern,
+                [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal, pattern,
                  int(fused), light_matrix(frame.fused_light if fused else np.zeros((0, 3)), device),
                  res.ao, res.shV, res.shT, res.lit], device)
     if not frame.want_shv:

@@ -28,7 +28,7 @@ def sshao_numpy(position, sh_normal, geo_normal, camera, radius: float, pattern,
     sx, sy = w / (2 * tan_x), h / (2 * tan_y)
     bias = DEPTH_BIAS * radius
 
-    # depth planes: 1/depth affine in the screen position (common.fit_depth_planes)
+    # depth planes: 1/depth affine in the screen position (raster.depth_plane)
     npd = np.einsum("ij,ij->i", ng, x)
     safe = np.where(np.abs(npd) < 1e-12, 1.0, npd)
     inv0 = np.where(covered, -1.0 / np.where(covered, x[:, 2], -1.0), 0.0)
