@@ -50,17 +50,44 @@ def apply_scale(v: vec16, s: vec16) -> vec16:
 
 
 @wp.func(inline=True)
-def edge_weight(xc: wp.vec3, nc: wp.vec3, x: wp.vec3, n: wp.vec3, inv_tol: float) -> float:
-    """Bilateral weight: (1 - plane distance / tolerance) * max(0, n_c . n)^8; 0 on background."""
-    if x[2] >= 0.0:
-        return 0.0
-    plane = wp.abs(wp.dot(nc, x - xc)) * inv_tol
-    if plane >= 1.0:
-        return 0.0
+def edge_weight(nc: wp.vec3, plane_c: float, x: wp.vec3, n: wp.vec3, inv_tol: float) -> float:
+    """Bilateral weight of neighbour (x, n) for the centre's tangent plane nc . y = plane_c:
+    (1 - plane distance / tolerance) * max(0, nc . n)^8; 0 on background."""
     d = wp.max(wp.dot(nc, n), 0.0)
     d = d * d
     d = d * d
-    return (1.0 - plane) * d * d
+    w = wp.max(1.0 - wp.abs(wp.dot(nc, x) - plane_c) * inv_tol, 0.0) * d * d
+    return wp.where(x[2] < 0.0, w, 0.0)
+
+
+@wp.func
+def blurred(src: wp.array2d(dtype=Any), gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
+            inv_tol: float, horizontal: int, row: int, col: int):
+    """One pass of the separable blur at (row, col): the edge-weighted mean of taps -2..+1 along the
+    row (horizontal != 0) or the column, the 4-pixel window of one pattern-set cycle. Background
+    pixels keep their value."""
+    xc = gb_position[row, col]
+    center = src[row, col]
+    if xc[2] >= 0.0:
+        return center
+    nc = gb_normal[row, col]
+    plane_c = wp.dot(nc, xc)
+    h = src.shape[0]
+    w = src.shape[1]
+    acc = center  # the centre's own weight is 1
+    wsum = float(1.0)
+    for k in range(wp.static(-2), wp.static(2)):
+        if k != 0:
+            j = row
+            i = col + k
+            if horizontal == 0:
+                j = row + k
+                i = col
+            if j >= 0 and j < h and i >= 0 and i < w:
+                wt = edge_weight(nc, plane_c, gb_position[j, i], gb_normal[j, i], inv_tol)
+                acc += src[j, i] * wt
+                wsum += wt
+    return acc * (1.0 / wsum)
 
 
 @wp.kernel
@@ -69,31 +96,20 @@ def blur_pass(row0: int, src: wp.array2d(dtype=Any), gb_position: wp.array2d(dty
               out: wp.array2d(dtype=Any)):
     r, col = wp.tid()
     row = row0 + r
-    xc = gb_position[row, col]
-    center = src[row, col]
-    if xc[2] >= 0.0:
-        out[row, col] = center
-        return
-    nc = gb_normal[row, col]
-    h = src.shape[0]
-    w = src.shape[1]
-    acc = center * 0.0
-    wsum = float(0.0)
-    for k in range(-2, 2):
-        j = row
-        i = col + k
-        if horizontal == 0:
-            j = row + k
-            i = col
-        if j >= 0 and j < h and i >= 0 and i < w:
-            wt = edge_weight(xc, nc, gb_position[j, i], gb_normal[j, i], inv_tol)
-            if wt > 0.0:
-                acc += src[j, i] * wt
-                wsum += wt
-    if wsum > 0.0:
-        out[row, col] = apply_scale(acc * (1.0 / wsum), scale)
-    else:
-        out[row, col] = apply_scale(center, scale)
+    out[row, col] = apply_scale(blurred(src, gb_position, gb_normal, inv_tol, horizontal, row, col), scale)
+
+
+@wp.kernel
+def blur_shade_pass(row0: int, lit: wp.array2d(dtype=wp.vec4), gb_position: wp.array2d(dtype=wp.vec3),
+                    gb_normal: wp.array2d(dtype=wp.vec3), gb_albedo: wp.array2d(dtype=wp.vec3), inv_tol: float,
+                    out_rgb: wp.array2d(dtype=wp.vec3), out_ao: wp.array2d(dtype=float)):
+    # the vertical pass over (shT . L, ao) with shading (paper step 4) in the same kernel: the same
+    # clamps as shading.shade_lit, without writing and re-reading the filtered buffer
+    r, col = wp.tid()
+    row = row0 + r
+    v = blurred(lit, gb_position, gb_normal, inv_tol, 0, row, col)
+    out_rgb[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(wp.vec3(v[0], v[1], v[2]), wp.vec3(0.0)))
+    out_ao[row, col] = wp.clamp(v[3], 0.0, 1.0)
 
 
 @wp.kernel
@@ -119,19 +135,38 @@ def _unit(dtype):
             vec16: vec16(*([1.0] * 16))}[dtype]
 
 
+def _inv_tolerance(radius: float) -> float:
+    return float(1.0 / (PLANE_TOLERANCE * radius)) if math.isfinite(radius) else 1.0e-30
+
+
 def deinterleave(src: wp.array, gbuffer: GBuffer, radius: float, scale=None) -> wp.array:
     """Geometry-aware 4x4 blur of a per-pixel buffer (float, vec3, vec4 or vec16); returns a new array.
     `scale` (same type as the elements, e.g. ``lowpass_vector``) multiplies the result."""
     device = src.device
     ensure_loaded(__name__, device)
-    tol = PLANE_TOLERANCE * radius if math.isfinite(radius) else 1.0e30
     tmp = buffers.empty(src.shape, src.dtype, src.device)
     out = buffers.empty(src.shape, src.dtype, src.device)
     unit = _unit(src.dtype)
-    common = [gbuffer.position, gbuffer.sh_normal, float(1.0 / tol)]
+    common = [gbuffer.position, gbuffer.sh_normal, _inv_tolerance(radius)]
     launch_rows(blur_pass, gbuffer.shape, [src, *common, 1, unit, tmp], device)
     launch_rows(blur_pass, gbuffer.shape, [tmp, *common, 0, unit if scale is None else scale, out], device)
     return out
+
+
+def deinterleave_shade(lit: wp.array, gbuffer: GBuffer, radius: float) -> tuple[wp.array, wp.array]:
+    """``deinterleave`` of the fused SSSHO output (shT . L, ao) followed by ``shading.shade_fused``,
+    the second blur pass and the shading in one kernel: (rgb, ao), equal to the two stages in turn."""
+    device = lit.device
+    ensure_loaded(__name__, device)
+    inv_tol = _inv_tolerance(radius)
+    tmp = buffers.empty(lit.shape, lit.dtype, device)
+    rgb = buffers.empty(lit.shape, wp.vec3, device)
+    ao = buffers.empty(lit.shape, float, device)
+    launch_rows(blur_pass, gbuffer.shape, [lit, gbuffer.position, gbuffer.sh_normal, inv_tol, 1, _unit(lit.dtype), tmp],
+                device)
+    launch_rows(blur_shade_pass, gbuffer.shape, [tmp, gbuffer.position, gbuffer.sh_normal, gbuffer.albedo, inv_tol, rgb, ao],
+                device)
+    return rgb, ao
 
 
 def sh_lowpass(src: wp.array, bands: int, sigma_rad: float) -> wp.array:

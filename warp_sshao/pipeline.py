@@ -14,7 +14,7 @@ import warp as wp
 
 from . import sh
 from .camera import Camera
-from .filtering import deinterleave, lowpass_vector, sh_lowpass
+from .filtering import deinterleave, deinterleave_shade, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
 from .raster import DeviceScene, GBuffer, rasterize, resolve_gbuffer, upload_scene
 from .settings import Settings, resolve_radius
@@ -165,10 +165,13 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     result.occlusion = occ
 
     t0 = time.perf_counter()
-    if screen_space and settings.deinterleave:
-        if occ.lit is not None:
-            occ.lit = deinterleave(occ.lit, g, radius)
-        elif occ.shT is not None:  # ao follows from the filtered shT (band 0) when shading
+    # the fused frame's second blur pass shades too (deinterleave_shade): its "shade" time is then 0
+    shaded = screen_space and settings.deinterleave and occ.lit is not None
+    if shaded:
+        result.rgb, occ.ao = deinterleave_shade(occ.lit, g, radius)
+        occ.lit = None
+    elif screen_space and settings.deinterleave:
+        if occ.shT is not None:  # ao follows from the filtered shT (band 0) when shading
             occ.shT = deinterleave(occ.shT, g, radius, g_l)
             if occ.shV is not None:
                 occ.shV = deinterleave(occ.shV, g, radius, g_l)
@@ -186,7 +189,9 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     done("filter")
 
     t0 = time.perf_counter()
-    if occ.radiance is not None:
+    if shaded:
+        pass
+    elif occ.radiance is not None:
         result.rgb = occ.radiance
     elif occ.lit is not None:
         result.rgb, occ.ao = shade_fused(occ.lit, g)

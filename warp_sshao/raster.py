@@ -45,6 +45,8 @@ class RasterParams:
     far: float
     tan_x: float  # tan(fov_y/2) * aspect
     tan_y: float  # tan(fov_y/2)
+    pix_x: float  # a pixel's width and height on the plane z = -1: 2 tan_x / width, 2 tan_y / height
+    pix_y: float
 
 
 def raster_params(camera: Camera) -> RasterParams:
@@ -55,6 +57,8 @@ def raster_params(camera: Camera) -> RasterParams:
     p.sx = wp.float64(camera.width / (2.0 * p.tan_x))
     p.sy = wp.float64(camera.height / (2.0 * p.tan_y))
     p.width, p.height = camera.width, camera.height
+    p.pix_x = 2.0 * p.tan_x / camera.width
+    p.pix_y = 2.0 * p.tan_y / camera.height
     p.near, p.far = camera.near, camera.far
     return p
 
@@ -364,14 +368,13 @@ def depth_plane(p: RasterParams, pos: wp.vec3, ng: wp.vec3) -> wp.vec3:
     inv = -1.0 / pos[2]
     if wp.abs(npd) < 1.0e-12:
         return wp.vec3(inv, 0.0, 0.0)
-    return wp.vec3(inv, ng[0] * p.tan_x * 2.0 / float(p.width) / npd, -ng[1] * p.tan_y * 2.0 / float(p.height) / npd)
+    inv_npd = 1.0 / npd
+    return wp.vec3(inv, ng[0] * p.pix_x * inv_npd, -ng[1] * p.pix_y * inv_npd)
 
 
 @wp.func(inline=True)
 def pixel_ray(p: RasterParams, row: int, col: int) -> wp.vec3:
-    x = 2.0 * (float(col) + 0.5) / float(p.width) - 1.0
-    y = 1.0 - 2.0 * (float(row) + 0.5) / float(p.height)
-    return wp.vec3(x * p.tan_x, y * p.tan_y, -1.0)
+    return wp.vec3((float(col) + 0.5) * p.pix_x - p.tan_x, p.tan_y - (float(row) + 0.5) * p.pix_y, -1.0)
 
 
 @wp.kernel
@@ -439,7 +442,7 @@ def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64),
         ns = -ns
     ln = wp.length(ns)
     if ln > 1.0e-12:
-        ns = ns / ln
+        ns = ns * (1.0 / ln)
     else:
         ns = ng
     out_position[row, col] = pos
