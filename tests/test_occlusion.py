@@ -140,19 +140,21 @@ def test_ssdo_open_plane_matches_sh_shading():
     assert np.abs(got - want).max() < 0.05 * want.max()
 
 
-@pytest.mark.parametrize("bands,range_check", [(3, True), (4, False), (2, True)])
-def test_warp_kernel_equals_numpy_twin(bands, range_check):
+@pytest.mark.parametrize("bands,range_check,samples", [(3, True, 8), (4, False, 8), (2, True, 8), (3, True, 5)])
+def test_warp_kernel_equals_numpy_twin(bands, range_check, samples):
+    """5 samples: the kernel's pattern sets are padded to 8 entries (common.SIMD_LANES) that must
+    count nowhere, in shV as in shT."""
     from warp_sshao.occlusion.sshao_numpy import sshao_numpy
     from occ_util import merge, quad_grid
 
     v, f = merge([*[(vv, ff) for vv, ff in [corner_scene()]],
                   quad_grid((0.5, 0.3, 0.5), (0.4, 0, 0), (0, 0.2, 0.3), 2)])
     g, _ = gbuffer_for(v, f, CORNER_CAMERA)
-    s = Settings(samples=8, bands=bands, range_check=range_check, seed=3)
+    s = Settings(samples=samples, bands=bands, range_check=range_check, seed=3)
     res = sshao(g, frame_for(CORNER_CAMERA, 0.6, bands=bands), s)
     gb = g.numpy()
     ao, shv, sht = sshao_numpy(gb["position"], gb["sh_normal"], gb["geo_normal"], CORNER_CAMERA, 0.6,
-                               interleaved_pattern(8, 3), 8, bands, range_check=range_check)
+                               interleaved_pattern(samples, 3), samples, bands, range_check=range_check)
     nb = bands * bands
     # float32 kernel vs float64 twin: a sample within rounding of the occlusion threshold may flip,
     # so compare per pixel and allow a tiny fraction of pixels to differ by one sample's weight

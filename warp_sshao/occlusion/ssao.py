@@ -42,8 +42,8 @@ def sample_ao(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.ve
     frame = tangent_frame(gb_normal[row, col])
     near = near_limit(p, x)
     occ = float(0.0)
-    i = pattern_set(p, row, col) * p.samples
-    end = i + p.samples
+    i = pattern_set(p, row, col) * p.stride
+    end = i + p.stride
     while i < end:  # branch-free body over plain float loads: runs in SIMD lanes on CPU
         w = frame * wp.vec3(pattern[PAT_X, i], pattern[PAT_Y, i], pattern[PAT_Z, i])
         occ += pattern[PAT_C, i] * sample_occluded(p, planes, x + w * (pattern[PAT_R, i] * p.radius), near)

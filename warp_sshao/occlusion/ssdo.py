@@ -63,8 +63,8 @@ def _make_sampler(bands: int):
         acc_r = float(0.0)
         acc_g = float(0.0)
         acc_b = float(0.0)
-        i = pattern_set(p, row, col) * p.samples
-        end = i + p.samples
+        i = pattern_set(p, row, col) * p.stride
+        end = i + p.stride
         while i < end:  # branch-free body over plain float loads: runs in SIMD lanes on CPU
             w = frame * wp.vec3(pattern[PAT_X, i], pattern[PAT_Y, i], pattern[PAT_Z, i])
             c = pattern[PAT_C, i]

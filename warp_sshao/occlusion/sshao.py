@@ -72,8 +72,8 @@ def _make_sampler(bands: int, want_shv: bool):
         near = near_limit(p, x)
         occ_v = vecn()
         occ_t = vecn()
-        i = pattern_set(p, row, col) * p.samples
-        end = i + p.samples
+        i = pattern_set(p, row, col) * p.stride
+        end = i + p.stride
         while i < end:  # branch-free body over plain float loads: runs in SIMD lanes on CPU
             w = frame * wp.vec3(pattern[PAT_X, i], pattern[PAT_Y, i], pattern[PAT_Z, i])
             h = sample_occluded(p, planes, x + w * (pattern[PAT_R, i] * p.radius), near)
