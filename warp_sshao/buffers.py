@@ -46,12 +46,6 @@ def empty(shape, dtype, device=None) -> wp.array:
         return a
 
 
-def full(shape, value, dtype, device=None) -> wp.array:
-    a = empty(shape, dtype, device)
-    a.fill_(value)
-    return a
-
-
 def _trim() -> None:
     total = sum(a.capacity for lst in _POOL.values() for a in lst)
     for key in list(_POOL):

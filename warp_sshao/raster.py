@@ -484,14 +484,14 @@ def rasterize(scene: DeviceScene, camera: Camera) -> VisBuffer:
     shape = (camera.height, camera.width)
     n = scene.n_triangles
     tiles = 1 if n < 4096 else tile_count(device)
-    keys = buffers.full((tiles, *shape), wp.int64(EMPTY_KEY), wp.int64, device)
+    keys = buffers.empty((tiles, *shape), wp.int64, device)
     verts = camera_vertices(scene, params)
-    if n == 0:
-        return VisBuffer(keys, camera, verts)
 
     def work(k: int, _b: int, _e: int) -> None:
-        wp.launch(rasterize_triangles, dim=(n - k + tiles - 1) // tiles,
-                  inputs=[params, verts, scene.faces, k, tiles, keys[k]], device=device)
+        keys[k].fill_(wp.int64(EMPTY_KEY))  # each worker clears its own buffer, in parallel
+        if n:
+            wp.launch(rasterize_triangles, dim=(n - k + tiles - 1) // tiles,
+                      inputs=[params, verts, scene.faces, k, tiles, keys[k]], device=device)
 
     run_tiles(work, tiles, device)
     return VisBuffer(keys, camera, verts)
