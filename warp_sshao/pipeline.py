@@ -125,8 +125,9 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
 
     `want_sh` False is for frames whose SH buffers nobody reads (PNG, animation, benchmark): shV and
     the bent normal are skipped, and SSSHO shades in its sampling kernel and filters the resulting
-    (irradiance, ao) instead of the SH vectors. Blur, low-pass and the SH dot product are linear, so
-    the image equals the SH-buffer path's (tested); only the stored shT is missing.
+    (irradiance, ao) instead of the SH vectors, the second blur pass shading as it goes (its "shade"
+    time is then 0). Blur, low-pass and the SH dot product are linear, so the image equals the
+    SH-buffer path's (tested); only the stored shT is missing.
     `on_stage(name)` is called after each stage ("gbuffer", "sample", "filter", "shade"), e.g. to
     drive a progress bar."""
     done = on_stage or (lambda _name: None)

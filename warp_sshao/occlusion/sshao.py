@@ -3,9 +3,10 @@
 Each pixel shoots the N samples of its pattern set (directions in the tangent frame of the shading
 normal, distances up to R, uniform in the hemisphere's volume), tests each against the G-buffer with
 the shared ``sample_occluded``, and accumulates the occluded directions' SH (estimators in
-``common``). The SH of a direction is a polynomial (``sh_basis``): no transcendental function runs in
-the loop, and only occluded samples pay for it, into accumulators of exactly bands^2 floats (one
-compiled kernel per band count), which keeps the cost next to SSAO's.
+``common``). The SH of a direction is a polynomial: the loop sums its bare monomials
+(``sh_monomials``, no transcendental function, the constants applied once per pixel) times the 0/1
+test result, into accumulators of exactly bands^2 floats (one compiled kernel per band count). The
+loop body has no branch, so on CPU it runs 8 samples per SIMD instruction (``parallel.SIMD_OPTIONS``).
 """
 from __future__ import annotations
 
