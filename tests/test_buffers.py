@@ -1,0 +1,43 @@
+"""The frame-buffer pool: a buffer is handed out again only once nothing outside the pool holds it."""
+import numpy as np
+import warp as wp
+
+from warp_sshao import buffers
+
+
+def test_held_buffers_are_never_shared():
+    a = buffers.empty((3, 5), float, "cpu")
+    b = buffers.empty((3, 5), float, "cpu")
+    assert a is not b and a.ptr != b.ptr
+    view = b.reshape((15,))  # a view keeps its buffer alive
+    del b
+    c = buffers.empty((3, 5), float, "cpu")
+    assert c is not a and c.ptr != view.ptr
+
+
+def test_released_buffers_come_back():
+    a = buffers.empty((7, 2), wp.vec3, "cpu")
+    ptr = a.ptr
+    a.fill_(wp.vec3(1.0, 2.0, 3.0))
+    del a
+    b = buffers.empty((7, 2), wp.vec3, "cpu")
+    assert b.ptr == ptr  # recycled, contents as the last user left them
+    assert np.all(b.numpy() == [1.0, 2.0, 3.0])
+
+
+def test_shape_and_dtype_are_part_of_the_key():
+    a = buffers.empty((4, 4), float, "cpu")
+    ptr = a.ptr
+    del a
+    assert buffers.empty((4, 4), wp.int32, "cpu").ptr != ptr
+    assert buffers.empty((2, 8), float, "cpu").ptr != ptr
+
+
+def test_pool_lets_go_beyond_its_budget(monkeypatch):
+    buffers.clear()
+    monkeypatch.setattr(buffers, "POOL_BYTES", 1000)
+    for n in range(10, 20):  # ten released buffers of distinct shapes, 400-760 bytes each
+        buffers.empty((n, 10), float, "cpu")
+    held = sum(a.capacity for lst in buffers._POOL.values() for a in lst)
+    assert held <= 1000 + 19 * 10 * 4
+    buffers.clear()
