@@ -11,21 +11,8 @@ from ..parallel import SIMD_OPTIONS, ensure_loaded, launch_rows
 from ..raster import GBuffer
 from ..sampling import tangent_frame
 from ..settings import Settings
-from .common import (
-    PAT_C,
-    PAT_R,
-    PAT_X,
-    PAT_Y,
-    PAT_Z,
-    Frame,
-    OcclusionParams,
-    OcclusionResult,
-    derive_params,
-    near_limit,
-    pattern_arrays,
-    pattern_set,
-    sample_occluded,
-)
+from .common import (PAT_C, PAT_R, PAT_X, PAT_Y, PAT_Z, Frame, OcclusionParams, OcclusionResult, derive_params,
+                     near_limit, pattern_arrays, pattern_set, sample_occluded)
 
 wp.set_module_options(SIMD_OPTIONS)
 

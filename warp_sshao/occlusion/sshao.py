@@ -21,24 +21,8 @@ from ..raster import GBuffer
 from ..sampling import tangent_frame
 from ..settings import Settings
 from ..sh import sh_from_monomials, sh_monomials, sh_zonal_rotate, vec16
-from .common import (
-    K0_INV,
-    PAT_C,
-    PAT_R,
-    PAT_X,
-    PAT_Y,
-    PAT_Z,
-    Frame,
-    LightMatrix,
-    OcclusionParams,
-    OcclusionResult,
-    derive_params,
-    light_matrix,
-    near_limit,
-    pattern_arrays,
-    pattern_set,
-    sample_occluded,
-)
+from .common import (K0_INV, PAT_C, PAT_R, PAT_X, PAT_Y, PAT_Z, Frame, LightMatrix, OcclusionParams, OcclusionResult,
+                     derive_params, light_matrix, near_limit, pattern_arrays, pattern_set, sample_occluded)
 
 wp.set_module_options(SIMD_OPTIONS)
 
