@@ -19,12 +19,11 @@ import numpy as np
 import warp as wp
 
 from ..camera import Camera
-from ..parallel import SIMD_OPTIONS
 from ..sampling import interleaved_pattern
 from ..settings import Settings
 from ..sh import clamped_cosine_zonal, hemisphere_zonal, vec16
 
-wp.set_module_options(SIMD_OPTIONS)
+wp.set_module_options({"enable_backward": False})  # funcs and structs only: they compile into the callers' modules
 
 # Depth bias of the occlusion test as a fraction of R: a sample must be this much behind the
 # G-buffer surface to count, which keeps flat tessellated surfaces from occluding themselves.
@@ -130,7 +129,7 @@ _PATTERN_CACHE: dict = {}
 # Each set of the pattern table is padded to a multiple of this many entries with samples at
 # distance 0 and weight 0: the point x itself, which lies on its own depth plane and is never
 # occluded (the bias), so they count nowhere. A sample loop then never leaves a scalar remainder
-# (figure1 1280x720, 12 samples: 78 -> 61 ms).
+# (figure1 1280x720, 12 samples: SSSHO kernel 78 -> 54 ms).
 SIMD_LANES = 8
 
 
