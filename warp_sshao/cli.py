@@ -13,9 +13,10 @@ from .errors import InputError
 from .settings import METHODS, Settings
 
 DEFAULT_SCENE = "figure1"
-# Per pixel the render keeps ~40 float32 buffers (G-buffer, SH vectors before and after filtering);
-# measured peak ~420 B/px (sshao, 4 bands, EXR output, 1024x1024), plus a margin.
-BYTES_PER_PIXEL = 600
+# Per pixel the render keeps ~40 float32 buffers (G-buffer, SH vectors before and after filtering),
+# and the buffer pool (buffers.py) keeps released ones for the next frame; measured peak ~580 B/px
+# (sshao, 4 bands, EXR output, 1024x1024: 808 MB resident against 203 MB at 64x64), plus a margin.
+BYTES_PER_PIXEL = 750
 BYTES_PER_GIF_PIXEL = 4  # --orbit keeps every frame: RGB uint8 + its palette image
 
 
