@@ -33,11 +33,19 @@ def test_shape_and_dtype_are_part_of_the_key():
     assert buffers.empty((2, 8), float, "cpu").ptr != ptr
 
 
-def test_pool_lets_go_beyond_its_budget(monkeypatch):
+def test_pool_keeps_at_most_its_budget_of_released_buffers(monkeypatch):
     buffers.clear()
     monkeypatch.setattr(buffers, "POOL_BYTES", 1000)
-    for n in range(10, 20):  # ten released buffers of distinct shapes, 400-760 bytes each
+    in_use = [buffers.empty((50, 10), float, "cpu") for _ in range(3)]  # 6000 bytes held: never let go
+
+    def idle():
+        return [a for lst in buffers._POOL.values() for a in lst if not any(a is b for b in in_use)]
+
+    buffers.empty((10, 10), float, "cpu")  # released at once: 400 + 440 bytes, within the budget
+    buffers.empty((11, 10), float, "cpu")
+    assert sorted(a.capacity for a in idle()) == [400, 440]  # held buffers do not count against it
+    for n in range(12, 20):
         buffers.empty((n, 10), float, "cpu")
-    held = sum(a.capacity for lst in buffers._POOL.values() for a in lst)
-    assert held <= 1000 + 19 * 10 * 4
+    assert sum(a.capacity for a in idle()) <= 1000 + 19 * 10 * 4  # the budget, plus the newest
+    assert all(any(a is b for lst in buffers._POOL.values() for b in lst) for a in in_use)
     buffers.clear()

@@ -47,20 +47,15 @@ def empty(shape, dtype, device=None) -> wp.array:
 
 
 def _trim() -> None:
-    total = sum(a.capacity for lst in _POOL.values() for a in lst)
-    for key in list(_POOL):
-        if total <= POOL_BYTES:
-            return
-        keep = []
-        for a in _POOL[key]:
-            if sys.getrefcount(a) <= _IDLE_REFS:
-                total -= a.capacity
-            else:
-                keep.append(a)
-        if keep:
-            _POOL[key] = keep
-        else:
+    idle = [(key, a) for key, lst in _POOL.items() for a in lst if sys.getrefcount(a) <= _IDLE_REFS]
+    excess = sum(a.capacity for _, a in idle) - POOL_BYTES
+    for key, a in idle:  # oldest shapes first
+        if excess <= 0:
+            break
+        _POOL[key].remove(a)
+        if not _POOL[key]:
             del _POOL[key]
+        excess -= a.capacity
 
 
 def clear() -> None:
