@@ -117,9 +117,9 @@ class GBuffer:
     albedo     vec3     linear RGB; 0 if empty
     prim_index int32    triangle index into the flattened scene; -1 if empty
     coverage   float32  1 where a triangle covers the pixel centre, else 0
-    plane      float32  (height * width, 4), row-major pixels: the visible triangle's inverse depth
+    plane      float32  (height * width, 3), row-major pixels: the visible triangle's inverse depth
                         as an affine function of the screen position, (1/depth at the pixel centre,
-                        d/dcol, d/drow, 0); 0 if empty. The occlusion test reads it at sub-pixel
+                        d/dcol, d/drow); 0 if empty. The occlusion test reads it at sub-pixel
                         positions; a flat float table so that SIMD sample loops can gather from it.
     """
     position: wp.array
@@ -397,7 +397,7 @@ def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64),
         out_albedo[row, col] = wp.vec3(0.0)
         out_prim[row, col] = -1
         out_coverage[row, col] = 0.0
-        for j in range(4):
+        for j in range(3):
             out_plane[pix, j] = 0.0
         return
     tri = int(k & _TRI_MASK)
@@ -456,7 +456,6 @@ def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64),
     out_plane[pix, 0] = plane[0]
     out_plane[pix, 1] = plane[1]
     out_plane[pix, 2] = plane[2]
-    out_plane[pix, 3] = 0.0
 
 
 # ------------------------------------------------------------------------------------------------
@@ -512,7 +511,7 @@ def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
         albedo=buffers.empty(shape, wp.vec3, device),
         prim_index=buffers.empty(shape, wp.int32, device),
         coverage=buffers.empty(shape, float, device),
-        plane=buffers.empty((shape[0] * shape[1], 4), float, device),
+        plane=buffers.empty((shape[0] * shape[1], 3), float, device),
         camera=cam,
     )
     launch_rows(resolve_pixels, shape, [params, vis.keys, vis.vertices, scene.faces, scene.corner_normals,
