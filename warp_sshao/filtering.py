@@ -19,11 +19,11 @@ import numpy as np
 import warp as wp
 
 from . import buffers
-from .parallel import ensure_loaded, launch_rows
+from .parallel import FMA_OPTIONS, ensure_loaded, launch_rows
 from .raster import GBuffer
 from .sh import lowpass_factors, vec16
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
+wp.set_module_options(FMA_OPTIONS)
 
 # Neighbours farther than this fraction of R from the centre's tangent plane are across an edge.
 PLANE_TOLERANCE = 0.25

@@ -12,17 +12,20 @@ from typing import Callable
 
 import warp as wp
 
+_CPU_FLAGS = getattr(wp.config, "cpu_compiler_flags", None) or "-march=native"  # Warp's own default
+
 # Module options of the kernels with per-sample loops. -mreassociate lets clang's loop vectorizer
 # reorder the loops' float sums, and with branch-free loop bodies it then runs 8 samples per AVX
 # instruction (figure1 1280x720, 16 samples: SSAO kernel 88 -> 37 ms); -ffp-contract=fast fuses
 # Warp's one-operation-per-statement multiplies and adds into FMAs (a few % more); interleave 1 keeps
 # one vector body of 8 samples instead of clang's 4 x 8 (SSAO kernel 36 -> 33 ms, SSSHO unchanged).
-# Results differ from the sequential order by rounding only. -march=native is Warp's own default;
-# CUDA ignores these.
+# Results differ from the sequential order by rounding only. CUDA ignores these.
 SIMD_OPTIONS = {
     "enable_backward": False,
-    "cpu_compiler_flags": f"{getattr(wp.config, 'cpu_compiler_flags', None) or '-march=native'} -mreassociate -ffp-contract=fast -mllvm -force-vector-interleave=1",
+    "cpu_compiler_flags": f"{_CPU_FLAGS} -mreassociate -ffp-contract=fast -mllvm -force-vector-interleave=1",
 }
+# Arithmetic-bound per-pixel kernels without a sample loop: FMAs only (the blur: ~5%).
+FMA_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": f"{_CPU_FLAGS} -ffp-contract=fast"}
 
 _POOL: ThreadPoolExecutor | None = None
 _THREADS: int | None = None
