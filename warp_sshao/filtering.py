@@ -119,9 +119,10 @@ def scale_sh(row0: int, factors: vec16, src: wp.array2d(dtype=vec16), out: wp.ar
     out[row, col] = wp.cw_mul(src[row, col], factors)
 
 
-# Explicit overloads so the module compiles once for every buffer type it filters.
-for _t in (float, wp.vec3, wp.vec4, vec16):
-    wp.overload(blur_pass, {"src": wp.array2d(dtype=_t), "scale": _t, "out": wp.array2d(dtype=_t)})
+# Explicit overloads so the module compiles once for every buffer type it filters; launching the
+# overload itself skips the per-launch overload resolution (~20 us of Python each).
+BLUR_PASS = {_t: wp.overload(blur_pass, {"src": wp.array2d(dtype=_t), "scale": _t, "out": wp.array2d(dtype=_t)})
+             for _t in (wp.float32, wp.vec3, wp.vec4, vec16)}
 
 
 def lowpass_vector(bands: int, sigma_rad: float) -> vec16:
@@ -148,8 +149,9 @@ def deinterleave(src: wp.array, gbuffer: GBuffer, radius: float, scale=None) -> 
     out = buffers.empty(src.shape, src.dtype, src.device)
     unit = _unit(src.dtype)
     common = [gbuffer.position, gbuffer.sh_normal, _inv_tolerance(radius)]
-    launch_rows(blur_pass, gbuffer.shape, [src, *common, 1, unit, tmp], device)
-    launch_rows(blur_pass, gbuffer.shape, [tmp, *common, 0, unit if scale is None else scale, out], device)
+    kernel = BLUR_PASS[src.dtype]
+    launch_rows(kernel, gbuffer.shape, [src, *common, 1, unit, tmp], device)
+    launch_rows(kernel, gbuffer.shape, [tmp, *common, 0, unit if scale is None else scale, out], device)
     return out
 
 
@@ -162,7 +164,7 @@ def deinterleave_shade(lit: wp.array, gbuffer: GBuffer, radius: float) -> tuple[
     tmp = buffers.empty(lit.shape, lit.dtype, device)
     rgb = buffers.empty(lit.shape, wp.vec3, device)
     ao = buffers.empty(lit.shape, float, device)
-    launch_rows(blur_pass, gbuffer.shape, [lit, gbuffer.position, gbuffer.sh_normal, inv_tol, 1, _unit(lit.dtype), tmp],
+    launch_rows(BLUR_PASS[wp.vec4], gbuffer.shape, [lit, gbuffer.position, gbuffer.sh_normal, inv_tol, 1, _unit(lit.dtype), tmp],
                 device)
     launch_rows(blur_shade_pass, gbuffer.shape, [tmp, gbuffer.position, gbuffer.sh_normal, gbuffer.albedo, inv_tol, rgb, ao],
                 device)
