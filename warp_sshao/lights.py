@@ -217,6 +217,8 @@ class Lighting:
     lights: tuple[DistantLight, ...] = ()
     sky: tuple[float, float, float] = (0.0, 0.0, 0.0)
     environment: Environment | None = None
+    # SH per band count: every frame needs them (an environment's projection is a full quadrature)
+    _sh: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         lights = tuple(self.lights)
@@ -235,13 +237,15 @@ class Lighting:
         """(bands^2, 3) world-space radiance SH: caps analytically (cap_zonal rotated to each light),
         sky only in L_0 = c sqrt(4 pi) (= int c Y_0), environment by texel quadrature."""
         bands = _check_bands(bands)
-        out = np.zeros((bands * bands, 3))
-        for l in self.lights:
-            out += l.sh(bands)
-        out[0] += np.asarray(self.sky) * SQRT_4PI
-        if self.environment is not None:
-            out += self.environment.project(bands)
-        return out
+        if bands not in self._sh:
+            out = np.zeros((bands * bands, 3))
+            for l in self.lights:
+                out += l.sh(bands)
+            out[0] += np.asarray(self.sky) * SQRT_4PI
+            if self.environment is not None:
+                out += self.environment.project(bands)
+            self._sh[bands] = out
+        return self._sh[bands].copy()
 
     def radiance(self, dirs) -> np.ndarray:
         """(N, 3) exact radiance at unit world directions: cap indicators (w . d >= cos alpha) of

@@ -184,6 +184,8 @@ class Scene:
     settings: dict = field(default_factory=dict)
     source: str = ""
     description: str = ""
+    # bounds per time: every frame's default radius needs them (~0.6 ms each on figure1)
+    _bounds: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def n_triangles(self) -> int:
@@ -220,7 +222,13 @@ class Scene:
         return np.concatenate(out).astype(np.int32)
 
     def bounds(self, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """(lo, hi) float64 world bounds of the referenced vertices at time t."""
+        """(lo, hi) float64 world bounds of the referenced vertices at time t (computed once per t)."""
+        if t not in self._bounds:
+            self._bounds[t] = self._compute_bounds(t)
+        lo, hi = self._bounds[t]
+        return lo.copy(), hi.copy()
+
+    def _compute_bounds(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         los, his = [], []
         for m in self.meshes:
             m = m.at_time(t)
