@@ -3,7 +3,8 @@
 A 1280x720 frame writes about 120 MB of buffers. Freshly allocated host memory is paid for again in
 page faults on first touch (about 0.4 ms per MB here, 50 ms a frame), so the stages take their
 outputs from this pool: a buffer comes back once nothing outside the pool refers to it any more
-(the frame that used it was dropped). A buffer someone still holds is never handed out again.
+(the frame that used it was dropped). A buffer someone still holds is never handed out again: the
+test is CPython's reference count, which counts views and arrays held by results alike.
 """
 from __future__ import annotations
 
