@@ -20,7 +20,7 @@ import warp as wp
 
 from . import buffers
 from .parallel import FMA_OPTIONS, ensure_loaded, launch_rows
-from .raster import GBuffer
+from .raster import GBuffer, pixel_albedo
 from .sh import lowpass_factors, vec16
 
 wp.set_module_options(FMA_OPTIONS)
@@ -101,14 +101,17 @@ def blur_pass(row0: int, src: wp.array2d(dtype=Any), gb_position: wp.array2d(dty
 
 @wp.kernel
 def blur_shade_pass(row0: int, lit: wp.array2d(dtype=wp.vec4), gb_position: wp.array2d(dtype=wp.vec3),
-                    gb_normal: wp.array2d(dtype=wp.vec3), gb_albedo: wp.array2d(dtype=wp.vec3), inv_tol: float,
-                    out_rgb: wp.array2d(dtype=wp.vec3), out_ao: wp.array2d(dtype=float)):
+                    gb_normal: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
+                    face_albedo: wp.array(dtype=wp.vec3), inv_tol: float, out_rgb: wp.array2d(dtype=wp.vec3),
+                    out_ao: wp.array2d(dtype=float)):
     # the vertical pass over (shT . L, ao) with shading (paper step 4) in the same kernel: the same
-    # clamps as shading.shade_lit, without writing and re-reading the filtered buffer
+    # clamps as shading.shade_lit, without writing and re-reading the filtered buffer; the albedo
+    # comes through the triangle id (GBuffer.albedo is only made when asked for)
     r, col = wp.tid()
     row = row0 + r
     v = blurred(lit, gb_position, gb_normal, inv_tol, 0, row, col)
-    out_rgb[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(wp.vec3(v[0], v[1], v[2]), wp.vec3(0.0)))
+    albedo = pixel_albedo(gb_prim[row, col], face_albedo)
+    out_rgb[row, col] = wp.cw_mul(albedo, wp.max(wp.vec3(v[0], v[1], v[2]), wp.vec3(0.0)))
     out_ao[row, col] = wp.clamp(v[3], 0.0, 1.0)
 
 
@@ -166,8 +169,8 @@ def deinterleave_shade(lit: wp.array, gbuffer: GBuffer, radius: float) -> tuple[
     ao = buffers.empty(lit.shape, float, device)
     launch_rows(BLUR_PASS[wp.vec4], gbuffer.shape, [lit, gbuffer.position, gbuffer.sh_normal, inv_tol, 1, _unit(lit.dtype), tmp],
                 device)
-    launch_rows(blur_shade_pass, gbuffer.shape, [tmp, gbuffer.position, gbuffer.sh_normal, gbuffer.albedo, inv_tol, rgb, ao],
-                device)
+    launch_rows(blur_shade_pass, gbuffer.shape, [tmp, gbuffer.position, gbuffer.sh_normal, gbuffer.prim_index,
+                                                 gbuffer.face_albedo, inv_tol, rgb, ao], device)
     return rgb, ao
 
 

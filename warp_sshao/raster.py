@@ -17,7 +17,7 @@ one launch into one buffer with real atomics.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
@@ -121,24 +121,49 @@ class GBuffer:
                         as an affine function of the screen position, (1/depth at the pixel centre,
                         d/dcol, d/drow); 0 if empty. The occlusion test reads it at sub-pixel
                         positions; a flat float table so that SIMD sample loops can gather from it.
+    face_albedo vec3    (F,) the scene's per-triangle albedo, which prim_index points into
+
+    depth, albedo and coverage follow from position, prim_index and face_albedo; they are made on
+    first use (a frame that only shades reads the albedo through prim_index and never writes them).
     """
     position: wp.array
     sh_normal: wp.array
     geo_normal: wp.array
-    depth: wp.array
-    albedo: wp.array
     prim_index: wp.array
-    coverage: wp.array
     plane: wp.array
+    face_albedo: wp.array
     camera: Camera
+    _derived: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.depth.shape
+        return self.position.shape
 
     @property
     def device(self):
-        return self.depth.device
+        return self.position.device
+
+    @property
+    def depth(self) -> wp.array:
+        return self._derive()[0]
+
+    @property
+    def albedo(self) -> wp.array:
+        return self._derive()[1]
+
+    @property
+    def coverage(self) -> wp.array:
+        return self._derive()[2]
+
+    def _derive(self) -> tuple[wp.array, wp.array, wp.array]:
+        if self._derived is None:
+            device = self.device
+            ensure_loaded(__name__, device)
+            out = (buffers.empty(self.shape, float, device), buffers.empty(self.shape, wp.vec3, device),
+                   buffers.empty(self.shape, float, device))
+            launch_rows(derive_attributes, self.shape, [self.position, self.prim_index, self.face_albedo, *out], device)
+            self._derived = out
+        return self._derived
 
     def numpy(self) -> dict[str, np.ndarray]:
         return {k: getattr(self, k).numpy() for k in
@@ -380,11 +405,9 @@ def pixel_ray(p: RasterParams, row: int, col: int) -> wp.vec3:
 @wp.kernel
 def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64), cam_vertices: wp.array(dtype=wp.vec3),
                    faces: wp.array(dtype=wp.vec3i), corner_normals: wp.array(dtype=wp.vec3),
-                   face_albedo: wp.array(dtype=wp.vec3),
                    out_position: wp.array2d(dtype=wp.vec3), out_sh_normal: wp.array2d(dtype=wp.vec3),
-                   out_geo_normal: wp.array2d(dtype=wp.vec3), out_depth: wp.array2d(dtype=float),
-                   out_albedo: wp.array2d(dtype=wp.vec3), out_prim: wp.array2d(dtype=wp.int32),
-                   out_coverage: wp.array2d(dtype=float), out_plane: wp.array2d(dtype=float)):
+                   out_geo_normal: wp.array2d(dtype=wp.vec3), out_prim: wp.array2d(dtype=wp.int32),
+                   out_plane: wp.array2d(dtype=float)):
     r, col = wp.tid()
     row = row0 + r
     pix = row * p.width + col
@@ -393,10 +416,7 @@ def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64),
         out_position[row, col] = wp.vec3(0.0)
         out_sh_normal[row, col] = wp.vec3(0.0)
         out_geo_normal[row, col] = wp.vec3(0.0)
-        out_depth[row, col] = 0.0
-        out_albedo[row, col] = wp.vec3(0.0)
         out_prim[row, col] = -1
-        out_coverage[row, col] = 0.0
         for j in range(3):
             out_plane[pix, j] = 0.0
         return
@@ -448,14 +468,31 @@ def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64),
     out_position[row, col] = pos
     out_sh_normal[row, col] = ns
     out_geo_normal[row, col] = ng
-    out_depth[row, col] = -pos[2]
-    out_albedo[row, col] = face_albedo[tri]
     out_prim[row, col] = tri
-    out_coverage[row, col] = 1.0
     plane = depth_plane(p, pos, ng)
     out_plane[pix, 0] = plane[0]
     out_plane[pix, 1] = plane[1]
     out_plane[pix, 2] = plane[2]
+
+
+@wp.func(inline=True)
+def pixel_albedo(prim: int, face_albedo: wp.array(dtype=wp.vec3)) -> wp.vec3:
+    if prim < 0:
+        return wp.vec3(0.0)
+    return face_albedo[prim]
+
+
+@wp.kernel
+def derive_attributes(row0: int, gb_position: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
+                      face_albedo: wp.array(dtype=wp.vec3), out_depth: wp.array2d(dtype=float),
+                      out_albedo: wp.array2d(dtype=wp.vec3), out_coverage: wp.array2d(dtype=float)):
+    r, col = wp.tid()
+    row = row0 + r
+    prim = gb_prim[row, col]
+    covered = prim >= 0
+    out_depth[row, col] = wp.where(covered, -gb_position[row, col][2], 0.0)
+    out_albedo[row, col] = pixel_albedo(prim, face_albedo)
+    out_coverage[row, col] = wp.where(covered, 1.0, 0.0)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -507,14 +544,11 @@ def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
         position=buffers.empty(shape, wp.vec3, device),
         sh_normal=buffers.empty(shape, wp.vec3, device),
         geo_normal=buffers.empty(shape, wp.vec3, device),
-        depth=buffers.empty(shape, float, device),
-        albedo=buffers.empty(shape, wp.vec3, device),
         prim_index=buffers.empty(shape, wp.int32, device),
-        coverage=buffers.empty(shape, float, device),
         plane=buffers.empty((shape[0] * shape[1], 3), float, device),
+        face_albedo=scene.face_albedo,
         camera=cam,
     )
     launch_rows(resolve_pixels, shape, [params, vis.keys, vis.vertices, scene.faces, scene.corner_normals,
-                                        scene.face_albedo, g.position, g.sh_normal, g.geo_normal, g.depth,
-                                        g.albedo, g.prim_index, g.coverage, g.plane], device)
+                                        g.position, g.sh_normal, g.geo_normal, g.prim_index, g.plane], device)
     return g
