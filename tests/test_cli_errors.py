@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -267,6 +268,15 @@ def _read(path):
 
 
 EMPTY_NOTE = "no geometry is visible"
+# a progress bar's line as tqdm writes it to a pipe: "<stage>:  25%|##   | 1/4 [...]"
+_BAR = re.compile(r"^\S+: +\d+%\|")
+
+
+def _messages(stderr: str) -> list[str]:
+    """stderr without the progress bars a render shows when it runs over a second (on a cold kernel
+    cache it does, while compiling) and without blank lines."""
+    lines = (seg.rsplit("\r", 1)[-1].strip() for seg in stderr.split("\n"))
+    return [line for line in lines if line and not _BAR.match(line)]
 
 
 @pytest.mark.parametrize("case", ["behind-camera", "empty-view", "inside-geometry"])
@@ -292,12 +302,12 @@ def test_degenerate_views_render(tmp_path, case):
     if case == "inside-geometry":
         assert chans["A"].min() == 1.0  # walls everywhere, no empty pixel
         assert EMPTY_NOTE not in r.stderr
-        assert r.stderr == "", r.stderr
+        assert _messages(r.stderr) == [], r.stderr
     else:
         assert chans["A"].max() == 0.0 and (chans["Z"] == 0).all() and (chans["prim_index"] == -1).all()
         for c in ("R", "G", "B", "ao"):
             assert (chans[c] == 0).all(), c
-        assert r.stderr.splitlines() == [f"warp-sshao: note: {EMPTY_NOTE} from this camera; the image is empty"]
+        assert _messages(r.stderr) == [f"warp-sshao: note: {EMPTY_NOTE} from this camera; the image is empty"]
         assert "wrote x.exr" in r.stdout
 
 
