@@ -122,16 +122,18 @@ class GBuffer:
                         d/dcol, d/drow); 0 if empty. The occlusion test reads it at sub-pixel
                         positions; a flat float table so that SIMD sample loops can gather from it.
     face_albedo vec3    (F,) the scene's per-triangle albedo, which prim_index points into
+    vertices, faces     the frame's camera-space vertices and the scene's faces
 
-    depth, albedo and coverage follow from position, prim_index and face_albedo; they are made on
-    first use (a frame that only shades reads the albedo through prim_index and never writes them).
+    geo_normal, depth, albedo and coverage follow from the others; they are made on first use (a
+    frame that only shades reads the albedo through prim_index and never writes them).
     """
     position: wp.array
     sh_normal: wp.array
-    geo_normal: wp.array
     prim_index: wp.array
     plane: wp.array
     face_albedo: wp.array
+    vertices: wp.array
+    faces: wp.array
     camera: Camera
     _derived: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
@@ -144,24 +146,29 @@ class GBuffer:
         return self.position.device
 
     @property
-    def depth(self) -> wp.array:
+    def geo_normal(self) -> wp.array:
         return self._derive()[0]
 
     @property
-    def albedo(self) -> wp.array:
+    def depth(self) -> wp.array:
         return self._derive()[1]
 
     @property
-    def coverage(self) -> wp.array:
+    def albedo(self) -> wp.array:
         return self._derive()[2]
 
-    def _derive(self) -> tuple[wp.array, wp.array, wp.array]:
+    @property
+    def coverage(self) -> wp.array:
+        return self._derive()[3]
+
+    def _derive(self) -> tuple[wp.array, wp.array, wp.array, wp.array]:
         if self._derived is None:
             device = self.device
             ensure_loaded(__name__, device)
-            out = (buffers.empty(self.shape, float, device), buffers.empty(self.shape, wp.vec3, device),
-                   buffers.empty(self.shape, float, device))
-            launch_rows(derive_attributes, self.shape, [self.position, self.prim_index, self.face_albedo, *out], device)
+            out = (buffers.empty(self.shape, wp.vec3, device), buffers.empty(self.shape, float, device),
+                   buffers.empty(self.shape, wp.vec3, device), buffers.empty(self.shape, float, device))
+            launch_rows(derive_attributes, self.shape, [self.position, self.prim_index, self.vertices, self.faces,
+                                                        self.face_albedo, *out], device)
             self._derived = out
         return self._derived
 
@@ -402,11 +409,20 @@ def pixel_ray(p: RasterParams, row: int, col: int) -> wp.vec3:
     return wp.vec3((float(col) + 0.5) * p.pix_x - p.tan_x, p.tan_y - (float(row) + 0.5) * p.pix_y, -1.0)
 
 
+@wp.func(inline=True)
+def geometric_normal(a: wp.vec3, b: wp.vec3, c: wp.vec3, pos: wp.vec3) -> wp.vec3:
+    """Unit normal of triangle (a, b, c) (camera space), turned towards the camera at pos."""
+    ng = wp.normalize(wp.cross(b - a, c - a))
+    if wp.dot(ng, pos) > 0.0:
+        ng = -ng
+    return ng
+
+
 @wp.kernel
 def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64), cam_vertices: wp.array(dtype=wp.vec3),
                    faces: wp.array(dtype=wp.vec3i), corner_normals: wp.array(dtype=wp.vec3),
                    out_position: wp.array2d(dtype=wp.vec3), out_sh_normal: wp.array2d(dtype=wp.vec3),
-                   out_geo_normal: wp.array2d(dtype=wp.vec3), out_prim: wp.array2d(dtype=wp.int32),
+                   out_prim: wp.array2d(dtype=wp.int32),
                    out_plane: wp.array2d(dtype=float)):
     r, col = wp.tid()
     row = row0 + r
@@ -415,7 +431,6 @@ def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64),
     if k == _EMPTY_KEY:
         out_position[row, col] = wp.vec3(0.0)
         out_sh_normal[row, col] = wp.vec3(0.0)
-        out_geo_normal[row, col] = wp.vec3(0.0)
         out_prim[row, col] = -1
         for j in range(3):
             out_plane[pix, j] = 0.0
@@ -451,15 +466,13 @@ def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64),
     w = 1.0 - u - v
     pos = d * t
 
-    ng = wp.normalize(wp.cross(b - a, c - a))
+    ng = geometric_normal(a, b, c, pos)
     rot = wp.mat33(p.view[0, 0], p.view[0, 1], p.view[0, 2],
                    p.view[1, 0], p.view[1, 1], p.view[1, 2],
                    p.view[2, 0], p.view[2, 1], p.view[2, 2])
     ns = rot * (corner_normals[3 * tri] * w + corner_normals[3 * tri + 1] * u + corner_normals[3 * tri + 2] * v)
-    flip = wp.dot(ng, pos) > 0.0  # the camera sees the back face: both normals turn to it
-    if flip:
-        ng = -ng
-        ns = -ns
+    if wp.dot(ng, wp.cross(b - a, c - a)) < 0.0:  # ng was turned: the camera sees the back face,
+        ns = -ns  # and the shading normal turns with it
     ln = wp.length(ns)
     if ln > 1.0e-12:
         ns = ns * (1.0 / ln)
@@ -467,7 +480,6 @@ def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64),
         ns = ng
     out_position[row, col] = pos
     out_sh_normal[row, col] = ns
-    out_geo_normal[row, col] = ng
     out_prim[row, col] = tri
     plane = depth_plane(p, pos, ng)
     out_plane[pix, 0] = plane[0]
@@ -484,13 +496,21 @@ def pixel_albedo(prim: int, face_albedo: wp.array(dtype=wp.vec3)) -> wp.vec3:
 
 @wp.kernel
 def derive_attributes(row0: int, gb_position: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
-                      face_albedo: wp.array(dtype=wp.vec3), out_depth: wp.array2d(dtype=float),
-                      out_albedo: wp.array2d(dtype=wp.vec3), out_coverage: wp.array2d(dtype=float)):
+                      cam_vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i),
+                      face_albedo: wp.array(dtype=wp.vec3), out_geo_normal: wp.array2d(dtype=wp.vec3),
+                      out_depth: wp.array2d(dtype=float), out_albedo: wp.array2d(dtype=wp.vec3),
+                      out_coverage: wp.array2d(dtype=float)):
     r, col = wp.tid()
     row = row0 + r
     prim = gb_prim[row, col]
     covered = prim >= 0
-    out_depth[row, col] = wp.where(covered, -gb_position[row, col][2], 0.0)
+    pos = gb_position[row, col]
+    ng = wp.vec3(0.0)
+    if covered:
+        f = faces[prim]
+        ng = geometric_normal(cam_vertices[f[0]], cam_vertices[f[1]], cam_vertices[f[2]], pos)
+    out_geo_normal[row, col] = ng
+    out_depth[row, col] = wp.where(covered, -pos[2], 0.0)
     out_albedo[row, col] = pixel_albedo(prim, face_albedo)
     out_coverage[row, col] = wp.where(covered, 1.0, 0.0)
 
@@ -543,12 +563,13 @@ def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
     g = GBuffer(
         position=buffers.empty(shape, wp.vec3, device),
         sh_normal=buffers.empty(shape, wp.vec3, device),
-        geo_normal=buffers.empty(shape, wp.vec3, device),
         prim_index=buffers.empty(shape, wp.int32, device),
         plane=buffers.empty((shape[0] * shape[1], 3), float, device),
         face_albedo=scene.face_albedo,
+        vertices=vis.vertices,
+        faces=scene.faces,
         camera=cam,
     )
     launch_rows(resolve_pixels, shape, [params, vis.keys, vis.vertices, scene.faces, scene.corner_normals,
-                                        g.position, g.sh_normal, g.geo_normal, g.prim_index, g.plane], device)
+                                        g.position, g.sh_normal, g.prim_index, g.plane], device)
     return g
