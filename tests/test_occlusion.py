@@ -181,3 +181,24 @@ def test_fused_frame_equals_sh_buffer_path(deinterleave, lowpass):
     ra, rb = a.rgb.numpy(), b.rgb.numpy()
     assert np.abs(ra - rb).max() <= 1e-5 * max(1.0, ra.max())
     assert np.abs(a.occlusion.ao.numpy() - b.occlusion.ao.numpy()).max() < 1e-5
+
+
+@pytest.mark.parametrize("method", ["ssao", "sshao", "ssdo"])
+def test_frames_do_not_make_the_derived_gbuffer_channels(method):
+    """A frame reads the albedo through the triangle id: depth, albedo, coverage and the geometric
+    normal (resolve does not write them) are only made when someone asks, and then match resolve's."""
+    from warp_sshao.pipeline import render
+    from warp_sshao.scene import load_scene
+
+    scene = load_scene("figure1")
+    cam = scene.camera.with_size(48, 32)
+    r = render(scene, Settings(method=method, samples=8), cam, device="cpu", want_sh=False)
+    assert r.gbuffer._derived is None
+    g = r.gbuffer.numpy()
+    cov = g["prim_index"] >= 0
+    assert np.array_equal(g["coverage"] > 0, cov)
+    assert np.allclose(g["depth"][cov], -g["position"][cov][:, 2]) and np.all(g["depth"][~cov] == 0)
+    n = g["geo_normal"][cov]
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+    assert np.all(np.einsum("ij,ij->i", n, g["position"][cov]) <= 1e-6)  # faces the camera
+    assert np.all(np.einsum("ij,ij->i", n, g["sh_normal"][cov]) >= -1e-6)  # on the shading normal's side

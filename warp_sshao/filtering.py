@@ -167,8 +167,8 @@ def deinterleave_shade(lit: wp.array, gbuffer: GBuffer, radius: float) -> tuple[
     tmp = buffers.empty(lit.shape, lit.dtype, device)
     rgb = buffers.empty(lit.shape, wp.vec3, device)
     ao = buffers.empty(lit.shape, float, device)
-    launch_rows(BLUR_PASS[wp.vec4], gbuffer.shape, [lit, gbuffer.position, gbuffer.sh_normal, inv_tol, 1, _unit(lit.dtype), tmp],
-                device)
+    launch_rows(BLUR_PASS[wp.vec4], gbuffer.shape,
+                [lit, gbuffer.position, gbuffer.sh_normal, inv_tol, 1, _unit(lit.dtype), tmp], device)
     launch_rows(blur_shade_pass, gbuffer.shape, [tmp, gbuffer.position, gbuffer.sh_normal, gbuffer.prim_index,
                                                  gbuffer.face_albedo, inv_tol, rgb, ao], device)
     return rgb, ao

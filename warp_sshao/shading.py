@@ -9,14 +9,15 @@ import warp as wp
 from . import buffers
 from .occlusion.common import K0_INV, light_vectors, zonal_vec4
 from .parallel import ensure_loaded, launch_rows
-from .raster import GBuffer
+from .raster import GBuffer, pixel_albedo
 from .sh import clamped_cosine_zonal, sh_dot, sh_zonal_rotate, vec16
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
 
 
 @wp.kernel
-def shade_sh_transfer(row0: int, sht: wp.array2d(dtype=vec16), gb_albedo: wp.array2d(dtype=wp.vec3),
+def shade_sh_transfer(row0: int, sht: wp.array2d(dtype=vec16), gb_prim: wp.array2d(dtype=wp.int32),
+                      face_albedo: wp.array(dtype=wp.vec3),
                       light: wp.array(dtype=wp.vec3), nb: int, out_rgb: wp.array2d(dtype=wp.vec3),
                       out_ao: wp.array2d(dtype=float)):
     r, col = wp.tid()
@@ -27,24 +28,27 @@ def shade_sh_transfer(row0: int, sht: wp.array2d(dtype=vec16), gb_albedo: wp.arr
     e = wp.vec3(0.0)
     for k in range(nb):
         e += t[k] * light[k]
-    out_rgb[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(e, wp.vec3(0.0)))
+    out_rgb[row, col] = wp.cw_mul(pixel_albedo(gb_prim[row, col], face_albedo), wp.max(e, wp.vec3(0.0)))
     out_ao[row, col] = wp.clamp(t[0] * K0_INV, 0.0, 1.0)  # ao = shT_0 / Y0 (CONVENTIONS.md)
 
 
 @wp.kernel
-def shade_lit(row0: int, lit: wp.array2d(dtype=wp.vec4), gb_albedo: wp.array2d(dtype=wp.vec3),
+def shade_lit(row0: int, lit: wp.array2d(dtype=wp.vec4), gb_prim: wp.array2d(dtype=wp.int32),
+              face_albedo: wp.array(dtype=wp.vec3),
               out_rgb: wp.array2d(dtype=wp.vec3), out_ao: wp.array2d(dtype=float)):
     # (filtered shT . L, filtered shT_0 / Y0) from the fused SSSHO kernel: the same clamps as shade_sh_transfer
     r, col = wp.tid()
     row = row0 + r
     v = lit[row, col]
-    out_rgb[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(wp.vec3(v[0], v[1], v[2]), wp.vec3(0.0)))
+    albedo = pixel_albedo(gb_prim[row, col], face_albedo)
+    out_rgb[row, col] = wp.cw_mul(albedo, wp.max(wp.vec3(v[0], v[1], v[2]), wp.vec3(0.0)))
     out_ao[row, col] = wp.clamp(v[3], 0.0, 1.0)
 
 
 @wp.kernel
 def shade_ao(row0: int, ao: wp.array2d(dtype=float), gb_position: wp.array2d(dtype=wp.vec3),
-             gb_normal: wp.array2d(dtype=wp.vec3), gb_albedo: wp.array2d(dtype=wp.vec3),
+             gb_normal: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
+             face_albedo: wp.array(dtype=wp.vec3),
              light: wp.array(dtype=vec16), open_t: wp.vec4, bands: int, out_rgb: wp.array2d(dtype=wp.vec3)):
     r, col = wp.tid()
     row = row0 + r
@@ -54,7 +58,7 @@ def shade_ao(row0: int, ao: wp.array2d(dtype=float), gb_position: wp.array2d(dty
     t = sh_zonal_rotate(open_t, gb_normal[row, col], bands)
     nb = bands * bands
     e = wp.vec3(sh_dot(t, light[0], nb), sh_dot(t, light[1], nb), sh_dot(t, light[2], nb))
-    out_rgb[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(e, wp.vec3(0.0)) * ao[row, col])
+    out_rgb[row, col] = wp.cw_mul(pixel_albedo(gb_prim[row, col], face_albedo), wp.max(e, wp.vec3(0.0)) * ao[row, col])
 
 
 @wp.kernel
@@ -78,7 +82,8 @@ def shade_transfer(sht: wp.array, gbuffer: GBuffer, light_sh: np.ndarray, bands:
     out = buffers.empty(gbuffer.shape, wp.vec3, device)
     ao = buffers.empty(gbuffer.shape, float, device)
     light = wp.array(np.ascontiguousarray(light_sh, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
-    launch_rows(shade_sh_transfer, gbuffer.shape, [sht, gbuffer.albedo, light, bands * bands, out, ao], device)
+    launch_rows(shade_sh_transfer, gbuffer.shape,
+                [sht, gbuffer.prim_index, gbuffer.face_albedo, light, bands * bands, out, ao], device)
     return out, ao
 
 
@@ -88,7 +93,7 @@ def shade_fused(lit: wp.array, gbuffer: GBuffer) -> tuple[wp.array, wp.array]:
     ensure_loaded(__name__, device)
     out = buffers.empty(gbuffer.shape, wp.vec3, device)
     ao = buffers.empty(gbuffer.shape, float, device)
-    launch_rows(shade_lit, gbuffer.shape, [lit, gbuffer.albedo, out, ao], device)
+    launch_rows(shade_lit, gbuffer.shape, [lit, gbuffer.prim_index, gbuffer.face_albedo, out, ao], device)
     return out, ao
 
 
@@ -96,8 +101,9 @@ def shade_ambient_occlusion(ao: wp.array, gbuffer: GBuffer, light_sh: np.ndarray
     device = ao.device
     ensure_loaded(__name__, device)
     out = buffers.empty(gbuffer.shape, wp.vec3, device)
-    launch_rows(shade_ao, gbuffer.shape, [ao, gbuffer.position, gbuffer.sh_normal, gbuffer.albedo,
-                                          light_vectors(light_sh, device), zonal_vec4(clamped_cosine_zonal(bands)),
+    launch_rows(shade_ao, gbuffer.shape, [ao, gbuffer.position, gbuffer.sh_normal, gbuffer.prim_index,
+                                          gbuffer.face_albedo, light_vectors(light_sh, device),
+                                          zonal_vec4(clamped_cosine_zonal(bands)),
                                           bands, out], device)
     return out
 

@@ -14,7 +14,7 @@ import warp as wp
 
 from .. import buffers
 from ..parallel import SIMD_OPTIONS, ensure_loaded, launch_rows
-from ..raster import GBuffer
+from ..raster import GBuffer, pixel_albedo
 from ..sampling import tangent_frame
 from ..settings import Settings
 from ..sh import sh_basis
@@ -31,7 +31,8 @@ def _make_sampler(bands: int):
 
     def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
                             planes: wp.array2d(dtype=float), gb_normal: wp.array2d(dtype=wp.vec3),
-                            gb_albedo: wp.array2d(dtype=wp.vec3), pattern: wp.array2d(dtype=float),
+                            gb_prim: wp.array2d(dtype=wp.int32), face_albedo: wp.array(dtype=wp.vec3),
+                            pattern: wp.array2d(dtype=float),
                             light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
                             out_radiance: wp.array2d(dtype=wp.vec3)):
         r, col = wp.tid()
@@ -63,7 +64,8 @@ def _make_sampler(bands: int):
                 acc_b += co * y[k] * lm[k, 2]
             i += 1
         out_ao[row, col] = wp.clamp(1.0 - occ, 0.0, 1.0)
-        out_radiance[row, col] = wp.cw_mul(gb_albedo[row, col], wp.max(wp.vec3(acc_r, acc_g, acc_b), wp.vec3(0.0)))
+        albedo = pixel_albedo(gb_prim[row, col], face_albedo)
+        out_radiance[row, col] = wp.cw_mul(albedo, wp.max(wp.vec3(acc_r, acc_g, acc_b), wp.vec3(0.0)))
 
     return wp.Kernel(sample_direct_light, key=f"sample_direct_light_{bands}", module=wp.get_module(__name__))
 
@@ -80,8 +82,8 @@ def ssdo(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
                           radiance=buffers.empty(gbuffer.shape, wp.vec3, device))
     t0 = time.perf_counter()
     launch_rows(SAMPLERS[settings.bands], gbuffer.shape,
-                [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal, gbuffer.albedo, pattern,
-                 light_matrix(frame.light_sh, device), res.ao, res.radiance], device)
+                [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal, gbuffer.prim_index, gbuffer.face_albedo,
+                 pattern, light_matrix(frame.light_sh, device), res.ao, res.radiance], device)
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res
