@@ -20,7 +20,8 @@ import warp as wp
 
 from . import buffers
 from .parallel import FMA_OPTIONS, ensure_loaded, launch_rows
-from .raster import GBuffer, pixel_albedo
+from .raster import GBuffer
+from .shading import exit_radiance
 from .sh import lowpass_factors, vec16
 
 wp.set_module_options(FMA_OPTIONS)
@@ -104,14 +105,12 @@ def blur_shade_pass(row0: int, lit: wp.array2d(dtype=wp.vec4), gb_position: wp.a
                     gb_normal: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
                     face_albedo: wp.array(dtype=wp.vec3), inv_tol: float, out_rgb: wp.array2d(dtype=wp.vec3),
                     out_ao: wp.array2d(dtype=float)):
-    # the vertical pass over (shT . L, ao) with shading (paper step 4) in the same kernel: the same
-    # clamps as shading.shade_lit, without writing and re-reading the filtered buffer; the albedo
-    # comes through the triangle id (GBuffer.albedo is only made when asked for)
+    # the vertical pass over (shT . L, ao) with shading (paper step 4) in the same kernel, as
+    # shading.shade_lit does it, without writing and re-reading the filtered buffer
     r, col = wp.tid()
     row = row0 + r
     v = blurred(lit, gb_position, gb_normal, inv_tol, 0, row, col)
-    albedo = pixel_albedo(gb_prim[row, col], face_albedo)
-    out_rgb[row, col] = wp.cw_mul(albedo, wp.max(wp.vec3(v[0], v[1], v[2]), wp.vec3(0.0)))
+    out_rgb[row, col] = exit_radiance(gb_prim[row, col], face_albedo, wp.vec3(v[0], v[1], v[2]))
     out_ao[row, col] = wp.clamp(v[3], 0.0, 1.0)
 
 

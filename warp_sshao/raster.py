@@ -410,9 +410,10 @@ def pixel_ray(p: RasterParams, row: int, col: int) -> wp.vec3:
 
 
 @wp.func(inline=True)
-def geometric_normal(a: wp.vec3, b: wp.vec3, c: wp.vec3, pos: wp.vec3) -> wp.vec3:
-    """Unit normal of triangle (a, b, c) (camera space), turned towards the camera at pos."""
-    ng = wp.normalize(wp.cross(b - a, c - a))
+def facing_normal(raw: wp.vec3, pos: wp.vec3) -> wp.vec3:
+    """The unit geometric normal from a triangle's edge cross product raw (camera space), turned
+    towards the camera at pos."""
+    ng = wp.normalize(raw)
     if wp.dot(ng, pos) > 0.0:
         ng = -ng
     return ng
@@ -466,12 +467,13 @@ def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64),
     w = 1.0 - u - v
     pos = d * t
 
-    ng = geometric_normal(a, b, c, pos)
+    raw = wp.cross(e1, e2)
+    ng = facing_normal(raw, pos)
     rot = wp.mat33(p.view[0, 0], p.view[0, 1], p.view[0, 2],
                    p.view[1, 0], p.view[1, 1], p.view[1, 2],
                    p.view[2, 0], p.view[2, 1], p.view[2, 2])
     ns = rot * (corner_normals[3 * tri] * w + corner_normals[3 * tri + 1] * u + corner_normals[3 * tri + 2] * v)
-    if wp.dot(ng, wp.cross(b - a, c - a)) < 0.0:  # ng was turned: the camera sees the back face,
+    if wp.dot(ng, raw) < 0.0:  # ng was turned: the camera sees the back face,
         ns = -ns  # and the shading normal turns with it
     ln = wp.length(ns)
     if ln > 1.0e-12:
@@ -508,7 +510,8 @@ def derive_attributes(row0: int, gb_position: wp.array2d(dtype=wp.vec3), gb_prim
     ng = wp.vec3(0.0)
     if covered:
         f = faces[prim]
-        ng = geometric_normal(cam_vertices[f[0]], cam_vertices[f[1]], cam_vertices[f[2]], pos)
+        a = cam_vertices[f[0]]
+        ng = facing_normal(wp.cross(cam_vertices[f[1]] - a, cam_vertices[f[2]] - a), pos)
     out_geo_normal[row, col] = ng
     out_depth[row, col] = wp.where(covered, -pos[2], 0.0)
     out_albedo[row, col] = pixel_albedo(prim, face_albedo)

@@ -15,6 +15,13 @@ from .sh import clamped_cosine_zonal, sh_dot, sh_zonal_rotate, vec16
 wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
 
 
+@wp.func(inline=True)
+def exit_radiance(prim: int, face_albedo: wp.array(dtype=wp.vec3), e: wp.vec3) -> wp.vec3:
+    """albedo * max(e, 0) per colour for the incident-light integral e (shT . L), the albedo read
+    through the pixel's triangle id."""
+    return wp.cw_mul(pixel_albedo(prim, face_albedo), wp.max(e, wp.vec3(0.0)))
+
+
 @wp.kernel
 def shade_sh_transfer(row0: int, sht: wp.array2d(dtype=vec16), gb_prim: wp.array2d(dtype=wp.int32),
                       face_albedo: wp.array(dtype=wp.vec3),
@@ -28,7 +35,7 @@ def shade_sh_transfer(row0: int, sht: wp.array2d(dtype=vec16), gb_prim: wp.array
     e = wp.vec3(0.0)
     for k in range(nb):
         e += t[k] * light[k]
-    out_rgb[row, col] = wp.cw_mul(pixel_albedo(gb_prim[row, col], face_albedo), wp.max(e, wp.vec3(0.0)))
+    out_rgb[row, col] = exit_radiance(gb_prim[row, col], face_albedo, e)
     out_ao[row, col] = wp.clamp(t[0] * K0_INV, 0.0, 1.0)  # ao = shT_0 / Y0 (CONVENTIONS.md)
 
 
@@ -40,8 +47,7 @@ def shade_lit(row0: int, lit: wp.array2d(dtype=wp.vec4), gb_prim: wp.array2d(dty
     r, col = wp.tid()
     row = row0 + r
     v = lit[row, col]
-    albedo = pixel_albedo(gb_prim[row, col], face_albedo)
-    out_rgb[row, col] = wp.cw_mul(albedo, wp.max(wp.vec3(v[0], v[1], v[2]), wp.vec3(0.0)))
+    out_rgb[row, col] = exit_radiance(gb_prim[row, col], face_albedo, wp.vec3(v[0], v[1], v[2]))
     out_ao[row, col] = wp.clamp(v[3], 0.0, 1.0)
 
 
