@@ -1,13 +1,14 @@
-"""Every kernel module compiles for CUDA (PTX for sm_90 through NVRTC), so the kernels that run on
-the CPU here are also valid CUDA, even on a machine without a GPU."""
+"""Every kernel module that runs on CUDA compiles for it (PTX for sm_90 through NVRTC), so the kernels
+tested on the CPU here are also valid CUDA, even on a machine without a GPU. The sample-loop kernels
+run on CUDA in their one-lane build (parallel.pixel_lanes), the module "<name>.lanes1"."""
 import importlib
 
 import pytest
 import warp as wp
 
 KERNEL_MODULES = ["warp_sshao.raster", "warp_sshao.filtering", "warp_sshao.shading", "warp_sshao.peers",
-                  "warp_sshao.occlusion.ssao", "warp_sshao.occlusion.sshao", "warp_sshao.occlusion.ssdo",
-                  "warp_sshao.occlusion.raytraced"]
+                  "warp_sshao.occlusion.ssao.lanes1", "warp_sshao.occlusion.sshao.lanes1",
+                  "warp_sshao.occlusion.ssdo.lanes1", "warp_sshao.occlusion.raytraced"]
 
 
 def _nvrtc_available() -> bool:
@@ -19,7 +20,7 @@ def _nvrtc_available() -> bool:
 @pytest.mark.skipif(not _nvrtc_available(), reason="this Warp build has no NVRTC to compile CUDA with")
 @pytest.mark.parametrize("name", KERNEL_MODULES)
 def test_kernel_module_compiles_for_cuda(name, tmp_path):
-    importlib.import_module(name)
+    importlib.import_module(name.removesuffix(".lanes1"))
     out = wp.compile_aot_module(name, arch=90, module_dir=tmp_path, use_ptx=True)
     assert out and all(p.exists() and p.stat().st_size > 0 for p in out)
     assert all(p.suffix == ".ptx" for p in out)

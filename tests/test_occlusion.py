@@ -8,7 +8,6 @@ from occ_util import CORNER_CAMERA, corner_scene, frame_for, gbuffer_for, plane_
 from warp_sshao import sh
 from warp_sshao.camera import Camera
 from warp_sshao.occlusion import METHODS
-from warp_sshao.occlusion.common import upload_pattern
 from warp_sshao.occlusion.sshao import sshao
 from warp_sshao.sampling import interleaved_pattern
 from warp_sshao.settings import Settings
@@ -81,10 +80,10 @@ def test_interleaved_sets_average_to_one_set_of_16N():
     settings = Settings(samples=n, bands=3, interleave=False)
     frame = frame_for(CORNER_CAMERA, 0.6, bands=3)
     pat = interleaved_pattern(n, seed=7)
-    per_set = [sshao(g, frame, settings, pattern=upload_pattern(pat[s:s + 1], "cpu")) for s in range(16)]
+    per_set = [sshao(g, frame, settings, pattern=pat[s:s + 1]) for s in range(16)]
     mean_v = np.mean([r.shV.numpy() for r in per_set], axis=0)
     mean_t = np.mean([r.shT.numpy() for r in per_set], axis=0)
-    union = sshao(g, frame, settings.with_(samples=16 * n), pattern=upload_pattern(pat.reshape(1, 16 * n, 4), "cpu"))
+    union = sshao(g, frame, settings.with_(samples=16 * n), pattern=pat.reshape(1, 16 * n, 4))
     cov = g.coverage.numpy() > 0
     # shV weights are uniform (2 pi / N): the mean of the sets *is* the union estimate
     assert np.abs(mean_v[cov] - union.shV.numpy()[cov]).max() < 1e-4
@@ -92,7 +91,7 @@ def test_interleaved_sets_average_to_one_set_of_16N():
     assert np.abs(mean_t[cov] - union.shT.numpy()[cov]).max() < 0.01
     # and the union agrees with an independent 4096-direction pattern (unbiased)
     ref = sshao(g, frame, settings.with_(samples=4096),
-                pattern=upload_pattern(interleaved_pattern(256, seed=99).reshape(1, 4096, 4), "cpu"))
+                pattern=interleaved_pattern(256, seed=99).reshape(1, 4096, 4))
     err = np.abs(union.ao.numpy()[cov] - ref.ao.numpy()[cov])
     assert err.mean() < 0.01 and err.max() < 0.08
 
@@ -142,8 +141,8 @@ def test_ssdo_open_plane_matches_sh_shading():
 
 @pytest.mark.parametrize("bands,range_check,samples", [(3, True, 8), (4, False, 8), (2, True, 8), (3, True, 5)])
 def test_warp_kernel_equals_numpy_twin(bands, range_check, samples):
-    """5 samples: the kernel's pattern sets are padded to 8 entries (common.SIMD_LANES) that must
-    count nowhere, in shV as in shT."""
+    """The kernel (8 pixel lanes on CPU, 64 pixels wide: 8 full lane groups) against the per-pixel
+    numpy twin; 5 samples, an odd count."""
     from warp_sshao.occlusion.sshao_numpy import sshao_numpy
     from occ_util import merge, quad_grid
 
@@ -202,3 +201,39 @@ def test_frames_do_not_make_the_derived_gbuffer_channels(method):
     assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
     assert np.all(np.einsum("ij,ij->i", n, g["position"][cov]) <= 1e-6)  # faces the camera
     assert np.all(np.einsum("ij,ij->i", n, g["sh_normal"][cov]) >= -1e-6)  # on the shading normal's side
+
+
+@pytest.mark.parametrize("method,bands,fused,interleave", [("ssao", 1, False, True), ("sshao", 3, True, True),
+                                                           ("sshao", 4, False, True), ("sshao", 2, False, False),
+                                                           ("ssdo", 3, False, True)])
+def test_pixel_lanes_equal_one_pixel_per_thread(monkeypatch, method, bands, fused, interleave):
+    """The CPU build shades 8 pixels per thread (parallel.CPU_LANES); the one-lane build is what CUDA
+    runs. Both on this CPU, on an image whose width (37) leaves a partial lane group and whose corner
+    is background, so that whole groups of empty pixels skip the sample loop: the same result."""
+    from warp_sshao import parallel
+    v, f = corner_scene()
+    cam = Camera(eye=(2.2, 1.8, 2.2), target=(0.6, 0.3, 0.6), fov_y_deg=60, width=37, height=23)
+    g, _ = gbuffer_for(v, f, cam)
+    cov = g.coverage.numpy() > 0
+    assert 0.1 < cov.mean() < 0.95
+    rng = np.random.default_rng(3)
+    light = rng.uniform(0.0, 1.0, (bands * bands, 3))
+    frame = frame_for(cam, 0.5, light_sh=light, bands=bands)
+    if fused:
+        frame.fused_light, frame.want_shv = light, False
+    s = Settings(samples=12, bands=bands, interleave=interleave)
+
+    def outputs():
+        res = METHODS[method](g, frame, s)
+        return {k: getattr(res, k).numpy() for k in ("ao", "shV", "shT", "radiance", "lit")
+                if getattr(res, k) is not None}
+
+    eight = outputs()
+    monkeypatch.setattr(parallel, "CPU_LANES", 1)
+    one = outputs()
+    assert eight.keys() == one.keys() and len(eight) >= 1
+    for k in eight:
+        assert eight[k].shape == one[k].shape
+        assert np.abs(eight[k] - one[k]).max() < 1e-5, k
+        assert np.all(eight[k][~cov] == 0.0), k
+    assert np.abs(next(iter(eight.values()))[cov]).max() > 0.0

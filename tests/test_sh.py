@@ -125,25 +125,31 @@ def test_warp_matches_numpy(bands):
 
 
 @wp.kernel
-def _monomial_sum_kernel(dirs: wp.array(dtype=wp.vec3), weights: wp.array(dtype=float), bands: int,
-                         out: wp.array(dtype=vec16)):
-    acc = vec16()
-    for i in range(dirs.shape[0]):
-        acc += sh.sh_monomials(dirs[i], bands) * weights[i]
-    out[0] = sh.sh_from_monomials(acc, bands)
+def _rotated_moment_kernel(frames: wp.array(dtype=wp.mat33), moments: wp.array(dtype=vec16), bands: int,
+                           out: wp.array(dtype=vec16)):
+    i = wp.tid()
+    out[i] = sh.sh_from_monomials(sh.rotated_monomials(frames[i], moments[i], bands), bands)
 
 
 @pytest.mark.parametrize("bands", [1, 2, 3, 4])
-def test_monomial_sums_equal_basis_sums(bands):
-    """What the SSSHO loop accumulates (constants applied after the sum) is the weighted basis sum."""
+def test_rotated_tangent_moments_equal_basis_sums(bands):
+    """What SSSHO accumulates (weighted tangent-frame moments, rotated once per pixel, constants
+    applied after the sum) is the weighted basis sum of the rotated directions, for any frame."""
+    from warp_sshao.sampling import tangent_frame_np
     d = random_dirs(200, 11)
     w = np.random.default_rng(12).uniform(-1.0, 1.0, len(d))
-    out = wp.zeros(1, dtype=vec16)
-    wp.launch(_monomial_sum_kernel, dim=1, inputs=[wp.array(d, dtype=wp.vec3), wp.array(w, dtype=float), bands, out])
+    normals = random_dirs(5, 13)
+    frames = tangent_frame_np(normals)  # (5, 3, 3), columns t, b, n
     k = bands * bands
-    ref = (sh.sh_basis_np(d, bands) * w[:, None]).sum(0)
-    np.testing.assert_allclose(out.numpy()[0, :k], ref, atol=2e-5)
-    assert np.all(out.numpy()[0, k:] == 0.0)
+    m = np.zeros((5, 16))
+    m[:, :k] = (sh.tangent_moments_np(d, bands) * w[:, None]).sum(0)
+    out = wp.zeros(5, dtype=vec16)
+    wp.launch(_rotated_moment_kernel, dim=5, inputs=[wp.array(frames, dtype=wp.mat33), wp.array(m, dtype=vec16),
+                                                     bands, out])
+    for f, got in zip(frames, out.numpy()):
+        ref = (sh.sh_basis_np(d @ f.T, bands) * w[:, None]).sum(0)
+        np.testing.assert_allclose(got[:k], ref, atol=2e-5)
+        assert np.all(got[k:] == 0.0)
 
 
 # --- project / eval -----------------------------------------------------------------------------

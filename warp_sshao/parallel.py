@@ -105,12 +105,32 @@ def ensure_loaded(module_name: str, device) -> None:
         _LOADED.add(key)
 
 
-def launch_rows(kernel, shape: tuple[int, int], inputs: list, device) -> None:
+# Pixels per kernel thread of the sample-loop kernels on CPU ("pixel lanes", occlusion.common): one
+# AVX register of float32 (figure1 1280x720, 16 samples: SSAO kernel 32 -> 23 ms, SSSHO 49 -> 29 ms
+# against 8 samples per SIMD instruction). On CUDA a thread shades one pixel.
+CPU_LANES = 8
+
+
+def pixel_lanes(device) -> int:
+    return CPU_LANES if wp.get_device(device).is_cpu else 1
+
+
+def lane_module(name: str, lanes: int, options: dict) -> str:
+    """The Warp module of module `name`'s kernels built for `lanes` pixel lanes, with `options`: one
+    module per lane count, so that a device compiles only the variant it runs."""
+    module = f"{name}.lanes{lanes}"
+    wp.set_module_options(options, module=module)
+    return module
+
+
+def launch_rows(kernel, shape: tuple[int, int], inputs: list, device, lanes: int = 1) -> None:
     """Launch a 2D per-pixel kernel whose first argument is `row0`, one tile of rows per worker.
-    Kernels index their full-size outputs with ``row0 + row`` (``row, col = wp.tid()``)."""
+    Kernels index their full-size outputs with ``row0 + row`` (``row, col = wp.tid()``); with `lanes`
+    > 1 each thread shades `lanes` consecutive pixels from column ``col * lanes``."""
     height, width = shape
+    ensure_loaded(kernel.module.name, device)
 
     def work(_k: int, r0: int, r1: int) -> None:
-        wp.launch(kernel, dim=(r1 - r0, width), inputs=[r0, *inputs], device=device)
+        wp.launch(kernel, dim=(r1 - r0, -(-width // lanes)), inputs=[r0, *inputs], device=device)
 
     run_tiles(work, height, device, per_thread=ROW_TILES_PER_THREAD)

@@ -95,43 +95,72 @@ def sh_basis(d: wp.vec3, bands: int) -> vec16:
 
 
 @wp.func(inline=True)
-def sh_monomials(d: wp.vec3, bands: int) -> vec16:
-    """The polynomials of ``sh_basis`` without their constants: a sum of sh_basis(d_i) over many
-    directions is ``sh_from_monomials`` of the sum of sh_monomials(d_i), and a sample loop that
-    accumulates these pays 1-2 operations per coefficient instead of 2-4."""
-    x = d[0]
-    y = d[1]
-    z = d[2]
+def rotated_monomials(f: wp.mat33, t: vec16, bands: int) -> vec16:
+    """Monomial sums (``sh_from_monomials``) of directions w = f w_t from the sums t of their
+    tangent-frame moments (``tangent_moments_np`` order), for the orthonormal frame f (columns t, b, n).
+    Moments of degree d rotate as tensors of order d: m' = f m, S' = f S f^T, T'_abc = f_ai f_bj f_ck T_ijk;
+    the moments with a z^2 factor follow from x^2 + y^2 + z^2 = 1."""
+    c0 = wp.vec3(f[0, 0], f[1, 0], f[2, 0])
+    c1 = wp.vec3(f[0, 1], f[1, 1], f[2, 1])
+    c2 = wp.vec3(f[0, 2], f[1, 2], f[2, 2])
     r = vec16()
-    r[0] = 1.0
+    r[0] = t[0]
     if bands > 1:
-        r[1] = y
-        r[2] = z
-        r[3] = x
+        m = c0 * t[1] + c1 * t[2] + c2 * t[3]
+        r[1] = m[1]
+        r[2] = m[2]
+        r[3] = m[0]
     if bands > 2:
-        xx = x * x
-        yy = y * y
-        r[4] = x * y
-        r[5] = y * z
-        r[6] = z * z
-        r[7] = x * z
-        r[8] = xx - yy
+        zz = t[0] - t[4] - t[7]
+        # a_i = sum_j S_ij c_j, then S'_ab = sum_i c_i[a] a_i[b]
+        a0 = c0 * t[4] + c1 * t[5] + c2 * t[6]
+        a1 = c0 * t[5] + c1 * t[7] + c2 * t[8]
+        a2 = c0 * t[6] + c1 * t[8] + c2 * zz
+        s = wp.outer(c0, a0) + wp.outer(c1, a1) + wp.outer(c2, a2)
+        r[4] = s[0, 1]
+        r[5] = s[1, 2]
+        r[6] = s[2, 2]
+        r[7] = s[0, 2]
+        r[8] = s[0, 0] - s[1, 1]
     if bands > 3:
-        z2 = z * z
-        r[9] = y * (3.0 * x * x - y * y)
-        r[10] = x * y * z
-        r[11] = y * z2
-        r[12] = z * z2
-        r[13] = x * z2
-        r[14] = z * (x * x - y * y)
-        r[15] = x * (x * x - 3.0 * y * y)
+        xzz = t[1] - t[9] - t[11]
+        yzz = t[2] - t[10] - t[12]
+        zzz = t[3] - t[13] - t[15]
+        # u_ij = sum_k T_ijk c_k, v_i = sum_j outer(c_j, u_ij), T'_abc = sum_i c_i[a] v_i[b, c]
+        u00 = c0 * t[9] + c1 * t[10] + c2 * t[13]
+        u01 = c0 * t[10] + c1 * t[11] + c2 * t[14]
+        u02 = c0 * t[13] + c1 * t[14] + c2 * xzz
+        u11 = c0 * t[11] + c1 * t[12] + c2 * t[15]
+        u12 = c0 * t[14] + c1 * t[15] + c2 * yzz
+        u22 = c0 * xzz + c1 * yzz + c2 * zzz
+        v0 = wp.outer(c0, u00) + wp.outer(c1, u01) + wp.outer(c2, u02)
+        v1 = wp.outer(c0, u01) + wp.outer(c1, u11) + wp.outer(c2, u12)
+        v2 = wp.outer(c0, u02) + wp.outer(c1, u12) + wp.outer(c2, u22)
+        w_xxx = c0[0] * v0[0, 0] + c1[0] * v1[0, 0] + c2[0] * v2[0, 0]
+        w_xxy = c0[0] * v0[0, 1] + c1[0] * v1[0, 1] + c2[0] * v2[0, 1]
+        w_xxz = c0[0] * v0[0, 2] + c1[0] * v1[0, 2] + c2[0] * v2[0, 2]
+        w_xyy = c0[0] * v0[1, 1] + c1[0] * v1[1, 1] + c2[0] * v2[1, 1]
+        w_xyz = c0[0] * v0[1, 2] + c1[0] * v1[1, 2] + c2[0] * v2[1, 2]
+        w_xzz = c0[0] * v0[2, 2] + c1[0] * v1[2, 2] + c2[0] * v2[2, 2]
+        w_yyy = c0[1] * v0[1, 1] + c1[1] * v1[1, 1] + c2[1] * v2[1, 1]
+        w_yyz = c0[1] * v0[1, 2] + c1[1] * v1[1, 2] + c2[1] * v2[1, 2]
+        w_yzz = c0[1] * v0[2, 2] + c1[1] * v1[2, 2] + c2[1] * v2[2, 2]
+        w_zzz = c0[2] * v0[2, 2] + c1[2] * v1[2, 2] + c2[2] * v2[2, 2]
+        r[9] = 3.0 * w_xxy - w_yyy
+        r[10] = w_xyz
+        r[11] = w_yzz
+        r[12] = w_zzz
+        r[13] = w_xzz
+        r[14] = w_xxz - w_yyz
+        r[15] = w_xxx - 3.0 * w_xyy
     return r
 
 
 @wp.func(inline=True)
 def sh_from_monomials(m: vec16, bands: int) -> vec16:
-    """SH coefficients from (sums of) ``sh_monomials``: the constants, and the lower-order terms of
-    Y6 = K6 (3z^2 - 1), Y11, Y12 and Y13 (m[0] counts the directions)."""
+    """SH coefficients from sums m of the basis polynomials without their constants, in the order
+    1, y, z, x, xy, yz, z^2, xz, x^2-y^2, y(3x^2-y^2), xyz, yz^2, z^3, xz^2, z(x^2-y^2), x(x^2-3y^2): the
+    constants, and the lower-order terms of Y6 = K6 (3z^2 - 1), Y11, Y12 and Y13 (m[0] sums the weights)."""
     r = vec16()
     r[0] = K0 * m[0]
     if bands > 1:
@@ -218,6 +247,18 @@ def sh_basis_np(dirs, bands: int) -> np.ndarray:
             _K9 * x * (x * x - 3 * y * y),
         ]
     return np.stack(cols, axis=1)
+
+
+def tangent_moments_np(dirs, bands: int) -> np.ndarray:
+    """(N, bands^2) float64 moments of directions dirs (N, 3) for ``rotated_monomials``: 1; x, y, z;
+    xx, xy, xz, yy, yz; xxx, xxy, xyy, yyy, xxz, xyz, yyz. Those with a z^2 factor are left out: on
+    the unit sphere x^2 + y^2 + z^2 = 1 determines them, which leaves exactly bands^2 of them."""
+    bands = _check_bands(bands)
+    d = np.asarray(dirs, np.float64).reshape(-1, 3)
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    cols = [np.ones_like(x), x, y, z, x * x, x * y, x * z, y * y, y * z,
+            x * x * x, x * x * y, x * y * y, y * y * y, x * x * z, x * y * z, y * y * z]
+    return np.stack(cols[: bands * bands], axis=1)
 
 
 def sh_project_np(values, dirs, weights, bands: int) -> np.ndarray:

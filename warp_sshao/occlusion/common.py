@@ -9,19 +9,26 @@ H(n) and C(n) are the exact projections of the open hemisphere and of the clampe
 rotated to n (zonal harmonics). Writing the estimate as "open minus occluded" (a control variate) is
 exact for unoccluded pixels, and the normalised weights c_i make ao = shT_0 / Y0 = 1 - sum c_i lie
 in [0, 1] for any N.
+
+Pixel lanes (CPU): a kernel thread shades ``lanes`` consecutive pixels of a row, sample loop outside,
+lanes inside, so that clang's loop vectorizer runs the lanes (not the samples) in SIMD registers, as a
+GPU's SIMT does, and every per-pixel sum stays in a register of its own: no horizontal reductions. On
+CUDA ``lanes`` is 1. ``lane_state`` loads a lane group's points and frames; ``pattern_table`` lays each
+method's per-sample rows out so that sample i of all lanes is one contiguous load.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import warp as wp
 
 from ..camera import Camera
-from ..sampling import interleaved_pattern
+from ..sampling import PATTERN_SETS, interleaved_pattern, tangent_frame
 from ..settings import Settings
-from ..sh import clamped_cosine_zonal, hemisphere_zonal, vec16
+from ..sh import vec16
 
 wp.set_module_options({"enable_backward": False})  # funcs and structs only: they compile into the callers' modules
 
@@ -47,12 +54,10 @@ class OcclusionParams:
     bias: float
     range_check: int
     samples: int
-    stride: int  # pattern entries per set: samples padded to a multiple of SIMD_LANES
+    phases: int  # column phases of the pattern table (``pattern_table``)
     bands: int
-    interleave: int
-    two_pi_over_n: float
-    open_v: wp.vec4  # zonal coefficients of the open hemisphere
-    open_t: wp.vec4  # zonal coefficients of the clamped cosine / pi
+    open_v: vec16  # tangent-frame moments (``tangent_moments_np``) of the open hemisphere
+    open_t: vec16  # and of the clamped cosine / pi
 
 
 @dataclass
@@ -68,7 +73,7 @@ class Frame:
     scene_extent: float | None = None  # bounding-box diagonal: the sample distance when R is infinite
     want_shv: bool = True  # shading needs only shT; shV is for outputs (EXR, bent normal, inspection)
     # (bands^2, 3) camera-space lighting SH with the low-pass folded in: SSSHO then shades in its
-    # sampling kernel and returns `lit` instead of shT (for frames whose SH buffers nobody reads)
+    # sampling kernel and returns `lit` instead of ao, shT and shV (frames whose SH buffers nobody reads)
     fused_light: np.ndarray | None = None
 
 
@@ -76,12 +81,12 @@ class Frame:
 class OcclusionResult:
     """Per-pixel outputs, (height, width) Warp arrays, camera space, 0 on empty pixels.
 
-    ao        float32  ambient occlusion in [0, 1] (1 = open)
+    ao        float32  ambient occlusion in [0, 1] (1 = open); None from SSSHO with ``Frame.fused_light``
     shV, shT  vec16    SH of V and of the transfer T = V max(0, n.w)/pi; entries >= bands^2 are 0
     radiance  vec3     set by methods that shade per sample (ssdo, reference); else None
     lit       vec4     SSSHO with ``Frame.fused_light``: (shT . L as RGB, shT_0 / Y0), unclamped; else None
     """
-    ao: wp.array
+    ao: wp.array | None
     bands: int
     shV: wp.array | None = None
     shT: wp.array | None = None
@@ -90,13 +95,29 @@ class OcclusionResult:
     timings: dict = field(default_factory=dict)
 
 
+# Moments of the open terms H and C in the tangent frame, (1, x, y, z, xx, xy, xz, yy, yz, xxx, xxy,
+# xyy, yyy, xxz, xyz, yyz) as in ``tangent_moments_np``: the integrals over the upper hemisphere
+# of w^a times 1 (H) or times cos(theta)/pi (C). int z^k dw = 2 pi/(k+1); x^2 and y^2 share what z^2
+# leaves. The SH of degree < L depend only on the moments of degree < L, so these give H(n) and C(n)
+# exactly, as the zonal projections would.
+OPEN_V_MOMENTS = np.array([2 * math.pi, 0, 0, math.pi, 2 * math.pi / 3, 0, 0, 2 * math.pi / 3, 0,
+                           0, 0, 0, 0, math.pi / 4, 0, math.pi / 4])
+OPEN_T_MOMENTS = np.array([1.0, 0, 0, 2 / 3, 1 / 4, 0, 0, 1 / 4, 0, 0, 0, 0, 0, 2 / 15, 0, 2 / 15])
+
+
 def zonal_vec4(z: np.ndarray) -> wp.vec4:
     out = np.zeros(4, np.float32)
     out[: len(z)] = z
     return wp.vec4(*out)
 
 
-def derive_params(settings: Settings, frame: Frame) -> OcclusionParams:
+def moments_vec16(m: np.ndarray, bands: int) -> vec16:
+    out = np.zeros(16, np.float32)
+    out[: bands * bands] = m[: bands * bands]
+    return vec16(*out)
+
+
+def derive_params(settings: Settings, frame: Frame, lanes: int = 1) -> OcclusionParams:
     cam = frame.camera
     p = OcclusionParams()
     p.width, p.height = cam.width, cam.height
@@ -115,57 +136,79 @@ def derive_params(settings: Settings, frame: Frame) -> OcclusionParams:
     p.bias = DEPTH_BIAS * (p.radius if math.isfinite(r) else 0.1 * p.radius)
     p.range_check = int(settings.range_check and math.isfinite(r))
     p.samples = settings.samples
-    p.stride = padded_samples(settings.samples)
+    p.phases = pattern_phases(lanes)
     p.bands = settings.bands
-    p.interleave = int(settings.interleave)
-    p.two_pi_over_n = 2.0 * math.pi / settings.samples
-    p.open_v = zonal_vec4(hemisphere_zonal(settings.bands))
-    p.open_t = zonal_vec4(clamped_cosine_zonal(settings.bands))
+    p.open_v = moments_vec16(OPEN_V_MOMENTS, settings.bands)
+    p.open_t = moments_vec16(OPEN_T_MOMENTS, settings.bands)
     return p
 
 
 _PATTERN_CACHE: dict = {}
 
-# Each set of the pattern table is padded to a multiple of this many entries with samples at
-# distance 0 and weight 0: the point x itself, which lies on its own depth plane and is never
-# occluded (the bias), so they count nowhere. A sample loop then never leaves a scalar remainder
-# (figure1 1280x720, 12 samples: SSSHO kernel 78 -> 54 ms).
-SIMD_LANES = 8
+
+def seeded_pattern(settings: Settings) -> np.ndarray:
+    """The seeded 4x4 interleaved pattern (sampling.interleaved_pattern), (16, N, 4), with the
+    settings' distance mode ("sphere": every sample at distance R)."""
+    pat = interleaved_pattern(settings.samples, settings.seed)
+    if settings.distances == "sphere":
+        pat[..., 3] = 1.0
+    return pat
 
 
-def padded_samples(samples: int) -> int:
-    return -(-int(samples) // SIMD_LANES) * SIMD_LANES
-
-
-# Rows of the pattern table (``upload_pattern``): tangent-space direction, distance fraction of R, and
-# the cosine weight c_i normalised per set. Structure of arrays, so that the CPU sample loops load
-# plain floats and run in SIMD lanes.
-PAT_X, PAT_Y, PAT_Z, PAT_R, PAT_C = 0, 1, 2, 3, 4
-
-
-def pattern_arrays(samples: int, seed: int, device, distances: str = "volume") -> wp.array:
-    """The seeded 4x4 interleaved pattern on the device (``upload_pattern``), cached per
-    (N, seed, distances, device)."""
-    key = (samples, seed, distances, str(wp.get_device(device)))
-    if key not in _PATTERN_CACHE:
-        pat = interleaved_pattern(samples, seed)
-        if distances == "sphere":
-            pat[..., 3] = 1.0
-        _PATTERN_CACHE[key] = upload_pattern(pat, device)
-    return _PATTERN_CACHE[key]
-
-
-def upload_pattern(pattern: np.ndarray, device) -> wp.array:
-    """(S, N, 4) pattern (direction xyz, distance fraction) -> (5, S * Np) float32 device table with
-    rows PAT_X..PAT_C; sample i of set s is column s * Np + i, Np = padded_samples(N)."""
+def sample_rows(pattern: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-sample quantities of a pattern (S, N, 4), each (S, N) float64: the offset of the sample point
+    from x in units of R in the tangent frame ("ox", "oy", "oz": direction times distance fraction), the
+    unit direction ("dx", "dy", "dz"), and the cosine weight c_i normalised per set ("c")."""
     pat = np.asarray(pattern, np.float64)
-    sets, n = pat.shape[:2]
     cos = pat[..., 2]
-    table = np.zeros((5, sets, padded_samples(n)), np.float32)
-    table[PAT_Z, :, n:] = 1.0  # padding: direction +n, distance 0, weight 0
-    table[:4, :, :n] = np.moveaxis(pat, 2, 0)
-    table[PAT_C, :, :n] = cos / cos.sum(axis=1, keepdims=True)
-    return wp.array(table.reshape(5, -1), dtype=float, device=device)
+    rows = {"dx": pat[..., 0], "dy": pat[..., 1], "dz": pat[..., 2], "c": cos / cos.sum(axis=1, keepdims=True)}
+    rows.update({"o" + a: rows["d" + a] * pat[..., 3] for a in "xyz"})
+    return rows
+
+
+def pattern_phases(lanes: int) -> int:
+    """Column phases of the 4x4 pattern that a lane group can start on: 1 when ``lanes`` is a multiple
+    of 4 (every group starts on column phase 0), else 4."""
+    return 1 if lanes % 4 == 0 else 4
+
+
+def pattern_table(rows: np.ndarray, interleave: bool, lanes: int, device) -> wp.array:
+    """(R, S, N) per-sample rows of S pattern sets -> (4 * phases, N) device array of mat(R, lanes).
+    Entry [q, i], column j holds sample i of the set that lane j of a group on table row q
+    (``pattern_row``) uses: set (row % 4) * 4 + (col % 4) with col = group start + j, or set 0 without
+    interleave. S is 16 (interleaved) or 1 (one set for every pixel)."""
+    rows = np.asarray(rows, np.float64)
+    n_rows, sets, n = rows.shape
+    if interleave and sets != PATTERN_SETS:
+        raise ValueError(f"an interleaved pattern has {PATTERN_SETS} sets, got {sets}")
+    phases = pattern_phases(lanes)
+    table = np.zeros((4 * phases, n, n_rows, lanes), np.float32)
+    for q in range(4 * phases):  # small tables: at most 16 x lanes set assignments
+        rs, ph = divmod(q, phases)
+        for j in range(lanes):
+            s = rs * 4 + (ph + j) % 4 if interleave else 0
+            table[q, :, :, j] = rows[:, s, :].T
+    dtype = wp.types.matrix(shape=(n_rows, lanes), dtype=wp.float32)
+    return wp.array(table, dtype=dtype, device=device)
+
+
+def cached_table(key: tuple, settings: Settings, lanes: int, device, make_rows) -> wp.array:
+    """``pattern_table`` of make_rows(seeded_pattern(settings)), cached per method key, pattern
+    settings, lane count and device."""
+    full = (key, settings.samples, settings.seed, settings.distances, bool(settings.interleave), lanes,
+            str(wp.get_device(device)))
+    if full not in _PATTERN_CACHE:
+        _PATTERN_CACHE[full] = pattern_table(make_rows(seeded_pattern(settings)), settings.interleave, lanes, device)
+    return _PATTERN_CACHE[full]
+
+
+# Rows of ``LaneState``: the points x, the range check's bound, and the tangent frames (row-major).
+LX, LY, LZ, LNEAR, LF = 0, 1, 2, 3, 4
+LANE_ROWS = 13
+
+
+def lane_state_type(lanes: int):
+    return wp.types.matrix(shape=(LANE_ROWS, lanes), dtype=wp.float32)
 
 
 def light_vectors(light_sh: np.ndarray, device) -> wp.array:
@@ -187,10 +230,51 @@ def light_matrix(light_sh: np.ndarray, device) -> wp.array:
 
 
 @wp.func(inline=True)
-def pattern_set(p: OcclusionParams, row: int, col: int) -> int:
-    if p.interleave != 0:
-        return (row % 4) * 4 + (col % 4)
-    return 0
+def near_limit(p: OcclusionParams, x: wp.vec3) -> float:
+    """The range check's bound for shaded point x (``sample_occluded``)."""
+    return wp.where(p.range_check != 0, -x[2] - p.radius, -1.0)
+
+
+@wp.func(inline=True)
+def pattern_row(p: OcclusionParams, row: int, c0: int) -> int:
+    """Row of the pattern table (``pattern_table``) for the lane group of `row` starting at column c0."""
+    return (row % 4) * p.phases + c0 % p.phases
+
+
+@wp.func(inline=True)
+def lane_state(p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
+               row: int, c0: int, lanes: int, state: Any):
+    """`state` (a ``lane_state_type``) filled for the pixels c0 .. c0 + lanes - 1 of `row`; lanes past
+    the image's edge repeat its last pixel (their results are never stored). Kernels read the state
+    in place (``st[LX, j]``): passed to a function inside the lane loop, the whole matrix would be
+    copied per call, which keeps that loop out of SIMD lanes (SSAO kernel 18 -> 119 ms)."""
+    s = state
+    j = int(0)
+    while j < lanes:
+        col = wp.min(c0 + j, p.width - 1)
+        x = gb_position[row, col]
+        f = tangent_frame(gb_normal[row, col])
+        s[LX, j] = x[0]
+        s[LY, j] = x[1]
+        s[LZ, j] = x[2]
+        s[LNEAR, j] = near_limit(p, x)
+        for a in range(3):
+            for b in range(3):
+                s[LF + 3 * a + b, j] = f[a, b]
+        j += 1
+    return s
+
+
+@wp.func(inline=True)
+def lane_samples(p: OcclusionParams, state: Any, lanes: int) -> int:
+    """The sample count for a lane group: 0 when none of its pixels is covered (empty pixels have
+    z >= 0), so that a group of background pixels skips the sample loop."""
+    covered = int(0)
+    j = int(0)
+    while j < lanes:
+        covered += wp.where(state[LZ, j] < 0.0, 1, 0)
+        j += 1
+    return wp.where(covered > 0, p.samples, 0)
 
 
 @wp.func(inline=True)
@@ -227,11 +311,6 @@ def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=float), s: wp.v
     hit = on_screen and inv0 > 0.0 and inv * (ds - p.bias) > 1.0 and inv * near_limit <= 1.0
     return wp.where(hit, 1.0, 0.0)
 
-
-@wp.func(inline=True)
-def near_limit(p: OcclusionParams, x: wp.vec3) -> float:
-    """The range check's bound for shaded point x (``sample_occluded``)."""
-    return wp.where(p.range_check != 0, -x[2] - p.radius, -1.0)
 
 
 K0_INV = wp.constant(1.0 / (0.5 * math.sqrt(1.0 / math.pi)))  # 1 / Y0: ao = shT_0 / Y0

@@ -1,52 +1,77 @@
 """SSAO baseline: the same samples, pattern, radius and occlusion test as SSSHO, accumulated into a
 scalar: ao = 1 - sum_{occluded i} c_i (the SSSHO estimator's band 0)."""
-from __future__ import annotations
 
 import time
 
+import numpy as np
 import warp as wp
 
 from .. import buffers
-from ..parallel import SIMD_OPTIONS, ensure_loaded, launch_rows
+from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ..raster import GBuffer
-from ..sampling import tangent_frame
 from ..settings import Settings
-from .common import (PAT_C, PAT_R, PAT_X, PAT_Y, PAT_Z, Frame, OcclusionParams, OcclusionResult, derive_params,
-                     near_limit, pattern_arrays, pattern_set, sample_occluded)
+from .common import (LF, LNEAR, LX, LY, LZ, Frame, OcclusionParams, OcclusionResult, cached_table, derive_params,
+                     lane_samples, lane_state, lane_state_type, pattern_row, sample_occluded, sample_rows)
 
-wp.set_module_options(SIMD_OPTIONS)
+OX, OY, OZ, C = 0, 1, 2, 3  # rows of the SSAO pattern table
 
 
-@wp.kernel
-def sample_ao(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=float),
-              gb_normal: wp.array2d(dtype=wp.vec3), pattern: wp.array2d(dtype=float), out_ao: wp.array2d(dtype=float)):
-    r, col = wp.tid()
-    row = row0 + r
-    x = gb_position[row, col]
-    if x[2] >= 0.0:
-        out_ao[row, col] = 0.0
-        return
-    frame = tangent_frame(gb_normal[row, col])
-    near = near_limit(p, x)
-    occ = float(0.0)
-    i = pattern_set(p, row, col) * p.stride
-    end = i + p.stride
-    while i < end:  # branch-free body over plain float loads: runs in SIMD lanes on CPU
-        w = frame * wp.vec3(pattern[PAT_X, i], pattern[PAT_Y, i], pattern[PAT_Z, i])
-        occ += pattern[PAT_C, i] * sample_occluded(p, planes, x + w * (pattern[PAT_R, i] * p.radius), near)
-        i += 1
-    out_ao[row, col] = wp.clamp(1.0 - occ, 0.0, 1.0)
+def ssao_rows(pattern: np.ndarray) -> np.ndarray:
+    r = sample_rows(pattern)
+    return np.stack([r["ox"], r["oy"], r["oz"], r["c"]])
+
+
+def _make_sampler(lanes: int):
+    """The SSAO kernel for `lanes` pixel lanes (``common``: one pixel per thread on CUDA)."""
+    Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
+    Pattern = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)
+    State = lane_state_type(lanes)
+
+    def sample_ao(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
+                  planes: wp.array2d(dtype=float), gb_normal: wp.array2d(dtype=wp.vec3),
+                  pattern: wp.array2d(dtype=Pattern), out_ao: wp.array2d(dtype=float)):
+        r, group = wp.tid()
+        row = row0 + r
+        c0 = group * wp.static(lanes)
+        st = lane_state(p, gb_position, gb_normal, row, c0, wp.static(lanes), State())
+        q = pattern_row(p, row, c0)
+        occ = Lanes()
+        n = lane_samples(p, st, wp.static(lanes))
+        i = int(0)
+        while i < n:
+            pt = pattern[q, i]
+            j = int(0)
+            while j < wp.static(lanes):  # across pixels: SIMD lanes on CPU
+                x = wp.vec3(st[LX, j], st[LY, j], st[LZ, j])
+                f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
+                             st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
+                s = x + f * (wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]) * p.radius)
+                occ[j] += pt[C, j] * sample_occluded(p, planes, s, st[LNEAR, j])
+                j += 1
+            i += 1
+        j = int(0)
+        while j < wp.static(lanes):
+            col = c0 + j
+            if col < p.width:
+                out_ao[row, col] = wp.where(st[LZ, j] < 0.0, wp.clamp(1.0 - occ[j], 0.0, 1.0), 0.0)
+            j += 1
+
+    module = lane_module(__name__, lanes, SIMD_OPTIONS)
+    return wp.Kernel(sample_ao, key=f"sample_ao_{lanes}", module=wp.get_module(module))
+
+
+SAMPLERS = {lanes: _make_sampler(lanes) for lanes in (CPU_LANES, 1)}
 
 
 def ssao(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
     device = gbuffer.device
-    ensure_loaded(__name__, device)
-    params = derive_params(settings, frame)
-    pattern = pattern_arrays(settings.samples, settings.seed, device, settings.distances)
+    lanes = pixel_lanes(device)
+    params = derive_params(settings, frame, lanes)
+    pattern = cached_table(("ssao",), settings, lanes, device, ssao_rows)
     res = OcclusionResult(ao=buffers.empty(gbuffer.shape, float, device), bands=1)
     t0 = time.perf_counter()
-    launch_rows(sample_ao, gbuffer.shape, [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal,
-                                           pattern, res.ao], device)
+    launch_rows(SAMPLERS[lanes], gbuffer.shape, [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal,
+                                                 pattern, res.ao], device, lanes)
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res

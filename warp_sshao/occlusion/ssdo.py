@@ -6,84 +6,102 @@ camera-space lighting SH that SSSHO shades with, so the two differ only in where
 SSDO lights every sample (3 SH dot products per sample) and can only blur the resulting radiance,
 while SSSHO keeps occlusion in SH, low-pass filters it, and lights once per pixel.
 """
-from __future__ import annotations
-
 import time
 
+import numpy as np
 import warp as wp
 
 from .. import buffers
-from ..parallel import SIMD_OPTIONS, ensure_loaded, launch_rows
+from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ..raster import GBuffer, pixel_albedo
-from ..sampling import tangent_frame
 from ..settings import Settings
 from ..sh import sh_basis
-from .common import (PAT_C, PAT_R, PAT_X, PAT_Y, PAT_Z, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     derive_params, light_matrix, near_limit, pattern_arrays, pattern_set, sample_occluded)
+from .common import (LF, LNEAR, LX, LY, LZ, Frame, LightMatrix, OcclusionParams, OcclusionResult, cached_table, derive_params,
+                     lane_samples, lane_state, lane_state_type, light_matrix,
+                     pattern_row, sample_occluded, sample_rows)
 
-wp.set_module_options(SIMD_OPTIONS)
+OX, OY, OZ, DX, DY, DZ, C = range(7)  # rows of the SSDO pattern table
 
 
-def _make_sampler(bands: int):
-    """The SSDO sampling kernel for one band count (the SH sums unroll at compile time, which keeps
-    the sample loop free of inner loops and in SIMD lanes on CPU)."""
+def ssdo_rows(pattern: np.ndarray) -> np.ndarray:
+    r = sample_rows(pattern)
+    return np.stack([r[k] for k in ("ox", "oy", "oz", "dx", "dy", "dz", "c")])
+
+
+def _make_sampler(lanes: int, bands: int):
+    """The SSDO sampling kernel for `lanes` pixel lanes and one band count (the SH sums unroll at
+    compile time, which keeps the lane loop free of inner loops and in SIMD lanes on CPU)."""
     nb = bands * bands
+    Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
+    Pattern = wp.types.matrix(shape=(7, lanes), dtype=wp.float32)
+    State = lane_state_type(lanes)
 
     def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
                             planes: wp.array2d(dtype=float), gb_normal: wp.array2d(dtype=wp.vec3),
                             gb_prim: wp.array2d(dtype=wp.int32), face_albedo: wp.array(dtype=wp.vec3),
-                            pattern: wp.array2d(dtype=float),
+                            pattern: wp.array2d(dtype=Pattern),
                             light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
                             out_radiance: wp.array2d(dtype=wp.vec3)):
-        r, col = wp.tid()
+        r, group = wp.tid()
         row = row0 + r
-        x = gb_position[row, col]
-        if x[2] >= 0.0:
-            out_ao[row, col] = 0.0
-            out_radiance[row, col] = wp.vec3(0.0)
-            return
-        frame = tangent_frame(gb_normal[row, col])
-        near = near_limit(p, x)
+        c0 = group * wp.static(lanes)
+        st = lane_state(p, gb_position, gb_normal, row, c0, wp.static(lanes), State())
+        q = pattern_row(p, row, c0)
         lm = light[0]
-        occ = float(0.0)
-        acc_r = float(0.0)
-        acc_g = float(0.0)
-        acc_b = float(0.0)
-        i = pattern_set(p, row, col) * p.stride
-        end = i + p.stride
-        while i < end:  # branch-free body over plain float loads: runs in SIMD lanes on CPU
-            w = frame * wp.vec3(pattern[PAT_X, i], pattern[PAT_Y, i], pattern[PAT_Z, i])
-            c = pattern[PAT_C, i]
-            h = sample_occluded(p, planes, x + w * (pattern[PAT_R, i] * p.radius), near)
-            occ += c * h
-            y = sh_basis(w, wp.static(bands))
-            co = c * (1.0 - h)  # open samples gather the light from their direction
-            for k in range(wp.static(nb)):
-                acc_r += co * y[k] * lm[k, 0]
-                acc_g += co * y[k] * lm[k, 1]
-                acc_b += co * y[k] * lm[k, 2]
+        occ = Lanes()
+        acc_r = Lanes()
+        acc_g = Lanes()
+        acc_b = Lanes()
+        n = lane_samples(p, st, wp.static(lanes))
+        i = int(0)
+        while i < n:
+            pt = pattern[q, i]
+            j = int(0)
+            while j < wp.static(lanes):  # across pixels: SIMD lanes on CPU
+                x = wp.vec3(st[LX, j], st[LY, j], st[LZ, j])
+                f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
+                             st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
+                s = x + f * (wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]) * p.radius)
+                h = sample_occluded(p, planes, s, st[LNEAR, j])
+                c = pt[C, j]
+                occ[j] += c * h
+                y = sh_basis(f * wp.vec3(pt[DX, j], pt[DY, j], pt[DZ, j]), wp.static(bands))
+                co = c * (1.0 - h)  # open samples gather the light from their direction
+                for k in range(wp.static(nb)):
+                    acc_r[j] += co * y[k] * lm[k, 0]
+                    acc_g[j] += co * y[k] * lm[k, 1]
+                    acc_b[j] += co * y[k] * lm[k, 2]
+                j += 1
             i += 1
-        out_ao[row, col] = wp.clamp(1.0 - occ, 0.0, 1.0)
-        albedo = pixel_albedo(gb_prim[row, col], face_albedo)
-        out_radiance[row, col] = wp.cw_mul(albedo, wp.max(wp.vec3(acc_r, acc_g, acc_b), wp.vec3(0.0)))
+        j = int(0)
+        while j < wp.static(lanes):
+            col = c0 + j
+            if col < p.width:
+                covered = st[LZ, j] < 0.0
+                out_ao[row, col] = wp.where(covered, wp.clamp(1.0 - occ[j], 0.0, 1.0), 0.0)
+                albedo = pixel_albedo(gb_prim[row, col], face_albedo)
+                e = wp.max(wp.vec3(acc_r[j], acc_g[j], acc_b[j]), wp.vec3(0.0))
+                out_radiance[row, col] = wp.where(covered, wp.cw_mul(albedo, e), wp.vec3(0.0))
+            j += 1
 
-    return wp.Kernel(sample_direct_light, key=f"sample_direct_light_{bands}", module=wp.get_module(__name__))
+    module = lane_module(__name__, lanes, SIMD_OPTIONS)
+    return wp.Kernel(sample_direct_light, key=f"sample_direct_light_{lanes}_{bands}", module=wp.get_module(module))
 
 
-SAMPLERS = {bands: _make_sampler(bands) for bands in range(1, 5)}
+SAMPLERS = {(lanes, bands): _make_sampler(lanes, bands) for lanes in (CPU_LANES, 1) for bands in range(1, 5)}
 
 
 def ssdo(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
     device = gbuffer.device
-    ensure_loaded(__name__, device)
-    params = derive_params(settings, frame)
-    pattern = pattern_arrays(settings.samples, settings.seed, device, settings.distances)
+    lanes = pixel_lanes(device)
+    params = derive_params(settings, frame, lanes)
+    pattern = cached_table(("ssdo",), settings, lanes, device, ssdo_rows)
     res = OcclusionResult(ao=buffers.empty(gbuffer.shape, float, device), bands=settings.bands,
                           radiance=buffers.empty(gbuffer.shape, wp.vec3, device))
     t0 = time.perf_counter()
-    launch_rows(SAMPLERS[settings.bands], gbuffer.shape,
+    launch_rows(SAMPLERS[lanes, settings.bands], gbuffer.shape,
                 [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal, gbuffer.prim_index, gbuffer.face_albedo,
-                 pattern, light_matrix(frame.light_sh, device), res.ao, res.radiance], device)
+                 pattern, light_matrix(frame.light_sh, device), res.ao, res.radiance], device, lanes)
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res

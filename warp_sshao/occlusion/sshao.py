@@ -3,137 +3,180 @@
 Each pixel shoots the N samples of its pattern set (directions in the tangent frame of the shading
 normal, distances up to R, uniform in the hemisphere's volume), tests each against the G-buffer with
 the shared ``sample_occluded``, and accumulates the occluded directions' SH (estimators in
-``common``). The SH of a direction is a polynomial: the loop sums its bare monomials
-(``sh_monomials``, no transcendental function, the constants applied once per pixel) times the 0/1
-test result, into accumulators of exactly bands^2 floats (one compiled kernel per band count). The
-loop body has no branch, so on CPU it runs 8 samples per SIMD instruction (``parallel.SIMD_OPTIONS``).
-"""
-from __future__ import annotations
+``common``).
 
+The SH of a direction is a polynomial of degree < L, so the weighted SH sum over the occluded
+directions is a linear function of their weighted moments of degree < L, and those moments can be
+summed in the tangent frame, where every direction is a constant of the pattern: the table holds each
+sample's moments times its weight (``sh.tangent_moments_np``), and the loop adds them where the test
+says occluded, one multiply-add per moment and sample. Once per pixel ``sh.rotated_monomials`` turns
+the sums into camera space (the moments rotate as tensors) and ``sh_from_monomials`` into SH. The open
+terms H(n) and C(n) enter the same way, as constant tangent-frame moments (``common.OPEN_*_MOMENTS``).
+"""
+import math
 import time
 
 import numpy as np
 import warp as wp
 
 from .. import buffers
-from ..parallel import SIMD_OPTIONS, ensure_loaded, launch_rows
+from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ..raster import GBuffer
-from ..sampling import tangent_frame
 from ..settings import Settings
-from ..sh import sh_from_monomials, sh_monomials, sh_zonal_rotate, vec16
-from .common import (K0_INV, PAT_C, PAT_R, PAT_X, PAT_Y, PAT_Z, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     derive_params, light_matrix, near_limit, pattern_arrays, pattern_set, sample_occluded)
+from ..sh import rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
+from .common import (LF, LNEAR, LX, LY, LZ, Frame, LightMatrix, OcclusionParams, OcclusionResult, cached_table, derive_params,
+                     lane_samples, lane_state, lane_state_type, light_matrix,
+                     pattern_row, pattern_table, sample_occluded, sample_rows)
 
-wp.set_module_options(SIMD_OPTIONS)
+OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of the SSSHO pattern table; MOMENTS: first moment row
 
 
-def _make_sampler(bands: int, want_shv: bool):
-    """The sampling kernel for one band count, with or without shV. The accumulators are vectors of
-    exactly bands^2 floats and the SH polynomial's band branches fold at compile time: the SH sums
-    are the loop's only per-sample cost beyond SSAO's."""
+def sshao_rows(pattern: np.ndarray, bands: int, want_shv: bool) -> np.ndarray:
+    """The sample offsets, then the bands^2 tangent-frame moments of each direction times c_i (shT),
+    then, with shV, times 2 pi / N (shV's uniform weight)."""
+    r = sample_rows(pattern)
+    sets, n = r["c"].shape
+    dirs = np.stack([r["dx"], r["dy"], r["dz"]], -1).reshape(-1, 3)
+    moments = tangent_moments_np(dirs, bands).T.reshape(-1, sets, n)
+    rows = [r["ox"][None], r["oy"][None], r["oz"][None], moments * r["c"]]
+    if want_shv:
+        rows.append(moments * (2.0 * math.pi / n))
+    return np.concatenate(rows)
+
+
+def _make_sampler(lanes: int, bands: int, want_shv: bool):
+    """The sampling kernel for `lanes` pixel lanes, one band count, with or without shV. The
+    accumulators are exactly bands^2 floats per pixel and the SH polynomial's band branches fold at
+    compile time: the moment sums are the loop's only per-sample cost beyond SSAO's."""
     nb = bands * bands
-    vecn = wp.types.vector(length=nb, dtype=wp.float32)
+    Acc = wp.types.matrix(shape=(nb, lanes), dtype=wp.float32)
+    Lit = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # (irradiance RGB, ao) per lane
+    Pattern = wp.types.matrix(shape=(MOMENTS + nb * (2 if want_shv else 1), lanes), dtype=wp.float32)
+    State = lane_state_type(lanes)
 
     def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
                             planes: wp.array2d(dtype=float), gb_normal: wp.array2d(dtype=wp.vec3),
-                            pattern: wp.array2d(dtype=float), fused: int,
+                            pattern: wp.array2d(dtype=Pattern), fused: int,
                             light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
                             out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16),
                             out_lit: wp.array2d(dtype=wp.vec4)):
-        r, col = wp.tid()
+        r, group = wp.tid()
         row = row0 + r
-        x = gb_position[row, col]
-        if x[2] >= 0.0:
-            out_ao[row, col] = 0.0
-            if wp.static(want_shv):
-                out_shv[row, col] = vec16()
-            if fused != 0:
-                out_lit[row, col] = wp.vec4(0.0)
-            else:
-                out_sht[row, col] = vec16()
-            return
-        n = gb_normal[row, col]
-        frame = tangent_frame(n)
-        near = near_limit(p, x)
-        occ_v = vecn()
-        occ_t = vecn()
-        i = pattern_set(p, row, col) * p.stride
-        end = i + p.stride
-        while i < end:  # branch-free body over plain float loads: runs in SIMD lanes on CPU
-            w = frame * wp.vec3(pattern[PAT_X, i], pattern[PAT_Y, i], pattern[PAT_Z, i])
-            h = sample_occluded(p, planes, x + w * (pattern[PAT_R, i] * p.radius), near)
-            y = sh_monomials(w, wp.static(bands))  # constants applied once, after the loop
-            hc = h * pattern[PAT_C, i]
-            for k in range(wp.static(nb)):
-                occ_t[k] += y[k] * hc
-                if wp.static(want_shv):
-                    occ_v[k] += y[k] * h
+        c0 = group * wp.static(lanes)
+        st = lane_state(p, gb_position, gb_normal, row, c0, wp.static(lanes), State())
+        q = pattern_row(p, row, c0)
+        occ_t = Acc()
+        occ_v = Acc()
+        n = lane_samples(p, st, wp.static(lanes))
+        i = int(0)
+        while i < n:
+            pt = pattern[q, i]
+            j = int(0)
+            while j < wp.static(lanes):  # across pixels: SIMD lanes on CPU
+                x = wp.vec3(st[LX, j], st[LY, j], st[LZ, j])
+                f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
+                             st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
+                s = x + f * (wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]) * p.radius)
+                h = sample_occluded(p, planes, s, st[LNEAR, j])
+                for k in range(wp.static(nb)):
+                    occ_t[k, j] += h * pt[MOMENTS + k, j]
+                    if wp.static(want_shv):
+                        occ_v[k, j] += h * pt[MOMENTS + nb + k, j]
+                j += 1
             i += 1
-        open_t = sh_zonal_rotate(p.open_t, n, wp.static(bands))
-        sum_t = vec16()
-        for k in range(wp.static(nb)):
-            sum_t[k] = occ_t[k]
-        sum_t = sh_from_monomials(sum_t, wp.static(bands))
-        sht = vec16()
-        for k in range(wp.static(nb)):
-            sht[k] = open_t[k] - sum_t[k]
-        if wp.static(want_shv):
-            open_v = sh_zonal_rotate(p.open_v, n, wp.static(bands))
-            sum_v = vec16()
+        # per pixel: open minus occluded moments, rotated to camera space, as SH; the stores follow
+        # in a loop of their own so that this one stays in SIMD lanes
+        lm = light[0]
+        sht = Acc()
+        shv = Acc()
+        lit = Lit()
+        j = int(0)
+        while j < wp.static(lanes):
+            f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
+                         st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
+            t = vec16()
             for k in range(wp.static(nb)):
-                sum_v[k] = occ_v[k]
-            sum_v = sh_from_monomials(sum_v, wp.static(bands))
-            shv = vec16()
-            for k in range(wp.static(nb)):
-                shv[k] = open_v[k] - sum_v[k] * p.two_pi_over_n
-            out_shv[row, col] = shv
-        ao = sht[0] * K0_INV
-        out_ao[row, col] = wp.clamp(ao, 0.0, 1.0)
-        if fused != 0:
-            # paper step 4 taken early: shT . L (L already low-passed) while shT is in registers; blur
-            # and low-pass are linear, so filtering (e, ao) afterwards equals shading the filtered shT
-            lm = light[0]
+                t[k] = p.open_t[k] - occ_t[k, j]
+            ct = sh_from_monomials(rotated_monomials(f, t, wp.static(bands)), wp.static(bands))
+            # paper step 4 taken early for fused frames: shT . L (L already low-passed) while shT is
+            # in registers; blur and low-pass are linear, so filtering (e, ao) afterwards equals
+            # shading the filtered shT
             e = wp.vec3(0.0)
             for k in range(wp.static(nb)):
-                e += sht[k] * wp.vec3(lm[k, 0], lm[k, 1], lm[k, 2])
-            out_lit[row, col] = wp.vec4(e[0], e[1], e[2], ao)
-        else:
-            out_sht[row, col] = sht
+                sht[k, j] = ct[k]
+                e += ct[k] * wp.vec3(lm[k, 0], lm[k, 1], lm[k, 2])
+            lit[0, j] = e[0]
+            lit[1, j] = e[1]
+            lit[2, j] = e[2]
+            lit[3, j] = t[0]  # ao = shT_0 / Y0 = the open weight left, 1 - sum_{occluded} c_i
+            if wp.static(want_shv):
+                for k in range(wp.static(nb)):
+                    t[k] = p.open_v[k] - occ_v[k, j]
+                cv = sh_from_monomials(rotated_monomials(f, t, wp.static(bands)), wp.static(bands))
+                for k in range(wp.static(nb)):
+                    shv[k, j] = cv[k]
+            j += 1
+        j = int(0)
+        while j < wp.static(lanes):
+            col = c0 + j
+            if col < p.width:
+                covered = st[LZ, j] < 0.0
+                if fused != 0:
+                    out_lit[row, col] = wp.where(covered, wp.vec4(lit[0, j], lit[1, j], lit[2, j], lit[3, j]),
+                                                 wp.vec4(0.0))
+                else:
+                    out_ao[row, col] = wp.where(covered, wp.clamp(lit[3, j], 0.0, 1.0), 0.0)
+                    c = vec16()
+                    for k in range(wp.static(nb)):
+                        c[k] = sht[k, j]
+                    out_sht[row, col] = wp.where(covered, c, vec16())
+                    if wp.static(want_shv):
+                        for k in range(wp.static(nb)):
+                            c[k] = shv[k, j]
+                        out_shv[row, col] = wp.where(covered, c, vec16())
+            j += 1
 
-    return wp.Kernel(sample_sh_occlusion, key=f"sample_sh_occlusion_{bands}_{int(want_shv)}",
-                     module=wp.get_module(__name__))
+    module = lane_module(__name__, lanes, SIMD_OPTIONS)
+    return wp.Kernel(sample_sh_occlusion, key=f"sample_sh_occlusion_{lanes}_{bands}_{int(want_shv)}",
+                     module=wp.get_module(module))
 
 
-SAMPLERS = {(bands, want_shv): _make_sampler(bands, want_shv) for bands in range(1, 5) for want_shv in (False, True)}
+SAMPLERS = {(lanes, bands, want_shv): _make_sampler(lanes, bands, want_shv)
+            for lanes in (CPU_LANES, 1) for bands in range(1, 5) for want_shv in (False, True)}
 
 
-def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern=None) -> OcclusionResult:
-    """`pattern`: optional ``common.upload_pattern`` table replacing the seeded 4x4 pattern (tests
-    use it to run one set, or one large set, at every pixel). With ``frame.fused_light`` set the
-    result carries ``lit`` (unclamped irradiance and ao, before filtering) instead of shT."""
+def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarray | None = None) -> OcclusionResult:
+    """`pattern`: optional (S, N, 4) pattern (``sampling.interleaved_pattern``'s layout) replacing the
+    seeded one, S = 1 without interleave (tests use it to run one set, or one large set, at every
+    pixel). With ``frame.fused_light`` set the result carries ``lit`` (unclamped irradiance and ao,
+    before filtering) instead of shT, and ao is None (lit's 4th channel holds it)."""
     device = gbuffer.device
-    ensure_loaded(__name__, device)
-    params = derive_params(settings, frame)
+    lanes = pixel_lanes(device)
+    bands, want_shv = settings.bands, frame.want_shv
+    params = derive_params(settings, frame, lanes)
     if pattern is None:
-        pattern = pattern_arrays(settings.samples, settings.seed, device, settings.distances)
+        table = cached_table(("sshao", bands, want_shv), settings, lanes, device,
+                             lambda pat: sshao_rows(pat, bands, want_shv))
+    else:
+        table = pattern_table(sshao_rows(pattern, bands, want_shv), settings.interleave, lanes, device)
     shape = gbuffer.shape
     fused = frame.fused_light is not None
     one = (1, 1)  # placeholder for an output this mode does not write
-    res = OcclusionResult(ao=buffers.empty(shape, float, device), bands=settings.bands,
-                          shV=buffers.empty(shape if frame.want_shv else one, vec16, device),
+    res = OcclusionResult(ao=buffers.empty(one if fused else shape, float, device), bands=bands,
+                          shV=buffers.empty(shape if want_shv and not fused else one, vec16, device),
                           shT=buffers.empty(one if fused else shape, vec16, device),
                           lit=buffers.empty(shape if fused else one, wp.vec4, device))
     t0 = time.perf_counter()
-    launch_rows(SAMPLERS[settings.bands, frame.want_shv], shape,
-                [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal, pattern,
+    launch_rows(SAMPLERS[lanes, bands, want_shv], shape,
+                [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal, table,
                  int(fused), light_matrix(frame.fused_light if fused else np.zeros((0, 3)), device),
-                 res.ao, res.shV, res.shT, res.lit], device)
-    if not frame.want_shv:
-        res.shV = None
+                 res.ao, res.shV, res.shT, res.lit], device, lanes)
     if fused:
-        res.shT = None
+        res.ao = res.shV = res.shT = None
     else:
         res.lit = None
+        if not want_shv:
+            res.shV = None
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res
