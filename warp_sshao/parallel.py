@@ -14,15 +14,15 @@ import warp as wp
 
 _CPU_FLAGS = getattr(wp.config, "cpu_compiler_flags", None) or "-march=native"  # Warp's own default
 
-# Module options of the kernels with per-sample loops. -mreassociate lets clang's loop vectorizer
-# reorder the loops' float sums, and with branch-free loop bodies it then runs 8 samples per AVX
-# instruction (figure1 1280x720, 16 samples: SSAO kernel 88 -> 37 ms); -ffp-contract=fast fuses
-# Warp's one-operation-per-statement multiplies and adds into FMAs (a few % more); interleave 1 keeps
-# one vector body of 8 samples instead of clang's 4 x 8 (SSAO kernel 36 -> 33 ms, SSSHO unchanged).
-# Results differ from the sequential order by rounding only. CUDA ignores these.
+# Module options of the kernels with sample loops, which run across pixel lanes (CPU_LANES): 16 lanes
+# of float32 fill one AVX-512 register, which clang uses only when asked (-mprefer-vector-width=512;
+# figure1 1280x720, 16 samples: SSAO kernel 17.5 -> 13.4 ms, SSSHO 23.8 -> 16.8 ms against 8 lanes in
+# 256-bit registers; on a CPU without AVX-512 a lane group takes two registers). -ffp-contract=fast
+# fuses Warp's one-operation-per-statement multiplies and adds into FMAs; interleave 1 keeps one
+# vector body (SSAO kernel 15.1 -> 14.0 ms). CUDA ignores these.
 SIMD_OPTIONS = {
     "enable_backward": False,
-    "cpu_compiler_flags": f"{_CPU_FLAGS} -mreassociate -ffp-contract=fast -mllvm -force-vector-interleave=1",
+    "cpu_compiler_flags": f"{_CPU_FLAGS} -ffp-contract=fast -mllvm -force-vector-interleave=1 -mprefer-vector-width=512",
 }
 # Arithmetic-bound per-pixel kernels without a sample loop: FMAs only (the blur: ~5%).
 FMA_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": f"{_CPU_FLAGS} -ffp-contract=fast"}
@@ -106,9 +106,10 @@ def ensure_loaded(module_name: str, device) -> None:
 
 
 # Pixels per kernel thread of the sample-loop kernels on CPU ("pixel lanes", occlusion.common): one
-# AVX register of float32 (figure1 1280x720, 16 samples: SSAO kernel 32 -> 23 ms, SSSHO 49 -> 29 ms
-# against 8 samples per SIMD instruction). On CUDA a thread shades one pixel.
-CPU_LANES = 8
+# AVX-512 register of float32 (figure1 1280x720, 16 samples, against the sample loops in 8 SIMD lanes
+# of session 2: SSAO kernel 31 -> 13.4 ms, SSSHO 48 -> 16.8 ms; 32 lanes: 15.2 and 24.7 ms). On CUDA a
+# thread shades one pixel.
+CPU_LANES = 16
 
 
 def pixel_lanes(device) -> int:

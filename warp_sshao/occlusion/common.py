@@ -211,6 +211,11 @@ def lane_state_type(lanes: int):
     return wp.types.matrix(shape=(LANE_ROWS, lanes), dtype=wp.float32)
 
 
+def lane_views(gbuffer) -> list:
+    """The G-buffer's position and shading normal as (H, W, 3) float views, ``lane_state``'s inputs."""
+    return [gbuffer.position.view(float), gbuffer.sh_normal.view(float)]
+
+
 def light_vectors(light_sh: np.ndarray, device) -> wp.array:
     """(3,) vec16: the R, G, B lighting SH vectors (camera space), zero-padded to 16."""
     out = np.zeros((3, 16), np.float32)
@@ -241,40 +246,21 @@ def pattern_row(p: OcclusionParams, row: int, c0: int) -> int:
     return (row % 4) * p.phases + c0 % p.phases
 
 
-@wp.func(inline=True)
-def lane_state(p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
-               row: int, c0: int, lanes: int, state: Any):
-    """`state` (a ``lane_state_type``) filled for the pixels c0 .. c0 + lanes - 1 of `row`; lanes past
-    the image's edge repeat its last pixel (their results are never stored). Kernels read the state
-    in place (``st[LX, j]``): passed to a function inside the lane loop, the whole matrix would be
-    copied per call, which keeps that loop out of SIMD lanes (SSAO kernel 18 -> 119 ms)."""
-    s = state
-    j = int(0)
-    while j < lanes:
-        col = wp.min(c0 + j, p.width - 1)
-        x = gb_position[row, col]
-        f = tangent_frame(gb_normal[row, col])
-        s[LX, j] = x[0]
-        s[LY, j] = x[1]
-        s[LZ, j] = x[2]
-        s[LNEAR, j] = near_limit(p, x)
-        for a in range(3):
-            for b in range(3):
-                s[LF + 3 * a + b, j] = f[a, b]
-        j += 1
-    return s
+LaneColumn = wp.types.vector(length=LANE_ROWS, dtype=wp.float32)
 
 
 @wp.func(inline=True)
-def lane_samples(p: OcclusionParams, state: Any, lanes: int) -> int:
-    """The sample count for a lane group: 0 when none of its pixels is covered (empty pixels have
-    z >= 0), so that a group of background pixels skips the sample loop."""
-    covered = int(0)
-    j = int(0)
-    while j < lanes:
-        covered += wp.where(state[LZ, j] < 0.0, 1, 0)
-        j += 1
-    return wp.where(covered > 0, p.samples, 0)
+def lane_column(p: OcclusionParams, position: wp.array3d(dtype=float), normal: wp.array3d(dtype=float),
+                row: int, col: int) -> LaneColumn:
+    """One lane's column of the ``lane_state_type`` matrix: the point x of pixel (row, col), the range
+    check's bound and the tangent frame. Columns past the image's edge repeat its last pixel (their
+    results are never stored). `position` and `normal` are the G-buffer's float views (H, W, 3)
+    (``lane_views``): loads of whole vec3 structs would keep the lane loop scalar."""
+    c = wp.min(col, p.width - 1)
+    x = wp.vec3(position[row, c, 0], position[row, c, 1], position[row, c, 2])
+    f = tangent_frame(wp.vec3(normal[row, c, 0], normal[row, c, 1], normal[row, c, 2]))
+    return LaneColumn(x[0], x[1], x[2], near_limit(p, x),
+                      f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1], f[2, 2])
 
 
 @wp.func(inline=True)

@@ -11,7 +11,7 @@ from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_
 from ..raster import GBuffer
 from ..settings import Settings
 from .common import (LF, LNEAR, LX, LY, LZ, Frame, OcclusionParams, OcclusionResult, cached_table, derive_params,
-                     lane_samples, lane_state, lane_state_type, pattern_row, sample_occluded, sample_rows)
+                     LANE_ROWS, lane_column, lane_state_type, lane_views, pattern_row, sample_occluded, sample_rows)
 
 OX, OY, OZ, C = 0, 1, 2, 3  # rows of the SSAO pattern table
 
@@ -27,16 +27,26 @@ def _make_sampler(lanes: int):
     Pattern = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)
     State = lane_state_type(lanes)
 
-    def sample_ao(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
-                  planes: wp.array2d(dtype=float), gb_normal: wp.array2d(dtype=wp.vec3),
+    def sample_ao(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
+                  gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
                   pattern: wp.array2d(dtype=Pattern), out_ao: wp.array2d(dtype=float)):
         r, group = wp.tid()
         row = row0 + r
         c0 = group * wp.static(lanes)
-        st = lane_state(p, gb_position, gb_normal, row, c0, wp.static(lanes), State())
+        # the lanes' points and frames, filled here: a matrix passed to or returned from a function
+        # is copied, and the copies cost more than the loop below
+        st = State()
+        covered = int(0)
+        j = int(0)
+        while j < wp.static(lanes):
+            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
+            for k in range(LANE_ROWS):
+                st[k, j] = v[k]
+            covered += wp.where(v[LZ] < 0.0, 1, 0)
+            j += 1
+        n = wp.where(covered > 0, p.samples, 0)  # a group of background pixels skips the samples
         q = pattern_row(p, row, c0)
         occ = Lanes()
-        n = lane_samples(p, st, wp.static(lanes))
         i = int(0)
         while i < n:
             pt = pattern[q, i]
@@ -70,7 +80,7 @@ def ssao(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
     pattern = cached_table(("ssao",), settings, lanes, device, ssao_rows)
     res = OcclusionResult(ao=buffers.empty(gbuffer.shape, float, device), bands=1)
     t0 = time.perf_counter()
-    launch_rows(SAMPLERS[lanes], gbuffer.shape, [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal,
+    launch_rows(SAMPLERS[lanes], gbuffer.shape, [params, *lane_views(gbuffer), gbuffer.plane,
                                                  pattern, res.ao], device, lanes)
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0

@@ -17,7 +17,7 @@ from ..raster import GBuffer, pixel_albedo
 from ..settings import Settings
 from ..sh import sh_basis
 from .common import (LF, LNEAR, LX, LY, LZ, Frame, LightMatrix, OcclusionParams, OcclusionResult, cached_table, derive_params,
-                     lane_samples, lane_state, lane_state_type, light_matrix,
+                     LANE_ROWS, lane_column, lane_state_type, lane_views, light_matrix,
                      pattern_row, sample_occluded, sample_rows)
 
 OX, OY, OZ, DX, DY, DZ, C = range(7)  # rows of the SSDO pattern table
@@ -36,8 +36,8 @@ def _make_sampler(lanes: int, bands: int):
     Pattern = wp.types.matrix(shape=(7, lanes), dtype=wp.float32)
     State = lane_state_type(lanes)
 
-    def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
-                            planes: wp.array2d(dtype=float), gb_normal: wp.array2d(dtype=wp.vec3),
+    def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
+                            gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
                             gb_prim: wp.array2d(dtype=wp.int32), face_albedo: wp.array(dtype=wp.vec3),
                             pattern: wp.array2d(dtype=Pattern),
                             light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
@@ -45,14 +45,24 @@ def _make_sampler(lanes: int, bands: int):
         r, group = wp.tid()
         row = row0 + r
         c0 = group * wp.static(lanes)
-        st = lane_state(p, gb_position, gb_normal, row, c0, wp.static(lanes), State())
+        # the lanes' points and frames, filled here: a matrix passed to or returned from a function
+        # is copied, and the copies cost more than the loop below
+        st = State()
+        covered = int(0)
+        j = int(0)
+        while j < wp.static(lanes):
+            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
+            for k in range(LANE_ROWS):
+                st[k, j] = v[k]
+            covered += wp.where(v[LZ] < 0.0, 1, 0)
+            j += 1
+        n = wp.where(covered > 0, p.samples, 0)  # a group of background pixels skips the samples
         q = pattern_row(p, row, c0)
         lm = light[0]
         occ = Lanes()
         acc_r = Lanes()
         acc_g = Lanes()
         acc_b = Lanes()
-        n = lane_samples(p, st, wp.static(lanes))
         i = int(0)
         while i < n:
             pt = pattern[q, i]
@@ -77,11 +87,11 @@ def _make_sampler(lanes: int, bands: int):
         while j < wp.static(lanes):
             col = c0 + j
             if col < p.width:
-                covered = st[LZ, j] < 0.0
-                out_ao[row, col] = wp.where(covered, wp.clamp(1.0 - occ[j], 0.0, 1.0), 0.0)
+                shaded = st[LZ, j] < 0.0
+                out_ao[row, col] = wp.where(shaded, wp.clamp(1.0 - occ[j], 0.0, 1.0), 0.0)
                 albedo = pixel_albedo(gb_prim[row, col], face_albedo)
                 e = wp.max(wp.vec3(acc_r[j], acc_g[j], acc_b[j]), wp.vec3(0.0))
-                out_radiance[row, col] = wp.where(covered, wp.cw_mul(albedo, e), wp.vec3(0.0))
+                out_radiance[row, col] = wp.where(shaded, wp.cw_mul(albedo, e), wp.vec3(0.0))
             j += 1
 
     module = lane_module(__name__, lanes, SIMD_OPTIONS)
@@ -100,7 +110,7 @@ def ssdo(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
                           radiance=buffers.empty(gbuffer.shape, wp.vec3, device))
     t0 = time.perf_counter()
     launch_rows(SAMPLERS[lanes, settings.bands], gbuffer.shape,
-                [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal, gbuffer.prim_index, gbuffer.face_albedo,
+                [params, *lane_views(gbuffer), gbuffer.plane, gbuffer.prim_index, gbuffer.face_albedo,
                  pattern, light_matrix(frame.light_sh, device), res.ao, res.radiance], device, lanes)
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0

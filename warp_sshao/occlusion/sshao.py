@@ -25,7 +25,7 @@ from ..raster import GBuffer
 from ..settings import Settings
 from ..sh import rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
 from .common import (LF, LNEAR, LX, LY, LZ, Frame, LightMatrix, OcclusionParams, OcclusionResult, cached_table, derive_params,
-                     lane_samples, lane_state, lane_state_type, light_matrix,
+                     LANE_ROWS, lane_column, lane_state_type, lane_views, light_matrix,
                      pattern_row, pattern_table, sample_occluded, sample_rows)
 
 OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of the SSSHO pattern table; MOMENTS: first moment row
@@ -54,8 +54,8 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool):
     Pattern = wp.types.matrix(shape=(MOMENTS + nb * (2 if want_shv else 1), lanes), dtype=wp.float32)
     State = lane_state_type(lanes)
 
-    def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
-                            planes: wp.array2d(dtype=float), gb_normal: wp.array2d(dtype=wp.vec3),
+    def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
+                            gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
                             pattern: wp.array2d(dtype=Pattern), fused: int,
                             light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
                             out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16),
@@ -63,11 +63,21 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool):
         r, group = wp.tid()
         row = row0 + r
         c0 = group * wp.static(lanes)
-        st = lane_state(p, gb_position, gb_normal, row, c0, wp.static(lanes), State())
+        # the lanes' points and frames, filled here: a matrix passed to or returned from a function
+        # is copied, and the copies cost more than the loop below
+        st = State()
+        covered = int(0)
+        j = int(0)
+        while j < wp.static(lanes):
+            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
+            for k in range(LANE_ROWS):
+                st[k, j] = v[k]
+            covered += wp.where(v[LZ] < 0.0, 1, 0)
+            j += 1
+        n = wp.where(covered > 0, p.samples, 0)  # a group of background pixels skips the samples
         q = pattern_row(p, row, c0)
         occ_t = Acc()
         occ_v = Acc()
-        n = lane_samples(p, st, wp.static(lanes))
         i = int(0)
         while i < n:
             pt = pattern[q, i]
@@ -120,20 +130,20 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool):
         while j < wp.static(lanes):
             col = c0 + j
             if col < p.width:
-                covered = st[LZ, j] < 0.0
+                shaded = st[LZ, j] < 0.0
                 if fused != 0:
-                    out_lit[row, col] = wp.where(covered, wp.vec4(lit[0, j], lit[1, j], lit[2, j], lit[3, j]),
+                    out_lit[row, col] = wp.where(shaded, wp.vec4(lit[0, j], lit[1, j], lit[2, j], lit[3, j]),
                                                  wp.vec4(0.0))
                 else:
-                    out_ao[row, col] = wp.where(covered, wp.clamp(lit[3, j], 0.0, 1.0), 0.0)
+                    out_ao[row, col] = wp.where(shaded, wp.clamp(lit[3, j], 0.0, 1.0), 0.0)
                     c = vec16()
                     for k in range(wp.static(nb)):
                         c[k] = sht[k, j]
-                    out_sht[row, col] = wp.where(covered, c, vec16())
+                    out_sht[row, col] = wp.where(shaded, c, vec16())
                     if wp.static(want_shv):
                         for k in range(wp.static(nb)):
                             c[k] = shv[k, j]
-                        out_shv[row, col] = wp.where(covered, c, vec16())
+                        out_shv[row, col] = wp.where(shaded, c, vec16())
             j += 1
 
     module = lane_module(__name__, lanes, SIMD_OPTIONS)
@@ -168,7 +178,7 @@ def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarra
                           lit=buffers.empty(shape if fused else one, wp.vec4, device))
     t0 = time.perf_counter()
     launch_rows(SAMPLERS[lanes, bands, want_shv], shape,
-                [params, gbuffer.position, gbuffer.plane, gbuffer.sh_normal, table,
+                [params, *lane_views(gbuffer), gbuffer.plane, table,
                  int(fused), light_matrix(frame.fused_light if fused else np.zeros((0, 3)), device),
                  res.ao, res.shV, res.shT, res.lit], device, lanes)
     if fused:
