@@ -152,6 +152,23 @@ def test_rotated_tangent_moments_equal_basis_sums(bands):
         assert np.all(got[k:] == 0.0)
 
 
+@wp.kernel
+def _from_monomials_kernel(m: wp.array(dtype=vec16), bands: int, out: wp.array(dtype=vec16)):
+    i = wp.tid()
+    out[i] = sh.sh_from_monomials(m[i], bands)
+
+
+@pytest.mark.parametrize("bands", [1, 2, 3, 4])
+def test_monomial_matrix_is_sh_from_monomials(bands):
+    """The host matrix that folds the constants into fused lighting equals the kernel function."""
+    k = bands * bands
+    m = np.zeros((6, 16))
+    m[:, :k] = np.random.default_rng(bands).normal(size=(6, k))
+    out = wp.zeros(6, dtype=vec16)
+    wp.launch(_from_monomials_kernel, dim=6, inputs=[wp.array(m, dtype=vec16), bands, out])
+    np.testing.assert_allclose(out.numpy()[:, :k], m[:, :k] @ sh.monomial_matrix_np(bands).T, atol=1e-5)
+
+
 # --- project / eval -----------------------------------------------------------------------------
 def test_project_eval_roundtrip():
     rng = np.random.default_rng(4)

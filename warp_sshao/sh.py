@@ -249,6 +249,19 @@ def sh_basis_np(dirs, bands: int) -> np.ndarray:
     return np.stack(cols, axis=1)
 
 
+def monomial_matrix_np(bands: int) -> np.ndarray:
+    """(bands^2, bands^2) float64 matrix of ``sh_from_monomials``: SH coefficients = M @ monomial sums."""
+    bands = _check_bands(bands)
+    m = np.diag([_K0, _K1, _K1, _K1, _K4, _K4, 3 * _K6, _K4, _K8,
+                 _K9, _K10, 5 * _K11, 5 * _K12, 5 * _K11, _K14, _K9])
+    m[6, 0] = -_K6  # Y6 = K6 (3z^2 - 1), Y11..Y13: their lower-order terms
+    m[11, 1] = -_K11
+    m[12, 2] = -3 * _K12
+    m[13, 3] = -_K11
+    k = bands * bands
+    return m[:k, :k]
+
+
 def tangent_moments_np(dirs, bands: int) -> np.ndarray:
     """(N, bands^2) float64 moments of directions dirs (N, 3) for ``rotated_monomials``: 1; x, y, z;
     xx, xy, xz, yy, yz; xxx, xxy, xyy, yyy, xxz, xyz, yyz. Those with a z^2 factor are left out: on

@@ -23,7 +23,7 @@ from .. import buffers
 from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ..raster import GBuffer
 from ..settings import Settings
-from ..sh import rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
+from ..sh import monomial_matrix_np, rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
 from .common import (LF, LNEAR, LX, LY, LZ, Frame, LightMatrix, OcclusionParams, OcclusionResult, cached_table, derive_params,
                      LANE_ROWS, lane_column, lane_state_type, lane_views, light_matrix,
                      pattern_row, pattern_table, sample_occluded, sample_rows)
@@ -44,20 +44,21 @@ def sshao_rows(pattern: np.ndarray, bands: int, want_shv: bool) -> np.ndarray:
     return np.concatenate(rows)
 
 
-def _make_sampler(lanes: int, bands: int, want_shv: bool):
-    """The sampling kernel for `lanes` pixel lanes, one band count, with or without shV. The
+def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
+    """The sampling kernel for `lanes` pixel lanes, one band count, with or without shV, writing
+    either (ao, shT, shV) or, fused, the shaded (irradiance, ao) (``Frame.fused_light``). The
     accumulators are exactly bands^2 floats per pixel and the SH polynomial's band branches fold at
     compile time: the moment sums are the loop's only per-sample cost beyond SSAO's."""
     nb = bands * bands
     Acc = wp.types.matrix(shape=(nb, lanes), dtype=wp.float32)
+    Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Lit = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # (irradiance RGB, ao) per lane
     Pattern = wp.types.matrix(shape=(MOMENTS + nb * (2 if want_shv else 1), lanes), dtype=wp.float32)
     State = lane_state_type(lanes)
 
     def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
                             gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
-                            pattern: wp.array2d(dtype=Pattern), fused: int,
-                            light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
+                            pattern: wp.array2d(dtype=Pattern), light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
                             out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16),
                             out_lit: wp.array2d(dtype=wp.vec4)):
         r, group = wp.tid()
@@ -94,48 +95,66 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool):
                         occ_v[k, j] += h * pt[MOMENTS + nb + k, j]
                 j += 1
             i += 1
-        # per pixel: open minus occluded moments, rotated to camera space, as SH; the stores follow
-        # in a loop of their own so that this one stays in SIMD lanes
-        lm = light[0]
-        sht = Acc()
-        shv = Acc()
-        lit = Lit()
-        j = int(0)
-        while j < wp.static(lanes):
-            f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
-                         st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
-            t = vec16()
-            for k in range(wp.static(nb)):
-                t[k] = p.open_t[k] - occ_t[k, j]
-            ct = sh_from_monomials(rotated_monomials(f, t, wp.static(bands)), wp.static(bands))
-            # paper step 4 taken early for fused frames: shT . L (L already low-passed) while shT is
-            # in registers; blur and low-pass are linear, so filtering (e, ao) afterwards equals
-            # shading the filtered shT
-            e = wp.vec3(0.0)
-            for k in range(wp.static(nb)):
-                sht[k, j] = ct[k]
-                e += ct[k] * wp.vec3(lm[k, 0], lm[k, 1], lm[k, 2])
-            lit[0, j] = e[0]
-            lit[1, j] = e[1]
-            lit[2, j] = e[2]
-            lit[3, j] = t[0]  # ao = shT_0 / Y0 = the open weight left, 1 - sum_{occluded} c_i
-            if wp.static(want_shv):
+        # per pixel: open minus occluded moments, rotated to camera space; the stores follow in a
+        # loop of their own so that this one stays in SIMD lanes
+        if wp.static(fused):
+            # paper step 4 taken early: shT . L (L already low-passed) as a dot product with the
+            # monomial sums (``fused_light_matrix``); blur and low-pass are linear, so filtering
+            # (e, ao) afterwards equals shading the filtered shT
+            lm = light[0]
+            lit = Lit()
+            j = int(0)
+            while j < wp.static(lanes):
+                f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
+                             st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
+                t = vec16()
                 for k in range(wp.static(nb)):
-                    t[k] = p.open_v[k] - occ_v[k, j]
-                cv = sh_from_monomials(rotated_monomials(f, t, wp.static(bands)), wp.static(bands))
+                    t[k] = p.open_t[k] - occ_t[k, j]
+                m = rotated_monomials(f, t, wp.static(bands))
+                e = wp.vec3(0.0)
                 for k in range(wp.static(nb)):
-                    shv[k, j] = cv[k]
-            j += 1
-        j = int(0)
-        while j < wp.static(lanes):
-            col = c0 + j
-            if col < p.width:
-                shaded = st[LZ, j] < 0.0
-                if fused != 0:
-                    out_lit[row, col] = wp.where(shaded, wp.vec4(lit[0, j], lit[1, j], lit[2, j], lit[3, j]),
+                    e += m[k] * wp.vec3(lm[k, 0], lm[k, 1], lm[k, 2])
+                lit[0, j] = e[0]
+                lit[1, j] = e[1]
+                lit[2, j] = e[2]
+                lit[3, j] = t[0]  # ao = shT_0 / Y0 = the open weight left, 1 - sum_{occluded} c_i
+                j += 1
+            j = int(0)
+            while j < wp.static(lanes):
+                col = c0 + j
+                if col < p.width:
+                    out_lit[row, col] = wp.where(st[LZ, j] < 0.0, wp.vec4(lit[0, j], lit[1, j], lit[2, j], lit[3, j]),
                                                  wp.vec4(0.0))
-                else:
-                    out_ao[row, col] = wp.where(shaded, wp.clamp(lit[3, j], 0.0, 1.0), 0.0)
+                j += 1
+        else:
+            ao = Lanes()
+            sht = Acc()
+            shv = Acc()
+            j = int(0)
+            while j < wp.static(lanes):
+                f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
+                             st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
+                t = vec16()
+                for k in range(wp.static(nb)):
+                    t[k] = p.open_t[k] - occ_t[k, j]
+                ao[j] = t[0]
+                ct = sh_from_monomials(rotated_monomials(f, t, wp.static(bands)), wp.static(bands))
+                for k in range(wp.static(nb)):
+                    sht[k, j] = ct[k]
+                if wp.static(want_shv):
+                    tv = vec16()
+                    for k in range(wp.static(nb)):
+                        tv[k] = p.open_v[k] - occ_v[k, j]
+                    cv = sh_from_monomials(rotated_monomials(f, tv, wp.static(bands)), wp.static(bands))
+                    for k in range(wp.static(nb)):
+                        shv[k, j] = cv[k]
+                j += 1
+            j = int(0)
+            while j < wp.static(lanes):
+                col = c0 + j
+                if col < p.width:
+                    shaded = st[LZ, j] < 0.0
+                    out_ao[row, col] = wp.where(shaded, wp.clamp(ao[j], 0.0, 1.0), 0.0)
                     c = vec16()
                     for k in range(wp.static(nb)):
                         c[k] = sht[k, j]
@@ -144,15 +163,23 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool):
                         for k in range(wp.static(nb)):
                             c[k] = shv[k, j]
                         out_shv[row, col] = wp.where(shaded, c, vec16())
-            j += 1
+                j += 1
 
     module = lane_module(__name__, lanes, SIMD_OPTIONS)
-    return wp.Kernel(sample_sh_occlusion, key=f"sample_sh_occlusion_{lanes}_{bands}_{int(want_shv)}",
-                     module=wp.get_module(module))
+    key = f"sample_sh_occlusion_{lanes}_{bands}_{'lit' if fused else 'shtv' if want_shv else 'sht'}"
+    return wp.Kernel(sample_sh_occlusion, key=key, module=wp.get_module(module))
 
 
-SAMPLERS = {(lanes, bands, want_shv): _make_sampler(lanes, bands, want_shv)
-            for lanes in (CPU_LANES, 1) for bands in range(1, 5) for want_shv in (False, True)}
+# (want_shv, fused): shT, shT and shV, or the fused (irradiance, ao) of frames that keep no SH buffers
+SAMPLERS = {(lanes, bands, want_shv, fused): _make_sampler(lanes, bands, want_shv, fused)
+            for lanes in (CPU_LANES, 1) for bands in range(1, 5) for want_shv, fused in ((False, False), (True, False),
+                                                                                        (False, True))}
+
+
+def fused_light_matrix(light_sh: np.ndarray, bands: int) -> np.ndarray:
+    """(bands^2, 3) B with shT . L = sum_j m_j B_j for the monomial sums m of shT
+    (``sh.rotated_monomials``): the constants of ``sh_from_monomials`` folded into the lighting."""
+    return monomial_matrix_np(bands).T @ np.asarray(light_sh, np.float64)[: bands * bands]
 
 
 def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarray | None = None) -> OcclusionResult:
@@ -162,7 +189,8 @@ def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarra
     before filtering) instead of shT, and ao is None (lit's 4th channel holds it)."""
     device = gbuffer.device
     lanes = pixel_lanes(device)
-    bands, want_shv = settings.bands, frame.want_shv
+    fused = frame.fused_light is not None
+    bands, want_shv = settings.bands, frame.want_shv and not fused
     params = derive_params(settings, frame, lanes)
     if pattern is None:
         table = cached_table(("sshao", bands, want_shv), settings, lanes, device,
@@ -170,23 +198,22 @@ def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarra
     else:
         table = pattern_table(sshao_rows(pattern, bands, want_shv), settings.interleave, lanes, device)
     shape = gbuffer.shape
-    fused = frame.fused_light is not None
     one = (1, 1)  # placeholder for an output this mode does not write
     res = OcclusionResult(ao=buffers.empty(one if fused else shape, float, device), bands=bands,
-                          shV=buffers.empty(shape if want_shv and not fused else one, vec16, device),
+                          shV=buffers.empty(shape if want_shv else one, vec16, device),
                           shT=buffers.empty(one if fused else shape, vec16, device),
                           lit=buffers.empty(shape if fused else one, wp.vec4, device))
+    light = fused_light_matrix(frame.fused_light, bands) if fused else np.zeros((0, 3))
     t0 = time.perf_counter()
-    launch_rows(SAMPLERS[lanes, bands, want_shv], shape,
-                [params, *lane_views(gbuffer), gbuffer.plane, table,
-                 int(fused), light_matrix(frame.fused_light if fused else np.zeros((0, 3)), device),
+    launch_rows(SAMPLERS[lanes, bands, want_shv, fused], shape,
+                [params, *lane_views(gbuffer), gbuffer.plane, table, light_matrix(light, device),
                  res.ao, res.shV, res.shT, res.lit], device, lanes)
     if fused:
-        res.ao = res.shV = res.shT = None
+        res.ao = res.shT = None
     else:
         res.lit = None
-        if not want_shv:
-            res.shV = None
+    if not want_shv:
+        res.shV = None
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res
