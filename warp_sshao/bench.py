@@ -60,6 +60,28 @@ def median_times_interleaved(fns: dict, repeat: int, sync) -> dict:
     return {k: float(np.median(v)) for k, v in times.items()}
 
 
+def thread_speedup(fn, threads: int, repeat: int, sync) -> float:
+    """Median time of fn() on one worker thread over its median on `threads`, the two alternating
+    within each repetition (like ``median_times_interleaved``) so that both see the same machine
+    state; the pool is rebuilt and warmed outside the timed runs."""
+    import numpy as np
+
+    from . import parallel
+
+    times = {1: [], threads: []}
+    for _ in range(repeat):
+        for n in times:
+            parallel.set_threads(n)
+            fn()  # starts the pool's threads
+            sync()
+            t0 = time.perf_counter()
+            fn()
+            sync()
+            times[n].append(time.perf_counter() - t0)
+    parallel.set_threads(threads)
+    return float(np.median(times[1]) / np.median(times[threads]))
+
+
 def run(args) -> int:
     import numpy as np
     import warp as wp
@@ -140,10 +162,7 @@ def run(args) -> int:
     threads = parallel.tile_count(device)
     speedup = None
     if wp.get_device(device).is_cpu and threads > 1:
-        parallel.set_threads(1)
-        one = median_time(frame_sshao, rep, sync) * 1e3
-        parallel.set_threads(threads)
-        speedup = one / ms["frame_sshao"]
+        speedup = thread_speedup(frame_sshao, threads, rep, sync)
     stress_ms, stress_tris = stress_raster_ms()
 
     gt_rate = embree_rate = None
