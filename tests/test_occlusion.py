@@ -141,7 +141,7 @@ def test_ssdo_open_plane_matches_sh_shading():
 
 @pytest.mark.parametrize("bands,range_check,samples", [(3, True, 8), (4, False, 8), (2, True, 8), (3, True, 5)])
 def test_warp_kernel_equals_numpy_twin(bands, range_check, samples):
-    """The kernel (8 pixel lanes on CPU, 64 pixels wide: 8 full lane groups) against the per-pixel
+    """The kernel (16 pixel lanes on CPU, 64 pixels wide: 4 full lane groups) against the per-pixel
     numpy twin; 5 samples, an odd count."""
     from warp_sshao.occlusion.sshao_numpy import sshao_numpy
     from occ_util import merge, quad_grid
@@ -207,7 +207,7 @@ def test_frames_do_not_make_the_derived_gbuffer_channels(method):
                                                            ("sshao", 4, False, True), ("sshao", 2, False, False),
                                                            ("ssdo", 3, False, True)])
 def test_pixel_lanes_equal_one_pixel_per_thread(monkeypatch, method, bands, fused, interleave):
-    """The CPU build shades 8 pixels per thread (parallel.CPU_LANES); the one-lane build is what CUDA
+    """The CPU build shades 16 pixels per thread (parallel.CPU_LANES); the one-lane build is what CUDA
     runs. Both on this CPU, on an image whose width (37) leaves a partial lane group and whose corner
     is background, so that whole groups of empty pixels skip the sample loop: the same result."""
     from warp_sshao import parallel

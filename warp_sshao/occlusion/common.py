@@ -13,14 +13,13 @@ in [0, 1] for any N.
 Pixel lanes (CPU): a kernel thread shades ``lanes`` consecutive pixels of a row, sample loop outside,
 lanes inside, so that clang's loop vectorizer runs the lanes (not the samples) in SIMD registers, as a
 GPU's SIMT does, and every per-pixel sum stays in a register of its own: no horizontal reductions. On
-CUDA ``lanes`` is 1. ``lane_state`` loads a lane group's points and frames; ``pattern_table`` lays each
+CUDA ``lanes`` is 1. ``lane_column`` loads one lane's point and frame; ``pattern_table`` lays each
 method's per-sample rows out so that sample i of all lanes is one contiguous load.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import warp as wp
@@ -212,7 +211,7 @@ def lane_state_type(lanes: int):
 
 
 def lane_views(gbuffer) -> list:
-    """The G-buffer's position and shading normal as (H, W, 3) float views, ``lane_state``'s inputs."""
+    """The G-buffer's position and shading normal as (H, W, 3) float views, ``lane_column``'s inputs."""
     return [gbuffer.position.view(float), gbuffer.sh_normal.view(float)]
 
 
@@ -278,7 +277,7 @@ def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=float), s: wp.v
     half-pixel offset would otherwise put the surface in front of samples just above it.
 
     Branch-free on purpose: every lane computes every test and reads a clamped, valid pixel, so
-    the CPU compiler runs the sample loops in SIMD lanes (``parallel.SIMD_OPTIONS``); a data-dependent
+    the CPU compiler runs the pixel-lane loops in SIMD registers (``parallel.SIMD_OPTIONS``); a data-dependent
     branch per sample would also mispredict about as often as samples are occluded."""
     ds = -s[2]
     inv_ds = 1.0 / ds  # the loop's one division: the depth tests below compare inverse depths
