@@ -22,7 +22,8 @@ _CPU_FLAGS = getattr(wp.config, "cpu_compiler_flags", None) or "-march=native"  
 # vector body (SSAO kernel 15.1 -> 14.0 ms). CUDA ignores these.
 SIMD_OPTIONS = {
     "enable_backward": False,
-    "cpu_compiler_flags": f"{_CPU_FLAGS} -ffp-contract=fast -mllvm -force-vector-interleave=1 -mprefer-vector-width=512",
+    "cpu_compiler_flags": (f"{_CPU_FLAGS} -ffp-contract=fast -mllvm -force-vector-interleave=1"
+                           " -mprefer-vector-width=512"),
 }
 # Arithmetic-bound per-pixel kernels without a sample loop: FMAs only (the blur: ~5%).
 FMA_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": f"{_CPU_FLAGS} -ffp-contract=fast"}

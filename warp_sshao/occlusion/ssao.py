@@ -10,8 +10,8 @@ from .. import buffers
 from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ..raster import GBuffer
 from ..settings import Settings
-from .common import (LF, LNEAR, LX, LY, LZ, Frame, OcclusionParams, OcclusionResult, cached_table, derive_params,
-                     LANE_ROWS, lane_column, lane_state_type, lane_views, pattern_row, sample_occluded, sample_rows)
+from .common import (LANE_ROWS, LF, LNEAR, LX, LY, LZ, Frame, OcclusionParams, OcclusionResult, cached_table,
+                     derive_params, lane_column, lane_state_type, lane_views, pattern_row, sample_occluded, sample_rows)
 
 OX, OY, OZ, C = 0, 1, 2, 3  # rows of the SSAO pattern table
 

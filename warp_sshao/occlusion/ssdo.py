@@ -16,9 +16,9 @@ from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_
 from ..raster import GBuffer, pixel_albedo
 from ..settings import Settings
 from ..sh import sh_basis
-from .common import (LF, LNEAR, LX, LY, LZ, Frame, LightMatrix, OcclusionParams, OcclusionResult, cached_table, derive_params,
-                     LANE_ROWS, lane_column, lane_state_type, lane_views, light_matrix,
-                     pattern_row, sample_occluded, sample_rows)
+from .common import (LANE_ROWS, LF, LNEAR, LX, LY, LZ, Frame, LightMatrix, OcclusionParams, OcclusionResult,
+                     cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix, pattern_row,
+                     sample_occluded, sample_rows)
 
 OX, OY, OZ, DX, DY, DZ, C = range(7)  # rows of the SSDO pattern table
 

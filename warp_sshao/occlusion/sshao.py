@@ -24,9 +24,9 @@ from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_
 from ..raster import GBuffer
 from ..settings import Settings
 from ..sh import monomial_matrix_np, rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
-from .common import (LF, LNEAR, LX, LY, LZ, Frame, LightMatrix, OcclusionParams, OcclusionResult, cached_table, derive_params,
-                     LANE_ROWS, lane_column, lane_state_type, lane_views, light_matrix,
-                     pattern_row, pattern_table, sample_occluded, sample_rows)
+from .common import (LANE_ROWS, LF, LNEAR, LX, LY, LZ, Frame, LightMatrix, OcclusionParams, OcclusionResult,
+                     cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix, pattern_row,
+                     pattern_table, sample_occluded, sample_rows)
 
 OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of the SSSHO pattern table; MOMENTS: first moment row
 
@@ -58,9 +58,9 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
 
     def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
                             gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
-                            pattern: wp.array2d(dtype=Pattern), light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
-                            out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16),
-                            out_lit: wp.array2d(dtype=wp.vec4)):
+                            pattern: wp.array2d(dtype=Pattern), light: wp.array(dtype=LightMatrix),
+                            out_ao: wp.array2d(dtype=float), out_shv: wp.array2d(dtype=vec16),
+                            out_sht: wp.array2d(dtype=vec16), out_lit: wp.array2d(dtype=wp.vec4)):
         r, group = wp.tid()
         row = row0 + r
         c0 = group * wp.static(lanes)
