@@ -201,7 +201,8 @@ def cached_table(key: tuple, settings: Settings, lanes: int, device, make_rows) 
     return _PATTERN_CACHE[full]
 
 
-# Rows of ``LaneState``: the points x, the range check's bound, and the tangent frames (row-major).
+# Rows of the lane state (``lane_state_type``, one column per lane): the point x, the range check's
+# bound, and the tangent frame (row-major).
 LX, LY, LZ, LNEAR, LF = 0, 1, 2, 3, 4
 LANE_ROWS = 13
 
