@@ -160,3 +160,22 @@ def test_builtin_scenes_match_raycast(name):
     g = resolve_gbuffer(rasterize(ds, cam), ds).numpy()
     tri, cov, depth = compare_with_raycast(g, v, f, cam)
     assert tri >= 0.995 and cov >= 0.995 and depth <= 1e-4, (tri, cov, depth)
+
+
+def test_resolve_lanes_equal_resolve_pixels(monkeypatch):
+    """On CPU the resolve runs 16 pixels per thread with selects for branches; CUDA runs resolve_pixels,
+    one pixel per thread. Both on this CPU, bit for bit, on a width (37) that leaves a partial lane
+    group and on a soup that leaves background, edge-on and back-facing triangles in view."""
+    from warp_sshao import parallel
+
+    rng = np.random.default_rng(11)
+    v, f = random_soup(rng, 60)
+    cam = Camera(eye=(0, 0, 3.5), target=(0, 0, 0), width=37, height=23)
+    lanes, _ = gbuffer_of(v, f, cam)
+    monkeypatch.setattr(parallel, "CPU_LANES", 1)
+    one, _ = gbuffer_of(v, f, cam)
+    empty = one["prim_index"] < 0
+    assert 0.05 < empty.mean() < 0.9
+    assert lanes.keys() == one.keys()
+    for k in one:
+        assert np.array_equal(lanes[k], one[k]), k

@@ -17,6 +17,7 @@ one launch into one buffer with real atomics.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,7 +25,7 @@ import warp as wp
 
 from . import buffers
 from .camera import Camera
-from .parallel import ensure_loaded, launch_rows, run_tiles, tile_count
+from .parallel import SIMD_OPTIONS, ensure_loaded, lane_module, launch_rows, pixel_lanes, run_tiles, tile_count
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
 
@@ -489,6 +490,118 @@ def resolve_pixels(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64),
     out_plane[pix, 2] = plane[2]
 
 
+# Resolve across pixel lanes (occlusion.common: "pixel lanes"): on CPU a thread resolves CPU_LANES
+# consecutive pixels with every branch turned into a select, so that the lane loops run in SIMD
+# registers; the options leave out -ffp-contract=fast so that every result keeps the bits of
+# resolve_pixels (which CUDA runs: one pixel per thread).
+RESOLVE_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": SIMD_OPTIONS["cpu_compiler_flags"].replace(
+    " -ffp-contract=fast", "")}
+
+
+@functools.cache
+def resolve_lanes_kernel(lanes: int) -> wp.Kernel:
+    Keys = wp.types.vector(length=lanes, dtype=wp.int64)
+    Ints = wp.types.vector(length=lanes, dtype=wp.int32)
+    Out = wp.types.matrix(shape=(9, lanes), dtype=wp.float32)  # position, shading normal, depth plane
+
+    def resolve_lanes(row0: int, p: RasterParams, keys: wp.array3d(dtype=wp.int64),
+                      cam_vertices: wp.array2d(dtype=float), faces: wp.array2d(dtype=wp.int32),
+                      corner_normals: wp.array2d(dtype=float), out_position: wp.array2d(dtype=wp.vec3),
+                      out_sh_normal: wp.array2d(dtype=wp.vec3), out_prim: wp.array2d(dtype=wp.int32),
+                      out_plane: wp.array2d(dtype=float)):
+        r, group = wp.tid()
+        row = row0 + r
+        c0 = group * wp.static(lanes)
+        # visible_key, one worker's buffer at a time so that each loop over the lanes is innermost
+        key = Keys()
+        j = int(0)
+        while j < wp.static(lanes):
+            key[j] = keys[0, row, wp.min(c0 + j, p.width - 1)]
+            j += 1
+        for worker in range(1, keys.shape[0]):
+            j = int(0)
+            while j < wp.static(lanes):
+                key[j] = wp.min(key[j], keys[worker, row, wp.min(c0 + j, p.width - 1)])
+                j += 1
+        prim = Ints()
+        out = Out()
+        j = int(0)
+        while j < wp.static(lanes):  # resolve_pixels with selects for its branches
+            col = wp.min(c0 + j, p.width - 1)
+            k = key[j]
+            empty = k == _EMPTY_KEY
+            tri = wp.where(empty, 0, int(k & _TRI_MASK))
+            i0 = faces[tri, 0]
+            i1 = faces[tri, 1]
+            i2 = faces[tri, 2]
+            a = wp.vec3(cam_vertices[i0, 0], cam_vertices[i0, 1], cam_vertices[i0, 2])
+            b = wp.vec3(cam_vertices[i1, 0], cam_vertices[i1, 1], cam_vertices[i1, 2])
+            c = wp.vec3(cam_vertices[i2, 0], cam_vertices[i2, 1], cam_vertices[i2, 2])
+            d = pixel_ray(p, row, col)
+            e1 = b - a
+            e2 = c - a
+            pv = wp.cross(d, e2)
+            det = wp.dot(e1, pv)
+            inv = 1.0 / wp.where(det != 0.0, det, 1.0)
+            s = -a
+            q = wp.cross(s, e1)
+            u = wp.where(det != 0.0, wp.dot(s, pv) * inv, 0.0)
+            v = wp.where(det != 0.0, wp.dot(d, q) * inv, 0.0)
+            t = wp.where(det != 0.0, wp.dot(e2, q) * inv, -1.0)
+            t = wp.where(t <= 0.0, bits_float(wp.int32(k >> wp.int64(32))), t)
+            u = wp.clamp(u, 0.0, 1.0)
+            v = wp.clamp(v, 0.0, 1.0 - u)
+            w = 1.0 - u - v
+            pos = d * t
+            raw = wp.cross(e1, e2)
+            # facing_normal and the normal steps of resolve_pixels with scalar selects: a select of
+            # a whole vec3 (and wp.normalize's branch) would keep the loop scalar
+            lr = wp.length(raw)
+            lr = wp.where(lr > 0.0, lr, 1.0)  # as wp.normalize: a degenerate raw stays 0
+            ng = wp.vec3(raw[0] / lr, raw[1] / lr, raw[2] / lr)
+            ng = ng * wp.where(wp.dot(ng, pos) > 0.0, -1.0, 1.0)
+            rot = wp.mat33(p.view[0, 0], p.view[0, 1], p.view[0, 2],
+                           p.view[1, 0], p.view[1, 1], p.view[1, 2],
+                           p.view[2, 0], p.view[2, 1], p.view[2, 2])
+            n0 = wp.vec3(corner_normals[3 * tri, 0], corner_normals[3 * tri, 1], corner_normals[3 * tri, 2])
+            n1 = wp.vec3(corner_normals[3 * tri + 1, 0], corner_normals[3 * tri + 1, 1], corner_normals[3 * tri + 1, 2])
+            n2 = wp.vec3(corner_normals[3 * tri + 2, 0], corner_normals[3 * tri + 2, 1], corner_normals[3 * tri + 2, 2])
+            ns = rot * (n0 * w + n1 * u + n2 * v)
+            ns = ns * wp.where(wp.dot(ng, raw) < 0.0, -1.0, 1.0)
+            ln = wp.length(ns)
+            keep = ln > 1.0e-12
+            ns = ns * (1.0 / wp.where(keep, ln, 1.0))
+            npd = wp.dot(ng, pos)
+            inv_npd = 1.0 / wp.where(wp.abs(npd) < 1.0e-12, 1.0, npd)
+            edge_on = wp.abs(npd) < 1.0e-12
+            prim[j] = wp.where(empty, -1, tri)
+            out[0, j] = wp.where(empty, 0.0, pos[0])
+            out[1, j] = wp.where(empty, 0.0, pos[1])
+            out[2, j] = wp.where(empty, 0.0, pos[2])
+            out[3, j] = wp.where(empty, 0.0, wp.where(keep, ns[0], ng[0]))
+            out[4, j] = wp.where(empty, 0.0, wp.where(keep, ns[1], ng[1]))
+            out[5, j] = wp.where(empty, 0.0, wp.where(keep, ns[2], ng[2]))
+            out[6, j] = wp.where(empty, 0.0, -1.0 / pos[2])
+            out[7, j] = wp.where(empty or edge_on, 0.0, ng[0] * p.pix_x * inv_npd)
+            out[8, j] = wp.where(empty or edge_on, 0.0, -ng[1] * p.pix_y * inv_npd)
+            j += 1
+        j = int(0)
+        while j < wp.static(lanes):
+            col = c0 + j
+            if col < p.width:
+                pix = row * p.width + col
+                out_position[row, col] = wp.vec3(out[0, j], out[1, j], out[2, j])
+                out_sh_normal[row, col] = wp.vec3(out[3, j], out[4, j], out[5, j])
+                out_prim[row, col] = prim[j]
+                out_plane[pix, 0] = out[6, j]
+                out_plane[pix, 1] = out[7, j]
+                out_plane[pix, 2] = out[8, j]
+            j += 1
+
+    module = lane_module(__name__, lanes, RESOLVE_OPTIONS)
+    return wp.Kernel(resolve_lanes, key=f"resolve_lanes_{lanes}", module=wp.get_module(module))
+
+
 @wp.func(inline=True)
 def pixel_albedo(prim: int, face_albedo: wp.array(dtype=wp.vec3)) -> wp.vec3:
     if prim < 0:
@@ -573,6 +686,13 @@ def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
         faces=scene.faces,
         camera=cam,
     )
-    launch_rows(resolve_pixels, shape, [params, vis.keys, vis.vertices, scene.faces, scene.corner_normals,
-                                        g.position, g.sh_normal, g.prim_index, g.plane], device)
+    outputs = [g.position, g.sh_normal, g.prim_index, g.plane]
+    lanes = pixel_lanes(device)
+    if lanes > 1 and scene.n_triangles:  # the lanes read triangle 0 for empty pixels: there must be one
+        launch_rows(resolve_lanes_kernel(lanes), shape, [params, vis.keys, vis.vertices.view(float),
+                                                         scene.faces.view(wp.int32), scene.corner_normals.view(float),
+                                                         *outputs], device, lanes)
+    else:
+        launch_rows(resolve_pixels, shape, [params, vis.keys, vis.vertices, scene.faces, scene.corner_normals,
+                                            *outputs], device)
     return g
