@@ -60,7 +60,8 @@ def sshao_numpy(position, sh_normal, geo_normal, camera, radius: float, pattern,
         ir = np.where(ok, fr, 0).astype(int)
         k = ir * w + ic
         ok &= inv0[k] > 0
-        inv = inv0[k] + gc[k] * (fc - ic - 0.5) + gr[k] * (fr - ir - 0.5)
+        with np.errstate(invalid="ignore"):  # NaN where not ok (fc, fr off screen), masked below
+            inv = inv0[k] + gc[k] * (fc - ic - 0.5) + gr[k] * (fr - ir - 0.5)
         inv = np.where(inv <= 0, inv0[k], inv)
         with np.errstate(divide="ignore"):
             dg = 1.0 / np.where(ok, inv, 1.0)
