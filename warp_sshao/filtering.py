@@ -20,7 +20,7 @@ import warp as wp
 from . import buffers
 from .parallel import CPU_LANES, FMA_OPTIONS, SIMD_OPTIONS, ensure_loaded, lane_module, launch_rows, pixel_lanes
 from .raster import GBuffer
-from .shading import exit_radiance
+from .shading import Quadric, exit_radiance, quadric_channel, quadric_irradiance
 from .sh import lowpass_factors, vec16
 
 wp.set_module_options(FMA_OPTIONS)
@@ -114,6 +114,21 @@ def blur_shade_pass(row0: int, lit: wp.array2d(dtype=wp.vec4), gb_position: wp.a
 
 
 @wp.kernel
+def blur_shade_ao_pass(row0: int, ao: wp.array2d(dtype=float), gb_position: wp.array2d(dtype=wp.vec3),
+                       gb_normal: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
+                       face_albedo: wp.array(dtype=wp.vec3), inv_tol: float, quadric: Quadric,
+                       out_rgb: wp.array2d(dtype=wp.vec3), out_ao: wp.array2d(dtype=float)):
+    # the vertical pass over SSAO's ao with its shading, albedo * max(E(n), 0) * ao as
+    # shading.shade_ambient_occlusion does it, E the unshadowed irradiance (shading.irradiance_quadric)
+    r, col = wp.tid()
+    row = row0 + r
+    v = blurred(ao, gb_position, gb_normal, inv_tol, 0, row, col)
+    e = quadric_irradiance(quadric, gb_normal[row, col])
+    out_rgb[row, col] = exit_radiance(gb_prim[row, col], face_albedo, e) * v
+    out_ao[row, col] = v
+
+
+@wp.kernel
 def scale_sh(row0: int, factors: vec16, src: wp.array2d(dtype=vec16), out: wp.array2d(dtype=vec16)):
     r, col = wp.tid()
     row = row0 + r
@@ -131,18 +146,20 @@ BLUR_PASS = {_t: wp.overload(blur_pass, {"src": wp.array2d(dtype=_t), "scale": _
 # so that the lane loops run in SIMD registers. `blur_pass` is the one-pixel twin (CUDA, and the
 # tests' reference). The buffers are float views (H, W, channels). Figure1 1280x720, fused frame:
 # both passes and the shading 36 -> 23 ms.
-def _make_blur_lanes(lanes: int, channels: int, shade: bool) -> wp.Kernel:
-    """One pass over a `channels`-float buffer; with `shade` (channels 4: irradiance, ao) the
-    vertical pass that shades as ``blur_shade_pass`` does, writing (rgb, ao)."""
+def _make_blur_lanes(lanes: int, channels: int, shade: str) -> wp.Kernel:
+    """One pass over a `channels`-float buffer. `shade` "lit" (channels 4: irradiance, ao) is the
+    vertical pass that shades as ``blur_shade_pass`` does, "ao" (channels 1) as ``blur_shade_ao_pass``
+    does; both write (rgb, ao). "" writes the blurred buffer."""
     Acc = wp.types.matrix(shape=(channels, lanes), dtype=wp.float32)
     Centre = wp.types.matrix(shape=(7, lanes), dtype=wp.float32)  # x, n, n . x
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Scale = wp.types.vector(length=channels, dtype=wp.float32)
+    Shaded = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # rgb, ao
 
     def blur_lanes(row0: int, src: wp.array3d(dtype=float), gb_position: wp.array3d(dtype=float),
                    gb_normal: wp.array3d(dtype=float), gb_prim: wp.array2d(dtype=wp.int32),
-                   face_albedo: wp.array(dtype=wp.vec3), inv_tol: float, horizontal: int, scale: Scale,
-                   out: wp.array3d(dtype=float), out_ao: wp.array2d(dtype=float)):
+                   face_albedo: wp.array2d(dtype=float), inv_tol: float, horizontal: int, scale: Scale,
+                   quadric: Quadric, out: wp.array3d(dtype=float), out_ao: wp.array2d(dtype=float)):
         r, group = wp.tid()
         row = row0 + r
         c0 = group * wp.static(lanes)
@@ -192,29 +209,48 @@ def _make_blur_lanes(lanes: int, channels: int, shade: bool) -> wp.Kernel:
             for ch in range(wp.static(channels)):
                 acc[ch, j] = acc[ch, j] * inv * scale[ch]
             j += 1
+        if wp.static(shade != ""):
+            # shade into registers first, branch-free (pixel_albedo's branch, and a select of whole vectors,
+            # would keep the loop scalar), so that it runs in SIMD registers too; the stores follow
+            rgba = Shaded()
+            j = int(0)
+            while j < wp.static(lanes):
+                prim = gb_prim[row, wp.min(c0 + j, w - 1)]
+                p = wp.max(prim, 0)
+                seen = wp.where(prim >= 0, 1.0, 0.0)
+                a = acc[0, j]  # "ao": the filtered ao
+                if wp.static(shade == "lit"):
+                    a = wp.clamp(acc[3, j], 0.0, 1.0)
+                for ch in range(3):
+                    if wp.static(shade == "lit"):
+                        e = acc[ch, j]
+                    else:
+                        e = quadric_channel(quadric, ch, ctr[3, j], ctr[4, j], ctr[5, j]) * a
+                    rgba[ch, j] = face_albedo[p, ch] * seen * wp.max(e, 0.0)
+                rgba[3, j] = a
+                j += 1
         j = int(0)
         while j < wp.static(lanes):
             col = c0 + j
             if col < w:
-                if wp.static(shade):
-                    e = exit_radiance(gb_prim[row, col], face_albedo, wp.vec3(acc[0, j], acc[1, j], acc[2, j]))
-                    out[row, col, 0] = e[0]
-                    out[row, col, 1] = e[1]
-                    out[row, col, 2] = e[2]
-                    out_ao[row, col] = wp.clamp(acc[3, j], 0.0, 1.0)
+                if wp.static(shade != ""):
+                    out[row, col, 0] = rgba[0, j]
+                    out[row, col, 1] = rgba[1, j]
+                    out[row, col, 2] = rgba[2, j]
+                    out_ao[row, col] = rgba[3, j]
                 else:
                     for ch in range(wp.static(channels)):
                         out[row, col, ch] = acc[ch, j]
             j += 1
 
     module = lane_module(__name__, lanes, SIMD_OPTIONS)
-    key = f"blur_lanes_{lanes}_{channels}{'_shade' if shade else ''}"
+    key = f"blur_lanes_{lanes}_{channels}{'_' + shade if shade else ''}"
     return wp.Kernel(blur_lanes, key=key, module=wp.get_module(module))
 
 
 # all built at import, so that the module compiles once with every variant
 BLUR_LANES = {(CPU_LANES, c, shade): _make_blur_lanes(CPU_LANES, c, shade)
-              for c, shade in ((1, False), (3, False), (4, False), (16, False), (4, True))}
+              for c, shade in ((1, ""), (3, ""), (4, ""), (16, ""), (4, "lit"), (1, "ao"))}
 
 
 def _channels(dtype) -> int:
@@ -227,7 +263,7 @@ def _float_view(a: wp.array) -> wp.array:
 
 
 def _blur_lanes(lanes: int, src: wp.array, gbuffer: GBuffer, inv_tol: float, horizontal: int, scale,
-                out: wp.array, shade: bool = False, out_ao: wp.array | None = None) -> None:
+                out: wp.array, shade: str = "", out_ao: wp.array | None = None, quadric: Quadric | None = None) -> None:
     channels = _channels(src.dtype)
     scale_vec = wp.types.vector(length=channels, dtype=wp.float32)(
         *([scale] if channels == 1 else [scale[i] for i in range(channels)]))
@@ -235,7 +271,8 @@ def _blur_lanes(lanes: int, src: wp.array, gbuffer: GBuffer, inv_tol: float, hor
         out_ao = buffers.empty((1, 1), float, src.device)  # written by the shading variant only
     launch_rows(BLUR_LANES[lanes, channels, shade], gbuffer.shape,
                 [_float_view(src), gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.prim_index,
-                 gbuffer.face_albedo, inv_tol, horizontal, scale_vec, _float_view(out), out_ao], src.device, lanes)
+                 gbuffer.face_albedo.view(float), inv_tol, horizontal, scale_vec, Quadric() if quadric is None else quadric,
+                 _float_view(out), out_ao], src.device, lanes)
 
 
 def lowpass_vector(bands: int, sigma_rad: float) -> vec16:
@@ -286,13 +323,35 @@ def deinterleave_shade(lit: wp.array, gbuffer: GBuffer, radius: float) -> tuple[
     lanes = pixel_lanes(device)
     if lanes > 1:
         _blur_lanes(lanes, lit, gbuffer, inv_tol, 1, _unit(lit.dtype), tmp)
-        _blur_lanes(lanes, tmp, gbuffer, inv_tol, 0, _unit(lit.dtype), rgb, shade=True, out_ao=ao)
+        _blur_lanes(lanes, tmp, gbuffer, inv_tol, 0, _unit(lit.dtype), rgb, shade="lit", out_ao=ao)
         return rgb, ao
     launch_rows(BLUR_PASS[wp.vec4], gbuffer.shape,
                 [lit, gbuffer.position, gbuffer.sh_normal, inv_tol, 1, _unit(lit.dtype), tmp], device)
     launch_rows(blur_shade_pass, gbuffer.shape, [tmp, gbuffer.position, gbuffer.sh_normal, gbuffer.prim_index,
                                                  gbuffer.face_albedo, inv_tol, rgb, ao], device)
     return rgb, ao
+
+
+def deinterleave_shade_ao(ao: wp.array, gbuffer: GBuffer, radius: float, quadric: Quadric) -> tuple[wp.array, wp.array]:
+    """``deinterleave`` of SSAO's ao followed by ``shading.shade_ambient_occlusion``, the second blur
+    pass and the shading in one kernel (as ``deinterleave_shade`` for SSSHO): (rgb, filtered ao).
+    `quadric`: ``shading.irradiance_quadric`` of the camera-space lighting."""
+    device = ao.device
+    ensure_loaded(__name__, device)
+    inv_tol = _inv_tolerance(radius)
+    tmp = buffers.empty(ao.shape, float, device)
+    rgb = buffers.empty(ao.shape, wp.vec3, device)
+    out_ao = buffers.empty(ao.shape, float, device)
+    lanes = pixel_lanes(device)
+    if lanes > 1:
+        _blur_lanes(lanes, ao, gbuffer, inv_tol, 1, 1.0, tmp)
+        _blur_lanes(lanes, tmp, gbuffer, inv_tol, 0, 1.0, rgb, shade="ao", out_ao=out_ao, quadric=quadric)
+        return rgb, out_ao
+    launch_rows(BLUR_PASS[wp.float32], gbuffer.shape, [ao, gbuffer.position, gbuffer.sh_normal, inv_tol, 1, 1.0, tmp],
+                device)
+    launch_rows(blur_shade_ao_pass, gbuffer.shape, [tmp, gbuffer.position, gbuffer.sh_normal, gbuffer.prim_index,
+                                                    gbuffer.face_albedo, inv_tol, quadric, rgb, out_ao], device)
+    return rgb, out_ao
 
 
 def sh_lowpass(src: wp.array, bands: int, sigma_rad: float) -> wp.array:

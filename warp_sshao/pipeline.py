@@ -14,11 +14,11 @@ import warp as wp
 
 from . import sh
 from .camera import Camera
-from .filtering import deinterleave, deinterleave_shade, lowpass_vector, sh_lowpass
+from .filtering import deinterleave, deinterleave_shade, deinterleave_shade_ao, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
 from .raster import DeviceScene, GBuffer, rasterize, resolve_gbuffer, upload_scene
 from .settings import Settings, resolve_radius
-from .shading import bent_normals, shade_ambient_occlusion, shade_fused, shade_transfer
+from .shading import bent_normals, irradiance_quadric, shade_ambient_occlusion, shade_fused, shade_transfer
 
 
 @dataclass
@@ -127,7 +127,8 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     the bent normal are skipped, and SSSHO shades in its sampling kernel and filters the resulting
     (irradiance, ao) instead of the SH vectors, the second blur pass shading as it goes (its "shade"
     time is then 0). Blur, low-pass and the SH dot product are linear, so the image equals the
-    SH-buffer path's (tested); only the stored shT is missing.
+    SH-buffer path's (tested); only the stored shT is missing. SSAO's second blur pass always shades
+    (``deinterleave_shade_ao``), as an engine would run it.
     `on_stage(name)` is called after each stage ("gbuffer", "sample", "filter", "shade"), e.g. to
     drive a progress bar."""
     done = on_stage or (lambda _name: None)
@@ -166,11 +167,14 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     result.occlusion = occ
 
     t0 = time.perf_counter()
-    # the fused frame's second blur pass shades too (deinterleave_shade): its "shade" time is then 0
-    shaded = screen_space and settings.deinterleave and occ.lit is not None
-    if shaded:
+    # SSAO's and the fused SSSHO frame's second blur pass shades too (deinterleave_shade_ao,
+    # deinterleave_shade): their "shade" time is then 0
+    shaded = screen_space and settings.deinterleave and (occ.lit is not None or settings.method == "ssao")
+    if shaded and occ.lit is not None:
         result.rgb, occ.ao = deinterleave_shade(occ.lit, g, radius)
         occ.lit = None
+    elif shaded:
+        result.rgb, occ.ao = deinterleave_shade_ao(occ.ao, g, radius, irradiance_quadric(light_sh, settings.bands))
     elif screen_space and settings.deinterleave:
         if occ.shT is not None:  # ao follows from the filtered shT (band 0) when shading
             occ.shT = deinterleave(occ.shT, g, radius, g_l)

@@ -384,7 +384,7 @@ def lowpass_factors(bands: int, sigma_rad: float) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # Rotation
 # ----------------------------------------------------------------------------------------------
-def _fibonacci_sphere(n: int) -> np.ndarray:
+def fibonacci_sphere(n: int) -> np.ndarray:
     """n well-spread unit directions (Fibonacci lattice), deterministic."""
     i = np.arange(n) + 0.5
     z = 1.0 - 2.0 * i / n
@@ -394,7 +394,7 @@ def _fibonacci_sphere(n: int) -> np.ndarray:
 
 
 # 64 fixed directions >= 2(2l+1) = 14 for l = 3: the band-l system below is well over-determined.
-_ROT_DIRS = _fibonacci_sphere(64)
+_ROT_DIRS = fibonacci_sphere(64)
 
 
 def rotation_matrix(R, bands: int) -> np.ndarray:

@@ -10,7 +10,7 @@ from . import buffers
 from .occlusion.common import K0_INV, light_vectors, zonal_vec4
 from .parallel import ensure_loaded, launch_rows
 from .raster import GBuffer, pixel_albedo
-from .sh import clamped_cosine_zonal, sh_dot, sh_zonal_rotate, vec16
+from .sh import clamped_cosine_zonal, fibonacci_sphere, sh_dot, sh_zonal_rotate, vec16, zonal_rotate_np
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
 
@@ -20,6 +20,47 @@ def exit_radiance(prim: int, face_albedo: wp.array(dtype=wp.vec3), e: wp.vec3) -
     """albedo * max(e, 0) per colour for the incident-light integral e (shT . L), the albedo read
     through the pixel's triangle id."""
     return wp.cw_mul(pixel_albedo(prim, face_albedo), wp.max(e, wp.vec3(0.0)))
+
+
+# Unshadowed irradiance E(n) = sum_k C_k(n) L_k, C the clamped cosine / pi rotated to n, as a quadric
+# in n: the clamped cosine has no band-3 term (sh.clamped_cosine_zonal: z_3 = 0) and bands 0-2 are
+# polynomials of degree <= 2, so for every bands <= 4 E(n) is exactly (per colour) q . (1, x, y, z, xx,
+# xy, xz, yy, yz, zz) (Ramamoorthi & Hanrahan 2001, eq. 12). 30 FMAs per pixel instead of the zonal
+# rotation's SH evaluation: the fused SSAO shading (filtering.deinterleave_shade_ao) uses it.
+Quadric = wp.types.matrix(shape=(3, 10), dtype=wp.float32)
+
+
+def _quadric_monomials(n: np.ndarray) -> np.ndarray:
+    x, y, z = n[:, 0], n[:, 1], n[:, 2]
+    return np.stack([np.ones_like(x), x, y, z, x * x, x * y, x * z, y * y, y * z, z * z], axis=1)
+
+
+def irradiance_quadric(light_sh: np.ndarray, bands: int) -> Quadric:
+    """The (3, 10) quadric of E(n) for the camera-space lighting SH (bands^2, 3), fitted exactly
+    (least squares on directions covering the sphere; E lies in the span of the monomials)."""
+    dirs = fibonacci_sphere(64)
+    z = clamped_cosine_zonal(bands)
+    nb = bands * bands
+    light = np.asarray(light_sh, np.float64)[:nb]
+    e = np.stack([zonal_rotate_np(z, d, bands) @ light for d in dirs])  # (64, 3)
+    m = _quadric_monomials(dirs)
+    q, *_ = np.linalg.lstsq(m, e, rcond=None)
+    if not np.allclose(m @ q, e, rtol=1e-9, atol=1e-9 * max(1.0, float(np.abs(e).max()))):
+        raise AssertionError("the irradiance of the lighting SH is not a quadric of n")  # z_3 != 0
+    return Quadric(*q.T.astype(np.float32).ravel())
+
+
+@wp.func(inline=True)
+def quadric_channel(q: Quadric, c: int, x: float, y: float, z: float) -> float:
+    """E(n) of colour c for n = (x, y, z), on scalars so that pixel lanes keep it in SIMD registers."""
+    return (q[c, 0] + q[c, 1] * x + q[c, 2] * y + q[c, 3] * z + q[c, 4] * x * x + q[c, 5] * x * y
+            + q[c, 6] * x * z + q[c, 7] * y * y + q[c, 8] * y * z + q[c, 9] * z * z)
+
+
+@wp.func(inline=True)
+def quadric_irradiance(q: Quadric, n: wp.vec3) -> wp.vec3:
+    return wp.vec3(quadric_channel(q, 0, n[0], n[1], n[2]), quadric_channel(q, 1, n[0], n[1], n[2]),
+                   quadric_channel(q, 2, n[0], n[1], n[2]))
 
 
 @wp.kernel
