@@ -82,6 +82,25 @@ def thread_speedup(fn, threads: int, repeat: int, sync) -> float:
     return float(np.median(times[1]) / np.median(times[threads]))
 
 
+def host_scaling(shape: tuple[int, int], threads: int, repeat: int, device, sync) -> dict:
+    """The machine's own ceiling for ``thread_speedup``, measured through the same pool: a kernel
+    that only computes (an FMA chain per pixel) and one that only streams memory (a scaled copy of a
+    frame-sized vec4 buffer). A frame's stages sit between the two."""
+    import warp as wp
+
+    from . import buffers
+    from .parallel import compute_chain, launch_rows, stream_copy
+
+    src = buffers.empty(shape, wp.vec4, device)
+    out = buffers.empty(shape, wp.vec4, device)
+    src.zero_()
+    chain = buffers.empty(shape, float, device)
+    return {
+        "compute": thread_speedup(lambda: launch_rows(compute_chain, shape, [chain], device), threads, repeat, sync),
+        "stream": thread_speedup(lambda: launch_rows(stream_copy, shape, [src, out], device), threads, repeat, sync),
+    }
+
+
 def run(args) -> int:
     import numpy as np
     import warp as wp
@@ -160,9 +179,10 @@ def run(args) -> int:
     frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao}, rep, sync)
     ms.update({k: v * 1e3 for k, v in frames.items()})
     threads = parallel.tile_count(device)
-    speedup = None
+    speedup = ceiling = None
     if wp.get_device(device).is_cpu and threads > 1:
         speedup = thread_speedup(frame_sshao, threads, rep, sync)
+        ceiling = host_scaling((cam.height, cam.width), threads, rep, device, sync)
     stress_ms, stress_tris = stress_raster_ms()
 
     gt_rate = embree_rate = None
@@ -187,7 +207,7 @@ def run(args) -> int:
                    "sshao_sh_buffers_over_ssao": ms["sshao_sh_buffers"] / ms["ssao"]},
         "raster_stress_ms": stress_ms, "stress_triangles": stress_tris,
         "raster_stress_mtris_per_s": stress_tris / (stress_ms * 1e-3) / 1e6,
-        "thread_speedup": speedup, "gt_mrays_per_s": gt_rate, "embree_mrays_per_s": embree_rate,
+        "thread_speedup": speedup, "host_speedup": ceiling, "gt_mrays_per_s": gt_rate, "embree_mrays_per_s": embree_rate,
     }
     table = _format_table(out)
     print(table)
@@ -225,6 +245,9 @@ def _format_table(out: dict) -> str:
           f"({out['raster_stress_mtris_per_s']:.1f} M triangles/s)")
     if out["thread_speedup"] is not None:
         print(f"thread speedup (SSSHO frame, {out['threads']} threads over 1): {out['thread_speedup']:.2f}x")
+        h = out["host_speedup"]
+        print(f"  this machine's ceiling, same pool: compute-only kernel {h['compute']:.2f}x, "
+              f"memory-streaming kernel {h['stream']:.2f}x")
     if out["gt_mrays_per_s"] is not None:
         emb = out["embree_mrays_per_s"]
         print(f"ground truth: {out['gt_mrays_per_s']:.2f} M rays/s" +

@@ -28,6 +28,8 @@ SIMD_OPTIONS = {
 # Arithmetic-bound per-pixel kernels without a sample loop: FMAs only (the blur: ~5%).
 FMA_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": f"{_CPU_FLAGS} -ffp-contract=fast"}
 
+wp.set_module_options({"enable_backward": False})
+
 _POOL: ThreadPoolExecutor | None = None
 _THREADS: int | None = None
 
@@ -136,3 +138,20 @@ def launch_rows(kernel, shape: tuple[int, int], inputs: list, device, lanes: int
         wp.launch(kernel, dim=(r1 - r0, -(-width // lanes)), inputs=[r0, *inputs], device=device)
 
     run_tiles(work, height, device, per_thread=ROW_TILES_PER_THREAD)
+
+
+# Probes of the machine's own scaling through the pool (``bench.host_scaling``): one kernel that only
+# computes, one that only streams memory.
+@wp.kernel
+def compute_chain(row0: int, out: wp.array2d(dtype=float)):
+    r, col = wp.tid()
+    x = float(col)
+    for _i in range(256):
+        x = x * 0.999 + 0.5
+    out[row0 + r, col] = x
+
+
+@wp.kernel
+def stream_copy(row0: int, src: wp.array2d(dtype=wp.vec4), out: wp.array2d(dtype=wp.vec4)):
+    r, col = wp.tid()
+    out[row0 + r, col] = src[row0 + r, col] * 2.0
