@@ -192,7 +192,7 @@ def run(args) -> int:
         gframe = Frame(camera=gcam, radius=radius, light_sh=light_sh, scene=ds, lighting=scene.lighting,
                        world_to_camera=gcam.view_rotation())
         n_rays = float(gg.coverage.numpy().sum()) * settings.gt_rays
-        t = median_time(lambda: METHODS["gt"](gg, gframe, settings), max(1, rep // 2), sync)
+        t = median_time(lambda: METHODS["gt"](gg, gframe, settings), rep, sync)
         gt_rate = n_rays / t / 1e6
         from .peers import embree_rate_on_gbuffer
         embree_rate = embree_rate_on_gbuffer(gg, gframe, settings, ds)
