@@ -7,6 +7,7 @@ the device, so there is a single tile.
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
@@ -78,7 +79,10 @@ def split(n: int, parts: int) -> list[tuple[int, int]]:
 def run_tiles(fn: Callable[[int, int, int], None], n: int, device, per_thread: int = 1) -> None:
     """Call fn(tile_index, begin, end) for each tile of range(n), concurrently on CPU.
     `per_thread` > 1 cuts more tiles than workers so that uneven tiles (sky rows next to dense
-    geometry) balance over the pool; tile_index then exceeds the worker count."""
+    geometry) balance over the pool; tile_index then exceeds the worker count. Each worker pulls
+    tiles until none is left: one hand-off to the pool per worker, not per tile (a hand-off costs
+    ~60 us here, a launch ~15 us). The calling thread only waits, so Ctrl-C reaches it at once; an
+    exception anywhere stops the workers after their current tile."""
     global _POOL
     tiles = split(n, tile_count(device) * (per_thread if wp.get_device(device).is_cpu else 1))
     if len(tiles) <= 1:
@@ -87,9 +91,30 @@ def run_tiles(fn: Callable[[int, int, int], None], n: int, device, per_thread: i
         return
     if _POOL is None:
         _POOL = ThreadPoolExecutor(max_workers=cpu_threads(), thread_name_prefix="warp_sshao")
-    futures = [_POOL.submit(fn, k, b, e) for k, (b, e) in enumerate(tiles)]
-    for f in futures:
-        f.result()
+    todo = iter(enumerate(tiles))
+    lock = threading.Lock()
+    stop = threading.Event()
+
+    def drain() -> None:
+        while not stop.is_set():
+            with lock:
+                item = next(todo, None)
+            if item is None:
+                return
+            k, (b, e) = item
+            try:
+                fn(k, b, e)
+            except BaseException:
+                stop.set()
+                raise
+
+    futures = [_POOL.submit(drain) for _ in range(min(cpu_threads(), len(tiles)))]
+    try:
+        for f in futures:
+            f.result()
+    except BaseException:
+        stop.set()
+        raise
 
 
 # Row tiles per worker for per-pixel kernels: enough to balance uneven rows, few enough that the

@@ -1,0 +1,63 @@
+"""The tile pool (parallel.run_tiles): every tile exactly once, tiles really run at the same time on
+several workers, and an exception stops the other workers and reaches the caller."""
+import threading
+import time
+
+import pytest
+
+from warp_sshao import parallel
+
+
+@pytest.fixture
+def threads():
+    def set_to(n):
+        parallel.set_threads(n)
+
+    yield set_to
+    parallel.set_threads(None)
+
+
+@pytest.mark.parametrize("n_threads, n, per_thread", [(1, 100, 8), (2, 37, 8), (3, 1000, 8), (2, 5, 8), (4, 3, 1)])
+def test_every_tile_once(threads, n_threads, n, per_thread):
+    threads(n_threads)
+    seen, lock = [], threading.Lock()
+
+    def fn(k, b, e):
+        with lock:
+            seen.append((k, b, e))
+
+    parallel.run_tiles(fn, n, "cpu", per_thread=per_thread)
+    seen.sort()
+    assert [k for k, _, _ in seen] == list(range(len(seen)))
+    assert seen[0][1] == 0 and seen[-1][2] == n
+    assert all(seen[i][2] == seen[i + 1][1] for i in range(len(seen) - 1))  # contiguous, no overlap
+    assert len(seen) == min(n, n_threads * per_thread)
+
+
+def test_tiles_run_concurrently(threads):
+    # two tiles meet at a barrier: only possible if two workers hold a tile at the same time
+    threads(2)
+    barrier = threading.Barrier(2, timeout=20)
+    names = set()
+
+    def fn(k, b, e):
+        names.add(threading.current_thread().name)
+        barrier.wait()
+
+    parallel.run_tiles(fn, 2, "cpu")
+    assert len(names) == 2 and threading.current_thread().name not in names
+
+
+def test_an_error_stops_the_other_workers(threads):
+    threads(2)
+    done = []
+
+    def fn(k, b, e):
+        if k == 1:  # usually the second worker's first tile, while the first waits on tile 0
+            raise ValueError("tile 1 failed")
+        time.sleep(0.01)
+        done.append(k)
+
+    with pytest.raises(ValueError, match="tile 1 failed"):
+        parallel.run_tiles(fn, 64, "cpu", per_thread=32)
+    assert len(done) < 63  # the other worker quit after its tile instead of draining all 64
