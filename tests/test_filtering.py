@@ -89,3 +89,21 @@ def test_fused_ssao_shading_equals_blur_then_shade(monkeypatch, lanes, bands):
     assert np.abs(out_ao.numpy() - ref_ao.numpy()).max() < 1e-6
     assert np.abs(rgb.numpy() - ref_rgb).max() < 1e-5 * max(1.0, np.abs(ref_rgb).max())
     assert ref_rgb.max() > 0.05 and np.abs(ref_rgb[g.coverage.numpy() == 0]).max() == 0.0
+
+
+@pytest.mark.parametrize("lanes", [16, 1])
+def test_shading_passes_on_a_scene_without_triangles(monkeypatch, lanes):
+    # every pixel empty and no albedo to read: black, ao 0, and no read past the empty albedo array
+    from warp_sshao.raster import rasterize, resolve_gbuffer, upload_scene
+
+    monkeypatch.setattr(parallel, "CPU_LANES", lanes)
+    z = np.zeros((0, 3))
+    ds = upload_scene(z, z.astype(int), z, z, device="cpu")
+    cam = Camera(eye=(0, 1, 3), target=(0, 0, 0), width=37, height=5)
+    g = resolve_gbuffer(rasterize(ds, cam), ds)
+    zeros = wp.zeros((cam.height, cam.width), dtype=float, device="cpu")
+    rgb, ao = filtering.deinterleave_shade_ao(zeros, g, 0.5, shading.irradiance_quadric(np.ones((9, 3)), 3))
+    assert not rgb.numpy().any() and not ao.numpy().any()
+    lit = wp.zeros((cam.height, cam.width), dtype=wp.vec4, device="cpu")
+    rgb, ao = filtering.deinterleave_shade(lit, g, 0.5)
+    assert not rgb.numpy().any() and not ao.numpy().any()

@@ -269,9 +269,12 @@ def _blur_lanes(lanes: int, src: wp.array, gbuffer: GBuffer, inv_tol: float, hor
         *([scale] if channels == 1 else [scale[i] for i in range(channels)]))
     if out_ao is None:
         out_ao = buffers.empty((1, 1), float, src.device)  # written by the shading variant only
+    albedo = gbuffer.face_albedo
+    if albedo.shape[0] == 0:  # the shading lanes read entry 0 for empty pixels (weighted 0): there must be one
+        albedo = wp.zeros(1, dtype=wp.vec3, device=src.device)
     launch_rows(BLUR_LANES[lanes, channels, shade], gbuffer.shape,
                 [_float_view(src), gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.prim_index,
-                 gbuffer.face_albedo.view(float), inv_tol, horizontal, scale_vec, Quadric() if quadric is None else quadric,
+                 albedo.view(float), inv_tol, horizontal, scale_vec, Quadric() if quadric is None else quadric,
                  _float_view(out), out_ao], src.device, lanes)
 
 
