@@ -61,3 +61,20 @@ def test_an_error_stops_the_other_workers(threads):
     with pytest.raises(ValueError, match="tile 1 failed"):
         parallel.run_tiles(fn, 64, "cpu", per_thread=32)
     assert len(done) < 63  # the other worker quit after its tile instead of draining all 64
+
+
+@pytest.mark.parametrize("n_threads, max_tiles, expected", [(2, 1, 1), (2, 3, 2), (2, 5, 4), (3, 2, 2), (2, 100, 16)])
+def test_max_tiles_caps_small_work(threads, n_threads, max_tiles, expected):
+    # small work takes fewer tiles, a whole number per worker where each can have one; a single
+    # tile runs in the calling thread
+    threads(n_threads)
+    names, lock = [], threading.Lock()
+
+    def fn(k, b, e):
+        with lock:
+            names.append(threading.current_thread().name)
+
+    parallel.run_tiles(fn, 1000, "cpu", per_thread=8, max_tiles=max_tiles)
+    assert len(names) == expected
+    if expected == 1:
+        assert names == [threading.current_thread().name]

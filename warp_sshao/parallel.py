@@ -76,15 +76,22 @@ def split(n: int, parts: int) -> list[tuple[int, int]]:
     return [(bounds[k], bounds[k + 1]) for k in range(parts) if bounds[k + 1] > bounds[k]]
 
 
-def run_tiles(fn: Callable[[int, int, int], None], n: int, device, per_thread: int = 1) -> None:
+def run_tiles(fn: Callable[[int, int, int], None], n: int, device, per_thread: int = 1,
+              max_tiles: int | None = None) -> None:
     """Call fn(tile_index, begin, end) for each tile of range(n), concurrently on CPU.
     `per_thread` > 1 cuts more tiles than workers so that uneven tiles (sky rows next to dense
-    geometry) balance over the pool; tile_index then exceeds the worker count. Each worker pulls
+    geometry) balance over the pool; tile_index then exceeds the worker count. `max_tiles` caps the
+    count for small work (one tile runs in the calling thread, with no hand-off). Each worker pulls
     tiles until none is left: one hand-off to the pool per worker, not per tile (a hand-off costs
     ~60 us here, a launch ~15 us). The calling thread only waits, so Ctrl-C reaches it at once; an
     exception anywhere stops the workers after their current tile."""
     global _POOL
-    tiles = split(n, tile_count(device) * (per_thread if wp.get_device(device).is_cpu else 1))
+    workers = tile_count(device)
+    parts = workers * (per_thread if wp.get_device(device).is_cpu else 1)
+    if max_tiles is not None and max_tiles < parts:
+        # a whole number of tiles per worker where there are enough for each
+        parts = max(1, max_tiles - max_tiles % workers if max_tiles >= workers else max_tiles)
+    tiles = split(n, parts)
     if len(tiles) <= 1:
         for k, (b, e) in enumerate(tiles):
             fn(k, b, e)
@@ -120,6 +127,9 @@ def run_tiles(fn: Callable[[int, int, int], None], n: int, device, per_thread: i
 # Row tiles per worker for per-pixel kernels: enough to balance uneven rows, few enough that the
 # per-launch cost (~20 us) stays negligible.
 ROW_TILES_PER_THREAD = 8
+# Pixels a row tile carries at least, so that on small images its launch (~15 us of Python holding the
+# GIL) and the hand-off stay small against its run; an image under this size runs as one launch.
+MIN_TILE_PIXELS = 1 << 14
 
 _LOADED: set[tuple[str, str]] = set()
 
@@ -162,7 +172,7 @@ def launch_rows(kernel, shape: tuple[int, int], inputs: list, device, lanes: int
     def work(_k: int, r0: int, r1: int) -> None:
         wp.launch(kernel, dim=(r1 - r0, -(-width // lanes)), inputs=[r0, *inputs], device=device)
 
-    run_tiles(work, height, device, per_thread=ROW_TILES_PER_THREAD)
+    run_tiles(work, height, device, per_thread=ROW_TILES_PER_THREAD, max_tiles=height * width // MIN_TILE_PIXELS)
 
 
 # Probes of the machine's own scaling through the pool (``bench.host_scaling``): one kernel that only
