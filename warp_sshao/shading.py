@@ -10,7 +10,7 @@ from . import buffers
 from .occlusion.common import K0_INV, light_vectors, zonal_vec4
 from .parallel import ensure_loaded, launch_rows
 from .raster import GBuffer, pixel_albedo
-from .sh import clamped_cosine_zonal, fibonacci_sphere, sh_dot, sh_zonal_rotate, vec16, zonal_rotate_np
+from .sh import band_of, clamped_cosine_zonal, fibonacci_sphere, sh_basis_np, sh_dot, sh_zonal_rotate, vec16
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
 
@@ -35,17 +35,21 @@ def _quadric_monomials(n: np.ndarray) -> np.ndarray:
     return np.stack([np.ones_like(x), x, y, z, x * x, x * y, x * z, y * y, y * z, z * z], axis=1)
 
 
+# directions covering the sphere, and the least-squares (minimum-norm) solve onto the monomials there
+_QUADRIC_DIRS = fibonacci_sphere(64)
+_QUADRIC_MONOMIALS = _quadric_monomials(_QUADRIC_DIRS)
+_QUADRIC_PINV = np.linalg.pinv(_QUADRIC_MONOMIALS)
+
+
 def irradiance_quadric(light_sh: np.ndarray, bands: int) -> Quadric:
     """The (3, 10) quadric of E(n) for the camera-space lighting SH (bands^2, 3), fitted exactly
     (least squares on directions covering the sphere; E lies in the span of the monomials)."""
-    dirs = fibonacci_sphere(64)
-    z = clamped_cosine_zonal(bands)
-    nb = bands * bands
-    light = np.asarray(light_sh, np.float64)[:nb]
-    e = np.stack([zonal_rotate_np(z, d, bands) @ light for d in dirs])  # (64, 3)
-    m = _quadric_monomials(dirs)
-    q, *_ = np.linalg.lstsq(m, e, rcond=None)
-    if not np.allclose(m @ q, e, rtol=1e-9, atol=1e-9 * max(1.0, float(np.abs(e).max()))):
+    l = band_of(bands)
+    # the zonal rotation (sh.zonal_rotate_np) of the clamped cosine to every direction at once
+    weights = np.sqrt(4 * np.pi / (2 * l + 1)) * clamped_cosine_zonal(bands)[l]
+    e = sh_basis_np(_QUADRIC_DIRS, bands) @ (weights[:, None] * np.asarray(light_sh, np.float64)[: len(l)])
+    q = _QUADRIC_PINV @ e
+    if not np.allclose(_QUADRIC_MONOMIALS @ q, e, rtol=1e-9, atol=1e-9 * max(1.0, float(np.abs(e).max()))):
         raise AssertionError("the irradiance of the lighting SH is not a quadric of n")  # z_3 != 0
     return Quadric(*q.T.astype(np.float32).ravel())
 
