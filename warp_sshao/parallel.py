@@ -81,11 +81,9 @@ def run_tiles(fn: Callable[[int, int, int], None], n: int, device, per_thread: i
     """Call fn(tile_index, begin, end) for each tile of range(n), concurrently on CPU.
     `per_thread` > 1 cuts more tiles than workers so that uneven tiles (sky rows next to dense
     geometry) balance over the pool; tile_index then exceeds the worker count. `max_tiles` caps the
-    count for small work (one tile runs in the calling thread, with no hand-off). Each worker pulls
-    tiles until none is left: one hand-off to the pool per worker, not per tile (a hand-off costs
-    ~60 us here, a launch ~15 us). The calling thread only waits, so Ctrl-C reaches it at once; an
-    exception anywhere stops the workers after their current tile."""
-    global _POOL
+    count for small work (one tile runs in the calling thread, with no hand-off). The workers pull
+    the tiles (``run_items``): one hand-off to the pool per worker, not per tile (a hand-off costs
+    ~60 us here, a launch ~15 us)."""
     workers = tile_count(device)
     parts = workers * (per_thread if wp.get_device(device).is_cpu else 1)
     if max_tiles is not None and max_tiles < parts:
@@ -96,26 +94,34 @@ def run_tiles(fn: Callable[[int, int, int], None], n: int, device, per_thread: i
         for k, (b, e) in enumerate(tiles):
             fn(k, b, e)
         return
+    run_items(lambda item: fn(item[0], *item[1]), list(enumerate(tiles)))
+
+
+def run_items(fn: Callable[[object], None], items: list) -> None:
+    """Call fn(item) for each item on the pool's workers, each worker pulling the next item until none
+    is left. The calling thread only waits, so Ctrl-C reaches it at once; an exception anywhere stops
+    the workers after their current item and reaches the caller."""
+    global _POOL
     if _POOL is None:
         _POOL = ThreadPoolExecutor(max_workers=cpu_threads(), thread_name_prefix="warp_sshao")
-    todo = iter(enumerate(tiles))
+    todo = iter(items)
     lock = threading.Lock()
     stop = threading.Event()
+    missing = object()
 
     def drain() -> None:
         while not stop.is_set():
             with lock:
-                item = next(todo, None)
-            if item is None:
+                item = next(todo, missing)
+            if item is missing:
                 return
-            k, (b, e) = item
             try:
-                fn(k, b, e)
+                fn(item)
             except BaseException:
                 stop.set()
                 raise
 
-    futures = [_POOL.submit(drain) for _ in range(min(cpu_threads(), len(tiles)))]
+    futures = [_POOL.submit(drain) for _ in range(min(cpu_threads(), len(items)))]
     try:
         for f in futures:
             f.result()

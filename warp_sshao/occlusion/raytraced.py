@@ -74,7 +74,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from ..parallel import ensure_loaded, run_tiles, tile_count
+from ..parallel import ensure_loaded, run_items, tile_count
 from ..raster import GBuffer, raster_params, to_camera
 from ..sampling import (
     coarse_grid,
@@ -355,32 +355,22 @@ def tiles_for(shape, rays_per_pixel: int, device) -> list[tuple[int, int, int, i
 def _launch_blocks(shape, inputs: list, device, rays_per_pixel: int, progress: bool, desc: str) -> None:
     """Launch ``trace_pixels`` over the tiles, pulled by the pool's workers (all cores on CPU)."""
     is_cpu = wp.get_device(device).is_cpu
-    tiles = iter(tiles_for(shape, rays_per_pixel, device))
-    lock = threading.Lock()
-    stop = threading.Event()
     bar = _progress_bar(shape[0] * shape[1], desc, progress)
 
-    def worker(_k: int, _b: int, _e: int) -> None:
-        try:
-            while not stop.is_set():
-                with lock:
-                    tile = next(tiles, None)
-                if tile is None:
-                    return
-                r0, r1, c0, c1 = tile
-                wp.launch(trace_pixels, dim=(r1 - r0, c1 - c0), inputs=[r0, c0, *inputs], device=device)
-                if not is_cpu and progress:
-                    wp.synchronize_device(device)
-                bar.update((r1 - r0) * (c1 - c0))
-        except BaseException:
-            stop.set()
-            raise
+    def launch(tile: tuple[int, int, int, int]) -> None:
+        r0, r1, c0, c1 = tile
+        wp.launch(trace_pixels, dim=(r1 - r0, c1 - c0), inputs=[r0, c0, *inputs], device=device)
+        if not is_cpu and progress:
+            wp.synchronize_device(device)
+        bar.update((r1 - r0) * (c1 - c0))
 
-    try:
-        run_tiles(worker, tile_count(device), device)
-    except BaseException:
-        stop.set()  # KeyboardInterrupt in the main thread: workers finish their launch and quit
-        raise
+    tiles = tiles_for(shape, rays_per_pixel, device)
+    try:  # KeyboardInterrupt in the main thread: the workers finish their launch and quit
+        if tile_count(device) > 1:
+            run_items(launch, tiles)
+        else:
+            for tile in tiles:
+                launch(tile)
     finally:
         bar.close()
 
