@@ -1,4 +1,4 @@
-"""The tile pool (parallel.run_tiles): every tile exactly once, tiles really run at the same time on
+"""The tile pool (parallel.run_tiles, over run_items): every tile exactly once, tiles really run at the same time on
 several workers, and an exception stops the other workers and reaches the caller."""
 import threading
 import time
@@ -17,18 +17,24 @@ def threads():
     parallel.set_threads(None)
 
 
-@pytest.mark.parametrize("n_threads, n, per_thread", [(1, 100, 8), (2, 37, 8), (3, 1000, 8), (2, 5, 8), (4, 3, 1)])
-def test_every_tile_once(threads, n_threads, n, per_thread):
-    threads(n_threads)
+def recorder():
+    """A tile function that records (tile index, begin, end, thread name) of every call."""
     seen, lock = [], threading.Lock()
 
     def fn(k, b, e):
         with lock:
-            seen.append((k, b, e))
+            seen.append((k, b, e, threading.current_thread().name))
 
+    return fn, seen
+
+
+@pytest.mark.parametrize("n_threads, n, per_thread", [(1, 100, 8), (2, 37, 8), (3, 1000, 8), (2, 5, 8), (4, 3, 1)])
+def test_every_tile_once(threads, n_threads, n, per_thread):
+    threads(n_threads)
+    fn, seen = recorder()
     parallel.run_tiles(fn, n, "cpu", per_thread=per_thread)
     seen.sort()
-    assert [k for k, _, _ in seen] == list(range(len(seen)))
+    assert [k for k, *_ in seen] == list(range(len(seen)))
     assert seen[0][1] == 0 and seen[-1][2] == n
     assert all(seen[i][2] == seen[i + 1][1] for i in range(len(seen) - 1))  # contiguous, no overlap
     assert len(seen) == min(n, n_threads * per_thread)
@@ -68,13 +74,9 @@ def test_max_tiles_caps_small_work(threads, n_threads, max_tiles, expected):
     # small work takes fewer tiles, a whole number per worker where each can have one; a single
     # tile runs in the calling thread
     threads(n_threads)
-    names, lock = [], threading.Lock()
-
-    def fn(k, b, e):
-        with lock:
-            names.append(threading.current_thread().name)
-
+    fn, seen = recorder()
     parallel.run_tiles(fn, 1000, "cpu", per_thread=8, max_tiles=max_tiles)
+    names = [name for *_, name in seen]
     assert len(names) == expected
     if expected == 1:
         assert names == [threading.current_thread().name]
