@@ -20,11 +20,14 @@ _CPU_FLAGS = getattr(wp.config, "cpu_compiler_flags", None) or "-march=native"  
 # figure1 1280x720, 16 samples: SSAO kernel 17.5 -> 13.4 ms, SSSHO 23.8 -> 16.8 ms against 8 lanes in
 # 256-bit registers; on a CPU without AVX-512 a lane group takes two registers). -ffp-contract=fast
 # fuses Warp's one-operation-per-statement multiplies and adds into FMAs; interleave 1 keeps one
-# vector body (SSAO kernel 15.1 -> 14.0 ms). CUDA ignores these.
+# vector body (SSAO kernel 15.1 -> 14.0 ms). -mstackrealign -mstack-alignment=64 puts the lane
+# matrices kept on the stack at a fixed cache-line offset: without it a kernel's speed followed the
+# caller's stack depth (a one-line change in run_tiles moved the SSAO kernel 18 -> 16 ms, SSSHO not
+# at all). CUDA ignores these.
 SIMD_OPTIONS = {
     "enable_backward": False,
     "cpu_compiler_flags": (f"{_CPU_FLAGS} -ffp-contract=fast -mllvm -force-vector-interleave=1"
-                           " -mprefer-vector-width=512"),
+                           " -mprefer-vector-width=512 -mstackrealign -mstack-alignment=64"),
 }
 # Arithmetic-bound per-pixel kernels without a sample loop: FMAs only (the blur: ~5%).
 FMA_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": f"{_CPU_FLAGS} -ffp-contract=fast"}
