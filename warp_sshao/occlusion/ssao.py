@@ -10,8 +10,8 @@ from .. import buffers
 from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ..raster import GBuffer
 from ..settings import Settings
-from .common import (LANE_ROWS, LF, LNEAR, LX, LY, LZ, Frame, OcclusionParams, OcclusionResult, cached_table,
-                     derive_params, lane_column, lane_state_type, lane_views, pattern_row, sample_occluded, sample_rows)
+from .common import (MAP_ROWS, MD, MNEAR, MU, MV, Frame, OcclusionParams, OcclusionResult, cached_table, derive_params,
+                     lane_map_column, lane_state_type, lane_views, mapped_occluded, pattern_row, sample_rows)
 
 OX, OY, OZ, C = 0, 1, 2, 3  # rows of the SSAO pattern table
 
@@ -25,7 +25,7 @@ def _make_sampler(lanes: int):
     """The SSAO kernel for `lanes` pixel lanes (``common``: one pixel per thread on CUDA)."""
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Pattern = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)
-    State = lane_state_type(lanes)
+    State = lane_state_type(lanes, MAP_ROWS)
 
     def sample_ao(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
                   gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
@@ -39,10 +39,10 @@ def _make_sampler(lanes: int):
         covered = int(0)
         j = int(0)
         while j < wp.static(lanes):
-            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
-            for k in range(LANE_ROWS):
+            v = lane_map_column(p, gb_position, gb_normal, row, c0 + j)
+            for k in range(MAP_ROWS):
                 st[k, j] = v[k]
-            covered += wp.where(v[LZ] < 0.0, 1, 0)
+            covered += wp.where(v[MD] > 0.0, 1, 0)
             j += 1
         n = wp.where(covered > 0, p.samples, 0)  # a group of background pixels skips the samples
         q = pattern_row(p, row, c0)
@@ -52,18 +52,18 @@ def _make_sampler(lanes: int):
             pt = pattern[q, i]
             j = int(0)
             while j < wp.static(lanes):  # across pixels: SIMD lanes on CPU
-                x = wp.vec3(st[LX, j], st[LY, j], st[LZ, j])
-                f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
-                             st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
-                s = x + f * (wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]) * p.radius)
-                occ[j] += pt[C, j] * sample_occluded(p, planes, s, st[LNEAR, j])
+                h = mapped_occluded(p, planes, wp.vec4(st[MU, j], st[MU + 1, j], st[MU + 2, j], st[MU + 3, j]),
+                                    wp.vec4(st[MV, j], st[MV + 1, j], st[MV + 2, j], st[MV + 3, j]),
+                                    wp.vec4(st[MD, j], st[MD + 1, j], st[MD + 2, j], st[MD + 3, j]), st[MNEAR, j],
+                                    wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]))
+                occ[j] += pt[C, j] * h
                 j += 1
             i += 1
         j = int(0)
         while j < wp.static(lanes):
             col = c0 + j
             if col < p.width:
-                out_ao[row, col] = wp.where(st[LZ, j] < 0.0, wp.clamp(1.0 - occ[j], 0.0, 1.0), 0.0)
+                out_ao[row, col] = wp.where(st[MD, j] > 0.0, wp.clamp(1.0 - occ[j], 0.0, 1.0), 0.0)
             j += 1
 
     module = lane_module(__name__, lanes, SIMD_OPTIONS)

@@ -2,7 +2,7 @@
 
 Each pixel shoots the N samples of its pattern set (directions in the tangent frame of the shading
 normal, distances up to R, uniform in the hemisphere's volume), tests each against the G-buffer with
-the shared ``sample_occluded``, and accumulates the occluded directions' SH (estimators in
+the shared ``common.mapped_occluded``, and accumulates the occluded directions' SH (estimators in
 ``common``).
 
 The SH of a direction is a polynomial of degree < L, so the weighted SH sum over the occluded
@@ -24,9 +24,9 @@ from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_
 from ..raster import GBuffer
 from ..settings import Settings
 from ..sh import monomial_matrix_np, rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
-from .common import (LANE_ROWS, LF, LNEAR, LX, LY, LZ, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix, pattern_row,
-                     pattern_table, sample_occluded, sample_rows)
+from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, OcclusionParams, OcclusionResult,
+                     cached_table, derive_params, lane_map_column, lane_state_type, lane_views, light_matrix,
+                     mapped_occluded, pattern_row, pattern_table, sample_rows)
 
 OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of the SSSHO pattern table; MOMENTS: first moment row
 
@@ -54,7 +54,7 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Lit = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # (irradiance RGB, ao) per lane
     Pattern = wp.types.matrix(shape=(MOMENTS + nb * (2 if want_shv else 1), lanes), dtype=wp.float32)
-    State = lane_state_type(lanes)
+    State = lane_state_type(lanes, MAP_FRAME_ROWS)
 
     def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
                             gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
@@ -70,10 +70,10 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
         covered = int(0)
         j = int(0)
         while j < wp.static(lanes):
-            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
-            for k in range(LANE_ROWS):
+            v = lane_map_column(p, gb_position, gb_normal, row, c0 + j)
+            for k in range(MAP_FRAME_ROWS):
                 st[k, j] = v[k]
-            covered += wp.where(v[LZ] < 0.0, 1, 0)
+            covered += wp.where(v[MD] > 0.0, 1, 0)
             j += 1
         n = wp.where(covered > 0, p.samples, 0)  # a group of background pixels skips the samples
         q = pattern_row(p, row, c0)
@@ -84,11 +84,10 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
             pt = pattern[q, i]
             j = int(0)
             while j < wp.static(lanes):  # across pixels: SIMD lanes on CPU
-                x = wp.vec3(st[LX, j], st[LY, j], st[LZ, j])
-                f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
-                             st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
-                s = x + f * (wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]) * p.radius)
-                h = sample_occluded(p, planes, s, st[LNEAR, j])
+                h = mapped_occluded(p, planes, wp.vec4(st[MU, j], st[MU + 1, j], st[MU + 2, j], st[MU + 3, j]),
+                                    wp.vec4(st[MV, j], st[MV + 1, j], st[MV + 2, j], st[MV + 3, j]),
+                                    wp.vec4(st[MD, j], st[MD + 1, j], st[MD + 2, j], st[MD + 3, j]), st[MNEAR, j],
+                                    wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]))
                 for k in range(wp.static(nb)):
                     occ_t[k, j] += h * pt[MOMENTS + k, j]
                     if wp.static(want_shv):
@@ -105,8 +104,8 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
             lit = Lit()
             j = int(0)
             while j < wp.static(lanes):
-                f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
-                             st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
+                f = wp.mat33(st[MF, j], st[MF + 1, j], st[MF + 2, j], st[MF + 3, j], st[MF + 4, j],
+                             st[MF + 5, j], st[MF + 6, j], st[MF + 7, j], st[MF + 8, j])
                 t = vec16()
                 for k in range(wp.static(nb)):
                     t[k] = p.open_t[k] - occ_t[k, j]
@@ -123,7 +122,7 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
             while j < wp.static(lanes):
                 col = c0 + j
                 if col < p.width:
-                    out_lit[row, col] = wp.where(st[LZ, j] < 0.0, wp.vec4(lit[0, j], lit[1, j], lit[2, j], lit[3, j]),
+                    out_lit[row, col] = wp.where(st[MD, j] > 0.0, wp.vec4(lit[0, j], lit[1, j], lit[2, j], lit[3, j]),
                                                  wp.vec4(0.0))
                 j += 1
         else:
@@ -132,8 +131,8 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
             shv = Acc()
             j = int(0)
             while j < wp.static(lanes):
-                f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
-                             st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
+                f = wp.mat33(st[MF, j], st[MF + 1, j], st[MF + 2, j], st[MF + 3, j], st[MF + 4, j],
+                             st[MF + 5, j], st[MF + 6, j], st[MF + 7, j], st[MF + 8, j])
                 t = vec16()
                 for k in range(wp.static(nb)):
                     t[k] = p.open_t[k] - occ_t[k, j]
@@ -153,7 +152,7 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
             while j < wp.static(lanes):
                 col = c0 + j
                 if col < p.width:
-                    shaded = st[LZ, j] < 0.0
+                    shaded = st[MD, j] > 0.0
                     out_ao[row, col] = wp.where(shaded, wp.clamp(ao[j], 0.0, 1.0), 0.0)
                     c = vec16()
                     for k in range(wp.static(nb)):
