@@ -13,7 +13,7 @@ in [0, 1] for any N.
 Pixel lanes (CPU): a kernel thread shades ``lanes`` consecutive pixels of a row, sample loop outside,
 lanes inside, so that clang's loop vectorizer runs the lanes (not the samples) in SIMD registers, as a
 GPU's SIMT does, and every per-pixel sum stays in a register of its own: no horizontal reductions. On
-CUDA ``lanes`` is 1. ``lane_column`` loads one lane's point and frame; ``pattern_table`` lays each
+CUDA ``lanes`` is 1. ``lane_column`` loads one lane's screen map and frame; ``pattern_table`` lays each
 method's per-sample rows out so that sample i of all lanes is one contiguous load.
 """
 from __future__ import annotations
@@ -201,26 +201,21 @@ def cached_table(key: tuple, settings: Settings, lanes: int, device, make_rows) 
     return _PATTERN_CACHE[full]
 
 
-# Rows of the lane state (``lane_state_type``, one column per lane): the point x, the range check's
-# bound, and the tangent frame (row-major). SSDO's layout: its loop needs the frame for the directions.
-LX, LY, LZ, LNEAR, LF = 0, 1, 2, 3, 4
-LANE_ROWS = 13
-
-# Rows of the screen-map lane state (``lane_map_column``) of SSAO and SSSHO, whose loops need only
-# where a sample lands: a sample x + R F o (o its tangent-frame offset in units of R) lands at column
-# u / d and row v / d at depth d, with u, v, d affine in o: (u0, U) rows MU..MU+3, (v0, V) MV..MV+3,
-# (d0, D) MD..MD+3. The map folds R, the frame and the projection once per pixel; the loop then takes
-# 9 multiply-adds and 2 multiplies per sample where x + F (R o) and the projection took 17 operations
-# and 5 more registers (figure1 1280x720, 16 samples, two in-process A/B runs of 41 interleaved
-# repetitions: SSAO kernel -6.5% and -7.7%, SSSHO -2% and -6%; ao, shT and the fused output
-# bit-identical there). Then the range check's bound (MNEAR), and the frame (MF..MF+8), which only
-# SSSHO's per-pixel rotation reads.
+# Rows of the lane state (``lane_state_type``, one column per lane; ``lane_column``): the pixel's
+# screen map: a sample x + R F o (o its tangent-frame offset in units of R) lands at column u / d and
+# row v / d at depth d, with u, v, d affine in o: (u0, U) rows MU..MU+3, (v0, V) MV..MV+3, (d0, D)
+# MD..MD+3. The map folds R, the frame and the projection once per pixel; the loop then takes 9
+# multiply-adds and 2 multiplies per sample where x + F (R o) and the projection took 17 operations
+# and 5 more registers (figure1 1280x720, 16 samples, in-process A/B runs of 31-41 interleaved
+# repetitions: SSAO kernel -6.5% and -7.7%, SSSHO -2% and -6%, SSDO -4.5%; every output bit-identical
+# there). Then the range check's bound (MNEAR), and the tangent frame (MF..MF+8, row-major), which
+# SSDO's directions and SSSHO's per-pixel rotation read.
 MU, MV, MD, MNEAR, MF = 0, 4, 8, 12, 13
-MAP_ROWS = 13  # without the frame
+MAP_ROWS = 13  # without the frame (SSAO)
 MAP_FRAME_ROWS = 22
 
 
-def lane_state_type(lanes: int, rows: int = LANE_ROWS):
+def lane_state_type(lanes: int, rows: int):
     return wp.types.matrix(shape=(rows, lanes), dtype=wp.float32)
 
 
@@ -249,7 +244,7 @@ def light_matrix(light_sh: np.ndarray, device) -> wp.array:
 
 @wp.func(inline=True)
 def near_limit(p: OcclusionParams, x: wp.vec3) -> float:
-    """The range check's bound for shaded point x (``sample_occluded``)."""
+    """The range check's bound for shaded point x (``occluded_at``)."""
     return wp.where(p.range_check != 0, -x[2] - p.radius, -1.0)
 
 
@@ -259,31 +254,17 @@ def pattern_row(p: OcclusionParams, row: int, c0: int) -> int:
     return (row % 4) * p.phases + c0 % p.phases
 
 
-LaneColumn = wp.types.vector(length=LANE_ROWS, dtype=wp.float32)
+LaneColumn = wp.types.vector(length=MAP_FRAME_ROWS, dtype=wp.float32)
 
 
 @wp.func(inline=True)
 def lane_column(p: OcclusionParams, position: wp.array3d(dtype=float), normal: wp.array3d(dtype=float),
                 row: int, col: int) -> LaneColumn:
-    """One lane's column of the ``lane_state_type`` matrix: the point x of pixel (row, col), the range
-    check's bound and the tangent frame. Columns past the image's edge repeat its last pixel (their
-    results are never stored). `position` and `normal` are the G-buffer's float views (H, W, 3)
-    (``lane_views``): loads of whole vec3 structs would keep the lane loop scalar."""
-    c = wp.min(col, p.width - 1)
-    x = wp.vec3(position[row, c, 0], position[row, c, 1], position[row, c, 2])
-    f = tangent_frame(wp.vec3(normal[row, c, 0], normal[row, c, 1], normal[row, c, 2]))
-    return LaneColumn(x[0], x[1], x[2], near_limit(p, x),
-                      f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1], f[2, 2])
-
-
-MapColumn = wp.types.vector(length=MAP_FRAME_ROWS, dtype=wp.float32)
-
-
-@wp.func(inline=True)
-def lane_map_column(p: OcclusionParams, position: wp.array3d(dtype=float), normal: wp.array3d(dtype=float),
-                    row: int, col: int) -> MapColumn:
-    """One lane's column of the screen-map state (rows ``MU``..``MF`` + 8) for pixel (row, col), as
-    ``lane_column``: d = -s_z, u = sx s_x + (W/2) d, v = (H/2) d - sy s_y for s = x + R F o."""
+    """One lane's column of the lane state (rows ``MU``..``MF`` + 8) for pixel (row, col): the screen map
+    d = -s_z, u = sx s_x + (W/2) d, v = (H/2) d - sy s_y of s = x + R F o, the range check's bound and
+    the frame. Columns past the image's edge repeat its last pixel (their results are never stored).
+    `position` and `normal` are the G-buffer's float views (H, W, 3) (``lane_views``): loads of whole
+    vec3 structs would keep the lane loop scalar."""
     c = wp.min(col, p.width - 1)
     x = wp.vec3(position[row, c, 0], position[row, c, 1], position[row, c, 2])
     f = tangent_frame(wp.vec3(normal[row, c, 0], normal[row, c, 1], normal[row, c, 2]))
@@ -291,10 +272,10 @@ def lane_map_column(p: OcclusionParams, position: wp.array3d(dtype=float), norma
     d = wp.vec3(f[2, 0], f[2, 1], f[2, 2]) * (-p.radius)
     u = wp.vec3(f[0, 0], f[0, 1], f[0, 2]) * (p.radius * p.sx) + d * p.half_width
     v = d * p.half_height - wp.vec3(f[1, 0], f[1, 1], f[1, 2]) * (p.radius * p.sy)
-    return MapColumn(p.sx * x[0] + p.half_width * d0, u[0], u[1], u[2],
-                     p.half_height * d0 - p.sy * x[1], v[0], v[1], v[2],
-                     d0, d[0], d[1], d[2], near_limit(p, x),
-                     f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1], f[2, 2])
+    return LaneColumn(p.sx * x[0] + p.half_width * d0, u[0], u[1], u[2],
+                      p.half_height * d0 - p.sy * x[1], v[0], v[1], v[2],
+                      d0, d[0], d[1], d[2], near_limit(p, x),
+                      f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1], f[2, 2])
 
 
 @wp.func(inline=True)
@@ -302,10 +283,10 @@ def occluded_at(p: OcclusionParams, planes: wp.array2d(dtype=float), fc: float, 
                 near_limit: float) -> float:
     """Paper step 2: compare a sample that projects to pixel position (fc, fr) (column, row, in pixels
     from the top-left corner) at depth ds with the G-buffer there.
-    1.0 when the G-buffer surface is closer to the camera than the sample (by more than the bias) and, with
-    the range check, at most R closer than the shaded point x (a depth range check: a 3D distance
-    check |g - x| < R would wrongly drop walls whose visible point along the sample's line of sight
-    is farther than R, while the ray from x to s crosses them within R); else 0.0. Off screen,
+    1.0 when the G-buffer surface is closer to the camera than the sample (by more than the bias)
+    and, with the range check, at most R closer than the shaded point x (a depth range check: a 3D
+    distance check |g - x| < R would wrongly drop walls whose visible point along the sample's line of
+    sight is farther than R, while the ray from x to the sample crosses them within R); else 0.0. Off screen,
     behind the camera, background or not a number: 0.0 (no information, counted open).
     `near_limit`: depth(x) - R with the range check, else -1 (the check always passes).
 
@@ -331,19 +312,10 @@ def occluded_at(p: OcclusionParams, planes: wp.array2d(dtype=float), fc: float, 
 
 
 @wp.func(inline=True)
-def sample_occluded(p: OcclusionParams, planes: wp.array2d(dtype=float), s: wp.vec3, near_limit: float) -> float:
-    """``occluded_at`` for the camera-space sample point s."""
-    ds = -s[2]
-    inv_ds = 1.0 / ds  # the loop's one division: the depth tests compare inverse depths
-    return occluded_at(p, planes, p.half_width + s[0] * inv_ds * p.sx, p.half_height - s[1] * inv_ds * p.sy, ds,
-                       near_limit)
-
-
-@wp.func(inline=True)
 def mapped_occluded(p: OcclusionParams, planes: wp.array2d(dtype=float), u: wp.vec4, v: wp.vec4, d: wp.vec4,
                     near_limit: float, o: wp.vec3) -> float:
     """``occluded_at`` for the sample at tangent-frame offset o through a pixel's screen map
-    (``lane_map_column``: u, v, d its rows MU, MV, MD)."""
+    (``lane_column``: u, v, d its rows MU, MV, MD)."""
     ds = d[0] + d[1] * o[0] + d[2] * o[1] + d[3] * o[2]
     inv_ds = 1.0 / ds  # the loop's one division: the depth tests compare inverse depths
     fc = (u[0] + u[1] * o[0] + u[2] * o[1] + u[3] * o[2]) * inv_ds

@@ -11,7 +11,7 @@ from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_
 from ..raster import GBuffer
 from ..settings import Settings
 from .common import (MAP_ROWS, MD, MNEAR, MU, MV, Frame, OcclusionParams, OcclusionResult, cached_table, derive_params,
-                     lane_map_column, lane_state_type, lane_views, mapped_occluded, pattern_row, sample_rows)
+                     lane_column, lane_state_type, lane_views, mapped_occluded, pattern_row, sample_rows)
 
 OX, OY, OZ, C = 0, 1, 2, 3  # rows of the SSAO pattern table
 
@@ -39,7 +39,7 @@ def _make_sampler(lanes: int):
         covered = int(0)
         j = int(0)
         while j < wp.static(lanes):
-            v = lane_map_column(p, gb_position, gb_normal, row, c0 + j)
+            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
             for k in range(MAP_ROWS):
                 st[k, j] = v[k]
             covered += wp.where(v[MD] > 0.0, 1, 0)

@@ -16,9 +16,9 @@ from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_
 from ..raster import GBuffer, pixel_albedo
 from ..settings import Settings
 from ..sh import sh_basis
-from .common import (LANE_ROWS, LF, LNEAR, LX, LY, LZ, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix, pattern_row,
-                     sample_occluded, sample_rows)
+from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, OcclusionParams, OcclusionResult,
+                     cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix,
+                     mapped_occluded, pattern_row, sample_rows)
 
 OX, OY, OZ, DX, DY, DZ, C = range(7)  # rows of the SSDO pattern table
 
@@ -34,7 +34,7 @@ def _make_sampler(lanes: int, bands: int):
     nb = bands * bands
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Pattern = wp.types.matrix(shape=(7, lanes), dtype=wp.float32)
-    State = lane_state_type(lanes)
+    State = lane_state_type(lanes, MAP_FRAME_ROWS)
 
     def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
                             gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
@@ -52,9 +52,9 @@ def _make_sampler(lanes: int, bands: int):
         j = int(0)
         while j < wp.static(lanes):
             v = lane_column(p, gb_position, gb_normal, row, c0 + j)
-            for k in range(LANE_ROWS):
+            for k in range(MAP_FRAME_ROWS):
                 st[k, j] = v[k]
-            covered += wp.where(v[LZ] < 0.0, 1, 0)
+            covered += wp.where(v[MD] > 0.0, 1, 0)
             j += 1
         n = wp.where(covered > 0, p.samples, 0)  # a group of background pixels skips the samples
         q = pattern_row(p, row, c0)
@@ -68,11 +68,12 @@ def _make_sampler(lanes: int, bands: int):
             pt = pattern[q, i]
             j = int(0)
             while j < wp.static(lanes):  # across pixels: SIMD lanes on CPU
-                x = wp.vec3(st[LX, j], st[LY, j], st[LZ, j])
-                f = wp.mat33(st[LF, j], st[LF + 1, j], st[LF + 2, j], st[LF + 3, j], st[LF + 4, j],
-                             st[LF + 5, j], st[LF + 6, j], st[LF + 7, j], st[LF + 8, j])
-                s = x + f * (wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]) * p.radius)
-                h = sample_occluded(p, planes, s, st[LNEAR, j])
+                f = wp.mat33(st[MF, j], st[MF + 1, j], st[MF + 2, j], st[MF + 3, j], st[MF + 4, j],
+                             st[MF + 5, j], st[MF + 6, j], st[MF + 7, j], st[MF + 8, j])
+                h = mapped_occluded(p, planes, wp.vec4(st[MU, j], st[MU + 1, j], st[MU + 2, j], st[MU + 3, j]),
+                                    wp.vec4(st[MV, j], st[MV + 1, j], st[MV + 2, j], st[MV + 3, j]),
+                                    wp.vec4(st[MD, j], st[MD + 1, j], st[MD + 2, j], st[MD + 3, j]), st[MNEAR, j],
+                                    wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]))
                 c = pt[C, j]
                 occ[j] += c * h
                 y = sh_basis(f * wp.vec3(pt[DX, j], pt[DY, j], pt[DZ, j]), wp.static(bands))
@@ -87,7 +88,7 @@ def _make_sampler(lanes: int, bands: int):
         while j < wp.static(lanes):
             col = c0 + j
             if col < p.width:
-                shaded = st[LZ, j] < 0.0
+                shaded = st[MD, j] > 0.0
                 out_ao[row, col] = wp.where(shaded, wp.clamp(1.0 - occ[j], 0.0, 1.0), 0.0)
                 albedo = pixel_albedo(gb_prim[row, col], face_albedo)
                 e = wp.max(wp.vec3(acc_r[j], acc_g[j], acc_b[j]), wp.vec3(0.0))

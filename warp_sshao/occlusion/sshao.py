@@ -25,7 +25,7 @@ from ..raster import GBuffer
 from ..settings import Settings
 from ..sh import monomial_matrix_np, rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
 from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     cached_table, derive_params, lane_map_column, lane_state_type, lane_views, light_matrix,
+                     cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix,
                      mapped_occluded, pattern_row, pattern_table, sample_rows)
 
 OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of the SSSHO pattern table; MOMENTS: first moment row
@@ -70,7 +70,7 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
         covered = int(0)
         j = int(0)
         while j < wp.static(lanes):
-            v = lane_map_column(p, gb_position, gb_normal, row, c0 + j)
+            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
             for k in range(MAP_FRAME_ROWS):
                 st[k, j] = v[k]
             covered += wp.where(v[MD] > 0.0, 1, 0)
