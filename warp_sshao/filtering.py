@@ -187,7 +187,9 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str) -> wp.Kernel:
         dr = wp.where(horizontal != 0, 0, 1)
         dc = 1 - dr
         for k in range(wp.static(-2), wp.static(2)):
-            if wp.static(k != 0):
+            # k is a constant of the unrolled loop: a wp.static(k != 0) would make every process
+            # generate this module's code to hash it (~170 ms; tests/test_module_hash.py)
+            if k != 0:
                 j = int(0)
                 while j < wp.static(lanes):
                     tr = row + k * dr

@@ -1,0 +1,22 @@
+"""Every kernel module hashes without code generation, so that a process loads the cached build at
+once: a ``wp.static`` that reads a loop variable makes Warp generate the whole module's code just to
+hash it, in every process (the 16-lane blur module's six kernels cost ~170 ms on each render)."""
+import importlib
+
+import pytest
+import warp as wp
+
+MODULES = ["warp_sshao.raster", "warp_sshao.raster.lanes16", "warp_sshao.filtering", "warp_sshao.filtering.lanes16", "warp_sshao.shading",
+           "warp_sshao.parallel", "warp_sshao.peers", "warp_sshao.occlusion.raytraced",
+           *[f"warp_sshao.occlusion.{m}.lanes{n}" for m in ("ssao", "sshao", "ssdo") for n in (1, 16)]]
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_kernel_module_hashes_without_codegen(name):
+    module = importlib.import_module(name.removesuffix(".lanes1").removesuffix(".lanes16"))
+    if name == "warp_sshao.raster.lanes16":
+        module.resolve_lanes_kernel(16)  # made on first use
+    kernels = list(wp.get_module(name).kernels.values())
+    assert kernels, f"{name} has no kernels"
+    deferred = [k.key for k in kernels if k.adj.has_unresolved_static_expressions]
+    assert not deferred, f"{name}: wp.static reading a loop variable in {deferred}"
