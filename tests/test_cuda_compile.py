@@ -20,7 +20,9 @@ def _nvrtc_available() -> bool:
 @pytest.mark.skipif(not _nvrtc_available(), reason="this Warp build has no NVRTC to compile CUDA with")
 @pytest.mark.parametrize("name", KERNEL_MODULES)
 def test_kernel_module_compiles_for_cuda(name, tmp_path):
-    importlib.import_module(name.removesuffix(".lanes1"))
+    module = importlib.import_module(name.removesuffix(".lanes1"))
+    if name.endswith(".lanes1"):
+        module.samplers(1)  # the one-lane kernels are made on first use
     out = wp.compile_aot_module(name, arch=90, module_dir=tmp_path, use_ptx=True)
     assert out and all(p.exists() and p.stat().st_size > 0 for p in out)
     assert all(p.suffix == ".ptx" for p in out)

@@ -13,9 +13,12 @@ MODULES = ["warp_sshao.raster", "warp_sshao.raster.lanes16", "warp_sshao.filteri
 
 @pytest.mark.parametrize("name", MODULES)
 def test_kernel_module_hashes_without_codegen(name):
-    module = importlib.import_module(name.removesuffix(".lanes1").removesuffix(".lanes16"))
-    if name == "warp_sshao.raster.lanes16":
-        module.resolve_lanes_kernel(16)  # made on first use
+    base, sep, lanes = name.rpartition(".lanes")
+    module = importlib.import_module(base if sep else name)
+    if name == "warp_sshao.raster.lanes16":  # lane kernels made on first use
+        module.resolve_lanes_kernel(16)
+    elif lanes and hasattr(module, "samplers"):
+        module.samplers(int(lanes))
     kernels = list(wp.get_module(name).kernels.values())
     assert kernels, f"{name} has no kernels"
     deferred = [k.key for k in kernels if k.adj.has_unresolved_static_expressions]

@@ -1,13 +1,14 @@
 """SSAO baseline: the same samples, pattern, radius and occlusion test as SSSHO, accumulated into a
 scalar: ao = 1 - sum_{occluded i} c_i (the SSSHO estimator's band 0)."""
 
+import functools
 import time
 
 import numpy as np
 import warp as wp
 
 from .. import buffers
-from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
+from ..parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ..raster import GBuffer
 from ..settings import Settings
 from .common import (MAP_ROWS, MD, MNEAR, MU, MV, Frame, OcclusionParams, OcclusionResult, cached_table, derive_params,
@@ -70,7 +71,10 @@ def _make_sampler(lanes: int):
     return wp.Kernel(sample_ao, key=f"sample_ao_{lanes}", module=wp.get_module(module))
 
 
-SAMPLERS = {lanes: _make_sampler(lanes) for lanes in (CPU_LANES, 1)}
+@functools.cache
+def samplers(lanes: int) -> wp.Kernel:
+    """The kernel for `lanes` pixel lanes, made on first use (``sshao.samplers``)."""
+    return _make_sampler(lanes)
 
 
 def ssao(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
@@ -80,7 +84,7 @@ def ssao(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
     pattern = cached_table(("ssao",), settings, lanes, device, ssao_rows)
     res = OcclusionResult(ao=buffers.empty(gbuffer.shape, float, device), bands=1)
     t0 = time.perf_counter()
-    launch_rows(SAMPLERS[lanes], gbuffer.shape, [params, *lane_views(gbuffer), gbuffer.plane,
+    launch_rows(samplers(lanes), gbuffer.shape, [params, *lane_views(gbuffer), gbuffer.plane,
                                                  pattern, res.ao], device, lanes)
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0

@@ -6,13 +6,14 @@ camera-space lighting SH that SSSHO shades with, so the two differ only in where
 SSDO lights every sample (3 SH dot products per sample) and can only blur the resulting radiance,
 while SSSHO keeps occlusion in SH, low-pass filters it, and lights once per pixel.
 """
+import functools
 import time
 
 import numpy as np
 import warp as wp
 
 from .. import buffers
-from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
+from ..parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ..raster import GBuffer, pixel_albedo
 from ..settings import Settings
 from ..sh import sh_basis
@@ -99,7 +100,11 @@ def _make_sampler(lanes: int, bands: int):
     return wp.Kernel(sample_direct_light, key=f"sample_direct_light_{lanes}_{bands}", module=wp.get_module(module))
 
 
-SAMPLERS = {(lanes, bands): _make_sampler(lanes, bands) for lanes in (CPU_LANES, 1) for bands in range(1, 5)}
+@functools.cache
+def samplers(lanes: int) -> dict:
+    """The kernels for `lanes` pixel lanes, keyed by band count, made on first use, all at once
+    (``sshao.samplers``)."""
+    return {bands: _make_sampler(lanes, bands) for bands in range(1, 5)}
 
 
 def ssdo(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
@@ -110,7 +115,7 @@ def ssdo(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
     res = OcclusionResult(ao=buffers.empty(gbuffer.shape, float, device), bands=settings.bands,
                           radiance=buffers.empty(gbuffer.shape, wp.vec3, device))
     t0 = time.perf_counter()
-    launch_rows(SAMPLERS[lanes, settings.bands], gbuffer.shape,
+    launch_rows(samplers(lanes)[settings.bands], gbuffer.shape,
                 [params, *lane_views(gbuffer), gbuffer.plane, gbuffer.prim_index, gbuffer.face_albedo,
                  pattern, light_matrix(frame.light_sh, device), res.ao, res.radiance], device, lanes)
     wp.synchronize_device(device)

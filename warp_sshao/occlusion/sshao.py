@@ -14,13 +14,14 @@ the sums into camera space (the moments rotate as tensors) and ``sh_from_monomia
 terms H(n) and C(n) enter the same way, as constant tangent-frame moments (``common.OPEN_*_MOMENTS``).
 """
 import math
+import functools
 import time
 
 import numpy as np
 import warp as wp
 
 from .. import buffers
-from ..parallel import CPU_LANES, SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
+from ..parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ..raster import GBuffer
 from ..settings import Settings
 from ..sh import monomial_matrix_np, rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
@@ -169,10 +170,14 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
     return wp.Kernel(sample_sh_occlusion, key=key, module=wp.get_module(module))
 
 
-# (want_shv, fused): shT, shT and shV, or the fused (irradiance, ao) of frames that keep no SH buffers
-SAMPLERS = {(lanes, bands, want_shv, fused): _make_sampler(lanes, bands, want_shv, fused)
-            for lanes in (CPU_LANES, 1) for bands in range(1, 5) for want_shv, fused in ((False, False), (True, False),
-                                                                                        (False, True))}
+@functools.cache
+def samplers(lanes: int) -> dict:
+    """The kernels for `lanes` pixel lanes, keyed (bands, want_shv, fused): shT, shT and shV, or the
+    fused (irradiance, ao) of frames that keep no SH buffers. Made on first use, every variant of a
+    lane count at once (its Warp module compiles and hashes with all of them): a process builds only
+    the methods and the lane count it runs (all of them at import took ~100 ms)."""
+    return {(bands, want_shv, fused): _make_sampler(lanes, bands, want_shv, fused)
+            for bands in range(1, 5) for want_shv, fused in ((False, False), (True, False), (False, True))}
 
 
 def fused_light_matrix(light_sh: np.ndarray, bands: int) -> np.ndarray:
@@ -204,7 +209,7 @@ def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarra
                           lit=buffers.empty(shape if fused else one, wp.vec4, device))
     light = fused_light_matrix(frame.fused_light, bands) if fused else np.zeros((0, 3))
     t0 = time.perf_counter()
-    launch_rows(SAMPLERS[lanes, bands, want_shv, fused], shape,
+    launch_rows(samplers(lanes)[bands, want_shv, fused], shape,
                 [params, *lane_views(gbuffer), gbuffer.plane, table, light_matrix(light, device),
                  res.ao, res.shV, res.shT, res.lit], device, lanes)
     if fused:
