@@ -139,10 +139,10 @@ def test_ssdo_open_plane_matches_sh_shading():
     assert np.abs(got - want).max() < 0.05 * want.max()
 
 
-@pytest.mark.parametrize("bands,range_check,samples", [(3, True, 8), (4, False, 8), (2, True, 8), (3, True, 5)])
+@pytest.mark.parametrize("bands,range_check,samples", [(3, True, 8), (4, False, 8), (2, True, 8), (3, True, 5), (3, True, 40)])
 def test_warp_kernel_equals_numpy_twin(bands, range_check, samples):
     """The kernel (16 pixel lanes on CPU, 64 pixels wide: 4 full lane groups) against the per-pixel
-    numpy twin; 5 samples, an odd count."""
+    numpy twin; 5 samples, an odd count; 40, two chunks of the sample mask (``sshao.MASK_BITS``)."""
     from warp_sshao.occlusion.sshao_numpy import sshao_numpy
     from occ_util import merge, quad_grid
 

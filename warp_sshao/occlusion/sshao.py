@@ -8,10 +8,19 @@ the shared ``common.mapped_occluded``, and accumulates the occluded directions' 
 The SH of a direction is a polynomial of degree < L, so the weighted SH sum over the occluded
 directions is a linear function of their weighted moments of degree < L, and those moments can be
 summed in the tangent frame, where every direction is a constant of the pattern: the table holds each
-sample's moments times its weight (``sh.tangent_moments_np``), and the loop adds them where the test
+sample's moments times its weight (``sh.tangent_moments_np``), and they are added where the test
 says occluded, one multiply-add per moment and sample. Once per pixel ``sh.rotated_monomials`` turns
 the sums into camera space (the moments rotate as tensors) and ``sh_from_monomials`` into SH. The open
 terms H(n) and C(n) enter the same way, as constant tangent-frame moments (``common.OPEN_*_MOMENTS``).
+
+Occluded samples are few (figure1 1280x720, 16 samples: 5.9% of a covered pixel's samples, and 14.7%
+of the samples of a 16-pixel lane group are occluded in at least one of its pixels), so the kernel
+runs in two passes per chunk of 32 samples: the test pass, SSAO's loop, keeps one bit per sample and
+pixel; the moment pass adds the moments of the samples occluded in some pixel of the group, and skips
+the rest, whose terms are zero. The sums, and so every output, are bit-identical to one dense loop
+for N <= 32. Against that loop the sampling kernel went from 1.21 to 1.12 times SSAO's (one thread,
+in-process A/B, 31 interleaved repetitions); a scene where every sample is occluded somewhere pays
+the dense loop's moment work plus the mask tests (~3 operations per sample).
 """
 import math
 import functools
@@ -30,6 +39,7 @@ from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, 
                      mapped_occluded, pattern_row, pattern_table, sample_rows)
 
 OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of the SSSHO pattern table; MOMENTS: first moment row
+MASK_BITS = wp.constant(32)  # samples per chunk: one bit each in a uint32 per lane
 
 
 def sshao_rows(pattern: np.ndarray, bands: int, want_shv: bool) -> np.ndarray:
@@ -49,10 +59,11 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
     """The sampling kernel for `lanes` pixel lanes, one band count, with or without shV, writing
     either (ao, shT, shV) or, fused, the shaded (irradiance, ao) (``Frame.fused_light``). The
     accumulators are exactly bands^2 floats per pixel and the SH polynomial's band branches fold at
-    compile time: the moment sums are the loop's only per-sample cost beyond SSAO's."""
+    compile time: the moment pass is the only per-sample cost beyond SSAO's."""
     nb = bands * bands
     Acc = wp.types.matrix(shape=(nb, lanes), dtype=wp.float32)
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
+    Mask = wp.types.vector(length=lanes, dtype=wp.uint32)  # bit i: sample i0 + i occluded
     Lit = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # (irradiance RGB, ao) per lane
     Pattern = wp.types.matrix(shape=(MOMENTS + nb * (2 if want_shv else 1), lanes), dtype=wp.float32)
     State = lane_state_type(lanes, MAP_FRAME_ROWS)
@@ -80,21 +91,52 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
         q = pattern_row(p, row, c0)
         occ_t = Acc()
         occ_v = Acc()
-        i = int(0)
-        while i < n:
-            pt = pattern[q, i]
+        i0 = int(0)
+        while i0 < n:  # chunks of MASK_BITS samples
+            nc = wp.min(n - i0, MASK_BITS)
+            # test pass: SSAO's loop, keeping one bit per sample and lane instead of a weighted sum
+            mask = Mask()
+            bit = wp.uint32(1)
+            i = int(0)
+            while i < nc:
+                pt = pattern[q, i0 + i]
+                j = int(0)
+                while j < wp.static(lanes):  # across pixels: SIMD lanes on CPU
+                    h = mapped_occluded(p, planes, wp.vec4(st[MU, j], st[MU + 1, j], st[MU + 2, j], st[MU + 3, j]),
+                                        wp.vec4(st[MV, j], st[MV + 1, j], st[MV + 2, j], st[MV + 3, j]),
+                                        wp.vec4(st[MD, j], st[MD + 1, j], st[MD + 2, j], st[MD + 3, j]), st[MNEAR, j],
+                                        wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]))
+                    mask[j] = mask[j] | wp.where(h > 0.0, bit, wp.uint32(0))
+                    j += 1
+                bit = bit << wp.uint32(1)
+                i += 1
+            hits = wp.uint32(0)  # the samples occluded in some lane
             j = int(0)
-            while j < wp.static(lanes):  # across pixels: SIMD lanes on CPU
-                h = mapped_occluded(p, planes, wp.vec4(st[MU, j], st[MU + 1, j], st[MU + 2, j], st[MU + 3, j]),
-                                    wp.vec4(st[MV, j], st[MV + 1, j], st[MV + 2, j], st[MV + 3, j]),
-                                    wp.vec4(st[MD, j], st[MD + 1, j], st[MD + 2, j], st[MD + 3, j]), st[MNEAR, j],
-                                    wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]))
-                for k in range(wp.static(nb)):
-                    occ_t[k, j] += h * pt[MOMENTS + k, j]
-                    if wp.static(want_shv):
-                        occ_v[k, j] += h * pt[MOMENTS + nb + k, j]
+            while j < wp.static(lanes):
+                hits = hits | mask[j]
                 j += 1
-            i += 1
+            # moment pass over those samples only, lowest bit first (the order of the dense sum).
+            # Chunk sums of their own: the chunk loop's accumulators then stay out of the test
+            # pass's registers (with them there, clang spilled the screen map)
+            part_t = Acc()
+            part_v = Acc()
+            while hits != wp.uint32(0):
+                rest = hits & (hits - wp.uint32(1))
+                low = hits ^ rest
+                hits = rest
+                pt = pattern[q, i0 + wp.bit_count(low - wp.uint32(1))]
+                j = int(0)
+                while j < wp.static(lanes):
+                    h = wp.where((mask[j] & low) != wp.uint32(0), 1.0, 0.0)
+                    for k in range(wp.static(nb)):
+                        part_t[k, j] += h * pt[MOMENTS + k, j]
+                        if wp.static(want_shv):
+                            part_v[k, j] += h * pt[MOMENTS + nb + k, j]
+                    j += 1
+            occ_t += part_t
+            if wp.static(want_shv):
+                occ_v += part_v
+            i0 += MASK_BITS
         # per pixel: open minus occluded moments, rotated to camera space; the stores follow in a
         # loop of their own so that this one stays in SIMD lanes
         if wp.static(fused):
