@@ -395,3 +395,19 @@ def test_animation_validation():
         Animation("spin")
     with pytest.raises(InputError):
         Animation("rotate", axis=(0, 0, 0), degrees_per_second=1.0)
+
+
+def test_cached_camera_pose_is_read_only_and_follows_the_camera():
+    """Camera.basis/view_rotation/view_matrix are cached per pose: the arrays must be read-only (a
+    caller's in-place edit would corrupt every later frame) and must follow a moved camera."""
+    a = Camera(eye=[0.0, 1.0, 3.0], target=[0.0, 0.5, 0.0])  # lists: the cache key is made of floats
+    b = Camera(eye=(1.0, 2.0, 3.0), target=(0.0, 0.5, 0.0), up=(0.0, 0.0, 1.0))
+    for cam in (a, b):
+        rot, m = cam.view_rotation(), cam.view_matrix()
+        with pytest.raises(ValueError):
+            rot[0, 0] = 2.0
+        f = np.subtract(cam.target, cam.eye) / np.linalg.norm(np.subtract(cam.target, cam.eye))
+        r = np.cross(f, cam.up) / np.linalg.norm(np.cross(f, cam.up))
+        assert np.allclose(rot, [r, np.cross(r, f), -f], atol=1e-12)
+        assert np.allclose(m[:3, 3], -rot @ np.asarray(cam.eye), atol=1e-12)
+    assert not np.allclose(a.view_rotation(), b.view_rotation())

@@ -268,3 +268,16 @@ def test_rotation_sense_and_camera_convention():
     R1, R2 = random_rotation(14), random_rotation(15)
     np.testing.assert_allclose(sh.rotation_matrix(R1 @ R2, 4), sh.rotation_matrix(R1, 4) @ sh.rotation_matrix(R2, 4),
                                atol=1e-12)
+
+
+def test_cached_rotation_matrix_is_read_only_and_per_rotation():
+    from scipy.spatial.transform import Rotation
+    r1, r2 = Rotation.from_euler("xyz", [0.3, -0.7, 1.1]).as_matrix(), Rotation.from_euler("y", 0.4).as_matrix()
+    m1, m2 = sh.rotation_matrix(r1, 3), sh.rotation_matrix(r2, 3)
+    with pytest.raises(ValueError):
+        m1[0, 0] = 2.0
+    assert not np.allclose(m1, m2)
+    # the rotated function's coefficients at a direction: g(w) = f(R^T w)
+    c = np.arange(9, dtype=float) / 9.0
+    w = np.array([[0.3, 0.5, -0.81]]) / np.linalg.norm([0.3, 0.5, -0.81])
+    assert np.allclose(sh.sh_basis_np(w, 3) @ (m1 @ c), sh.sh_basis_np(w @ r1, 3) @ c, atol=1e-9)

@@ -6,6 +6,7 @@ x = 2(i + 0.5)/width - 1 and y = 1 - 2(j + 0.5)/height. Depth is -z.
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, asdict
@@ -47,28 +48,22 @@ class Camera:
     def tan_half_fov(self) -> float:
         return math.tan(math.radians(self.fov_y_deg) * 0.5)
 
+    def _pose(self) -> tuple[tuple, tuple, tuple]:
+        """(eye, target, up) as float tuples, the key of the cached pose helpers."""
+        return tuple(map(float, self.eye)), tuple(map(float, self.target)), tuple(map(float, self.up))
+
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """World-space (right r, true up u, forward f); camera -Z is f."""
-        eye = np.asarray(self.eye, np.float64)
-        f = np.asarray(self.target, np.float64) - eye
-        f /= np.linalg.norm(f)
-        r = np.cross(f, np.asarray(self.up, np.float64))
-        r /= np.linalg.norm(r)
-        u = np.cross(r, f)
-        return r, u, f
+        """World-space (right r, true up u, forward f); camera -Z is f. Read-only arrays, computed once
+        per (eye, target, up): a frame asks for them several times (~40 us each)."""
+        return _basis(*self._pose())
 
     def view_rotation(self) -> np.ndarray:
-        """3x3 rotation taking world directions to camera space (rows r, u, -f)."""
-        r, u, f = self.basis()
-        return np.stack([r, u, -f])
+        """3x3 rotation taking world directions to camera space (rows r, u, -f), read-only."""
+        return _view_rotation(*self._pose())
 
     def view_matrix(self) -> np.ndarray:
-        """4x4 world-to-camera matrix (float64)."""
-        rot = self.view_rotation()
-        m = np.eye(4)
-        m[:3, :3] = rot
-        m[:3, 3] = -rot @ np.asarray(self.eye, np.float64)
-        return m
+        """4x4 world-to-camera matrix (float64), read-only."""
+        return _view_matrix(*self._pose())
 
     def pixel_rays(self) -> np.ndarray:
         """(height, width, 3) camera-space ray directions through pixel centres (z = -1)."""
@@ -99,6 +94,37 @@ def _vec3(value, name: str, source: str) -> tuple[float, float, float]:
         raise InputError(f"{source}: '{name}' coordinates must lie within +-{MAX_CAMERA_COORD:g}, got {list(v)}")
     return v
 
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+@functools.lru_cache(maxsize=256)
+def _basis(eye: tuple, target: tuple, up: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    e = np.asarray(eye, np.float64)
+    f = np.asarray(target, np.float64) - e
+    f /= np.linalg.norm(f)
+    r = np.cross(f, np.asarray(up, np.float64))
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    return _read_only(r), _read_only(u), _read_only(f)
+
+
+@functools.lru_cache(maxsize=256)
+def _view_rotation(eye: tuple, target: tuple, up: tuple) -> np.ndarray:
+    r, u, f = _basis(eye, target, up)
+    return _read_only(np.stack([r, u, -f]))
+
+
+@functools.lru_cache(maxsize=256)
+def _view_matrix(eye: tuple, target: tuple, up: tuple) -> np.ndarray:
+    rot = _view_rotation(eye, target, up)
+    m = np.eye(4)
+    m[:3, :3] = rot
+    m[:3, 3] = -rot @ np.asarray(eye, np.float64)
+    return _read_only(m)
 
 def validate_camera(cam: Camera, source: str) -> None:
     """Raise InputError (naming `source`) unless the camera is usable."""

@@ -19,6 +19,7 @@ Warp ``@wp.func`` helpers come first, then the numpy twins (float64) used on the
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -409,6 +410,14 @@ def rotation_matrix(R, bands: int) -> np.ndarray:
     R = np.asarray(R, np.float64)
     if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
         raise ValueError("R must be an orthogonal 3x3 matrix")
+    return _rotation_matrix(R.tobytes(), bands)
+
+
+@functools.lru_cache(maxsize=256)
+def _rotation_matrix(r_bytes: bytes, bands: int) -> np.ndarray:
+    """``rotation_matrix`` of a validated R, cached by its bytes (a frame rotates its lighting once,
+    ~150 us), read-only."""
+    R = np.frombuffer(r_bytes, np.float64).reshape(3, 3)
     a = sh_basis_np(_ROT_DIRS, bands)  # Y(w_i)
     b = sh_basis_np(_ROT_DIRS @ R.T, bands)  # Y(R w_i)
     m = np.zeros((bands * bands, bands * bands))
@@ -417,6 +426,7 @@ def rotation_matrix(R, bands: int) -> np.ndarray:
         # b_s = a_s M_l^T  (rows are directions)
         mt, *_ = np.linalg.lstsq(a[:, s], b[:, s], rcond=None)
         m[s, s] = mt.T
+    m.setflags(write=False)
     return m
 
 
