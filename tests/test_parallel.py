@@ -37,7 +37,10 @@ def test_every_tile_once(threads, n_threads, n, per_thread):
     assert [k for k, *_ in seen] == list(range(len(seen)))
     assert seen[0][1] == 0 and seen[-1][2] == n
     assert all(seen[i][2] == seen[i + 1][1] for i in range(len(seen) - 1))  # contiguous, no overlap
-    assert len(seen) == min(n, n_threads * per_thread)
+    if per_thread == 1:
+        assert len(seen) == min(n, n_threads)  # one equal tile per worker
+    else:
+        assert min(n, n_threads) <= len(seen) <= 4 * n_threads * per_thread
 
 
 def test_tiles_run_concurrently(threads):
@@ -69,14 +72,26 @@ def test_an_error_stops_the_other_workers(threads):
     assert len(done) < 63  # the other worker quit after its tile instead of draining all 64
 
 
-@pytest.mark.parametrize("n_threads, max_tiles, expected", [(2, 1, 1), (2, 3, 2), (2, 5, 4), (3, 2, 2), (2, 100, 16)])
-def test_max_tiles_caps_small_work(threads, n_threads, max_tiles, expected):
-    # small work takes fewer tiles, a whole number per worker where each can have one; a single
-    # tile runs in the calling thread
+@pytest.mark.parametrize("n_threads, max_tiles, fewest", [(2, 1, 1), (2, 3, 2), (2, 5, 2), (3, 2, 2), (2, 100, 2)])
+def test_max_tiles_caps_small_work(threads, n_threads, max_tiles, fewest):
+    # small work takes at most max_tiles tiles, and at least one per worker where each can have one;
+    # a single tile runs in the calling thread
     threads(n_threads)
     fn, seen = recorder()
     parallel.run_tiles(fn, 1000, "cpu", per_thread=8, max_tiles=max_tiles)
     names = [name for *_, name in seen]
-    assert len(names) == expected
-    if expected == 1:
+    assert fewest <= len(names) <= max_tiles
+    if fewest == 1:
         assert names == [threading.current_thread().name]
+
+@pytest.mark.parametrize("n, workers, smallest", [(720, 2, 12), (1000, 2, 200), (37, 3, 1), (5, 2, 3), (16384, 16, 40)])
+def test_guided_split_shrinks_to_the_smallest_tile(n, workers, smallest):
+    tiles = parallel.guided_split(n, workers, smallest)
+    assert tiles[0][0] == 0 and tiles[-1][1] == n
+    assert all(tiles[i][1] == tiles[i + 1][0] for i in range(len(tiles) - 1))
+    sizes = [e - b for b, e in tiles]
+    assert sizes[0] == max(min(n, smallest), -(-n // (2 * workers)))  # 1/(2 workers) of all of it
+    assert all(a >= b for a, b in zip(sizes[:-2], sizes[1:-1]))  # non-increasing (the tail may join)
+    assert min(sizes) >= min(n, smallest) / 2 and len(tiles) <= -(-n // smallest)
+    if n >= 8 * workers * smallest:
+        assert sizes[-2] <= 2 * smallest  # the last tiles are small: the workers finish together

@@ -83,21 +83,47 @@ def run_tiles(fn: Callable[[int, int, int], None], n: int, device, per_thread: i
               max_tiles: int | None = None) -> None:
     """Call fn(tile_index, begin, end) for each tile of range(n), concurrently on CPU.
     `per_thread` > 1 cuts more tiles than workers so that uneven tiles (sky rows next to dense
-    geometry) balance over the pool; tile_index then exceeds the worker count. `max_tiles` caps the
-    count for small work (one tile runs in the calling thread, with no hand-off). The workers pull
-    the tiles (``run_items``): one hand-off to the pool per worker, not per tile (a hand-off costs
-    ~60 us here, a launch ~15 us)."""
+    geometry) balance over the pool (``guided_split``); tile_index then exceeds the worker count.
+    `max_tiles` caps the count for small work (one tile runs in the calling thread, with no
+    hand-off). The workers pull the tiles (``run_items``): one hand-off to the pool per worker, not
+    per tile (a hand-off costs ~60 us here, a launch ~15 us)."""
     workers = tile_count(device)
     parts = workers * (per_thread if wp.get_device(device).is_cpu else 1)
     if max_tiles is not None and max_tiles < parts:
         # a whole number of tiles per worker where there are enough for each
         parts = max(1, max_tiles - max_tiles % workers if max_tiles >= workers else max_tiles)
-    tiles = split(n, parts)
+    if parts <= workers:
+        tiles = split(n, parts)
+    else:
+        smallest = -(-n // (4 * parts))
+        if max_tiles is not None:
+            smallest = max(smallest, -(-n // max_tiles))
+        tiles = guided_split(n, workers, smallest)
     if len(tiles) <= 1:
         for k, (b, e) in enumerate(tiles):
             fn(k, b, e)
         return
     run_items(lambda item: fn(item[0], *item[1]), list(enumerate(tiles)))
+
+
+def guided_split(n: int, workers: int, smallest: int) -> list[tuple[int, int]]:
+    """Split range(n) into contiguous tiles of decreasing size (guided self-scheduling): each takes
+    1/(2 workers) of what is left, but at least `smallest` (a remainder under half of that joins the
+    tile before it). Pulled in order, the large tiles keep the launches few and the small last ones
+    let the workers finish together. Figure1 1280x720 SSSHO frames on two workers, idle worker time
+    per frame over all stages and the part of it spent waiting for the other worker's last tile,
+    medians of 30 frames, two runs: 16 equal row tiles 8.0 / 4.5 and 7.4 / 3.3 ms; these tiles (13,
+    from 180 rows down to 12) 4.9 / 1.8 and 5.2 / 1.9 ms. At most ceil(n / smallest) tiles."""
+    tiles: list[tuple[int, int]] = []
+    b = 0
+    while b < n:
+        e = min(n, b + max(smallest, -(-(n - b) // (2 * workers))))
+        if tiles and e - b < smallest / 2:
+            tiles[-1] = (tiles[-1][0], e)
+        else:
+            tiles.append((b, e))
+        b = e
+    return tiles
 
 
 def run_items(fn: Callable[[object], None], items: list) -> None:
