@@ -112,8 +112,8 @@ def guided_split(n: int, workers: int, smallest: int) -> list[tuple[int, int]]:
     tile before it). Pulled in order, the large tiles keep the launches few and the small last ones
     let the workers finish together. Figure1 1280x720 SSSHO frames on two workers, idle worker time
     per frame over all stages and the part of it spent waiting for the other worker's last tile,
-    medians of 30 frames, two runs: 16 equal row tiles 8.0 / 4.5 and 7.4 / 3.3 ms; these tiles (13,
-    from 180 rows down to 12) 4.9 / 1.8 and 5.2 / 1.9 ms. At most ceil(n / smallest) tiles."""
+    medians of 30 frames, two runs: 16 equal row tiles 7.4 / 3.3 and 7.8 / 4.4 ms; these tiles (13,
+    from 180 rows down to 12) 5.2 / 1.9 and 5.5 / 2.2 ms. At most ceil(n / smallest) tiles."""
     tiles: list[tuple[int, int]] = []
     b = 0
     while b < n:
