@@ -159,8 +159,9 @@ def run_items(fn: Callable[[object], None], items: list) -> None:
         raise
 
 
-# Row tiles per worker for per-pixel kernels: enough to balance uneven rows, few enough that the
-# per-launch cost (~20 us) stays negligible.
+# Row tiles per worker for per-pixel kernels, as equal tiles: the shrinking tiles (``guided_split``)
+# go down to a quarter of one. Enough to balance uneven rows, few enough that the per-launch cost
+# (~20 us) stays negligible.
 ROW_TILES_PER_THREAD = 8
 # Pixels a row tile carries at least, so that on small images its launch (~15 us of Python holding the
 # GIL) and the hand-off stay small against its run; an image under this size runs as one launch.
