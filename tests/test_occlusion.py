@@ -203,13 +203,14 @@ def test_frames_do_not_make_the_derived_gbuffer_channels(method):
     assert np.all(np.einsum("ij,ij->i", n, g["sh_normal"][cov]) >= -1e-6)  # on the shading normal's side
 
 
-@pytest.mark.parametrize("method,bands,fused,interleave", [("ssao", 1, False, True), ("sshao", 3, True, True),
-                                                           ("sshao", 4, False, True), ("sshao", 2, False, False),
-                                                           ("ssdo", 3, False, True)])
-def test_pixel_lanes_equal_one_pixel_per_thread(monkeypatch, method, bands, fused, interleave):
+@pytest.mark.parametrize("method,bands,fused,interleave,samples", [
+    ("ssao", 1, False, True, 12), ("sshao", 3, True, True, 12), ("sshao", 4, False, True, 12),
+    ("sshao", 2, False, False, 12), ("sshao", 3, False, True, 70), ("ssdo", 3, False, True, 12)])
+def test_pixel_lanes_equal_one_pixel_per_thread(monkeypatch, method, bands, fused, interleave, samples):
     """The CPU build shades 16 pixels per thread (parallel.CPU_LANES); the one-lane build is what CUDA
     runs. Both on this CPU, on an image whose width (37) leaves a partial lane group and whose corner
-    is background, so that whole groups of empty pixels skip the sample loop: the same result."""
+    is background, so that whole groups of empty pixels skip the sample loop: the same result. 70
+    samples: SSSHO's three chunks of the sample mask, the last partial (``sshao.MASK_BITS``)."""
     from warp_sshao import parallel
     v, f = corner_scene()
     cam = Camera(eye=(2.2, 1.8, 2.2), target=(0.6, 0.3, 0.6), fov_y_deg=60, width=37, height=23)
@@ -221,7 +222,7 @@ def test_pixel_lanes_equal_one_pixel_per_thread(monkeypatch, method, bands, fuse
     frame = frame_for(cam, 0.5, light_sh=light, bands=bands)
     if fused:
         frame.fused_light, frame.want_shv = light, False
-    s = Settings(samples=12, bands=bands, interleave=interleave)
+    s = Settings(samples=samples, bands=bands, interleave=interleave)
 
     def outputs():
         res = METHODS[method](g, frame, s)
