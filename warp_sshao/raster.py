@@ -635,6 +635,9 @@ def derive_attributes(row0: int, gb_position: wp.array2d(dtype=wp.vec3), gb_prim
 # Python wrappers
 
 
+VERTEX_TILE = 1 << 16  # vertices a tile of ``camera_vertices`` carries at least
+
+
 def camera_vertices(scene: DeviceScene, params: RasterParams) -> wp.array:
     """The scene's vertices in camera space, transformed once per frame: every triangle that shares
     a vertex then sees the bit-identical point, and neither rasterizer nor resolve transforms."""
@@ -644,7 +647,10 @@ def camera_vertices(scene: DeviceScene, params: RasterParams) -> wp.array:
     def work(_k: int, b: int, e: int) -> None:
         wp.launch(transform_vertices, dim=e - b, inputs=[b, params.view, scene.vertices, out], device=device)
 
-    run_tiles(work, scene.vertices.shape[0], device)
+    # under VERTEX_TILE vertices a tile runs in the calling thread: handing 15k vertices (figure1) to
+    # the pool cost more than transforming them
+    n = scene.vertices.shape[0]
+    run_tiles(work, n, device, max_tiles=n // VERTEX_TILE)
     return out
 
 
