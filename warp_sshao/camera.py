@@ -95,7 +95,6 @@ def _vec3(value, name: str, source: str) -> tuple[float, float, float]:
     return v
 
 
-
 def _read_only(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
@@ -125,6 +124,7 @@ def _view_matrix(eye: tuple, target: tuple, up: tuple) -> np.ndarray:
     m[:3, :3] = rot
     m[:3, 3] = -rot @ np.asarray(eye, np.float64)
     return _read_only(m)
+
 
 def validate_camera(cam: Camera, source: str) -> None:
     """Raise InputError (naming `source`) unless the camera is usable."""

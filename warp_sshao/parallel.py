@@ -90,7 +90,7 @@ def run_tiles(fn: Callable[[int, int, int], None], n: int, device, per_thread: i
     workers = tile_count(device)
     parts = workers * (per_thread if wp.get_device(device).is_cpu else 1)
     if max_tiles is not None and max_tiles < parts:
-        # a whole number of tiles per worker where there are enough for each
+        # the tile budget: a whole number per worker where there are enough for each
         parts = max(1, max_tiles - max_tiles % workers if max_tiles >= workers else max_tiles)
     if parts <= workers:
         tiles = split(n, parts)

@@ -323,5 +323,4 @@ def mapped_occluded(p: OcclusionParams, planes: wp.array2d(dtype=float), u: wp.v
     return occluded_at(p, planes, fc, fr, ds, near_limit)
 
 
-
 K0_INV = wp.constant(1.0 / (0.5 * math.sqrt(1.0 / math.pi)))  # 1 / Y0: ao = shT_0 / Y0
