@@ -11,7 +11,7 @@ os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
 def _warp_quiet():
     import warp as wp
 
-    from warp_sshao.parallel import quiet_warp
+    from warp_sshao.runtime.parallel import quiet_warp
 
     quiet_warp()
     wp.init()

@@ -1,5 +1,5 @@
 """Independent reference for the rasterizer: trimesh's ray caster (Embree through embreex where
-installed) shooting the CONVENTIONS.md pixel-centre rays."""
+installed) shooting the docs/conventions.md pixel-centre rays."""
 from __future__ import annotations
 
 import numpy as np

@@ -4,13 +4,13 @@ import json
 
 import pytest
 
-from warp_sshao.cli import main
+from warp_sshao.cli.main import main
 
 STAGES = {"raster", "resolve", "ssao", "sshao", "ssdo", "filter", "shade", "frame_ssao", "frame_sshao"}
 
 
 def run(*args):
-    from warp_sshao import parallel
+    from warp_sshao.runtime import parallel
 
     try:
         return main(list(args))

@@ -2,7 +2,7 @@
 import numpy as np
 import warp as wp
 
-from warp_sshao import buffers
+from warp_sshao.runtime import buffers
 
 
 def test_held_buffers_are_never_shared():

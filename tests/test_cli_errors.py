@@ -80,7 +80,7 @@ def _no_permission_dir(tmp: Path):
 
 def _huge_render(pixels: int, args):
     """Args of a render whose memory estimate (about `pixels` render pixels) exceeds this machine."""
-    from warp_sshao import cli
+    from warp_sshao.cli import options as cli
 
     avail = cli._available_memory()
     if avail is not None and pixels * cli.BYTES_PER_PIXEL < 0.8 * avail:

@@ -6,9 +6,9 @@ import importlib
 import pytest
 import warp as wp
 
-KERNEL_MODULES = ["warp_sshao.raster", "warp_sshao.filtering", "warp_sshao.shading", "warp_sshao.peers",
-                  "warp_sshao.occlusion.ssao.lanes1", "warp_sshao.occlusion.sshao.lanes1",
-                  "warp_sshao.occlusion.ssdo.lanes1", "warp_sshao.occlusion.raytraced"]
+KERNEL_MODULES = ["warp_sshao.render.raster", "warp_sshao.render.filtering", "warp_sshao.render.shading", "warp_sshao.study.peers",
+                  "warp_sshao.render.occlusion.ssao.lanes1", "warp_sshao.render.occlusion.sshao.lanes1",
+                  "warp_sshao.render.occlusion.ssdo.lanes1", "warp_sshao.render.occlusion.raytraced"]
 
 
 def _nvrtc_available() -> bool:

@@ -1,8 +1,8 @@
 """The seed's Figure 1 claim, measured: SSSHO's contact shadows are coloured where SSAO's are grey."""
 import numpy as np
 
-from warp_sshao.pipeline import render
-from warp_sshao.scene import load_scene
+from warp_sshao.render.pipeline import render
+from warp_sshao.scene.files import load_scene
 from warp_sshao.settings import Settings
 
 

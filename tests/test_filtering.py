@@ -6,8 +6,11 @@ import pytest
 import warp as wp
 
 from occ_util import corner_scene, gbuffer_for
-from warp_sshao import filtering, parallel, sh, shading
-from warp_sshao.camera import Camera
+from warp_sshao.render import filtering
+from warp_sshao.runtime import parallel
+from warp_sshao import sh
+from warp_sshao.render import shading
+from warp_sshao.scene.camera import Camera
 from warp_sshao.sh import vec16
 
 TYPES = {1: wp.float32, 3: wp.vec3, 4: wp.vec4, 16: vec16}
@@ -94,7 +97,7 @@ def test_fused_ssao_shading_equals_blur_then_shade(monkeypatch, lanes, bands):
 @pytest.mark.parametrize("lanes", [16, 1])
 def test_shading_passes_on_a_scene_without_triangles(monkeypatch, lanes):
     # every pixel empty and no albedo to read: black, ao 0, and no read past the empty albedo array
-    from warp_sshao.raster import rasterize, resolve_gbuffer, upload_scene
+    from warp_sshao.render.raster import rasterize, resolve_gbuffer, upload_scene
 
     monkeypatch.setattr(parallel, "CPU_LANES", lanes)
     z = np.zeros((0, 3))

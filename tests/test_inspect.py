@@ -6,9 +6,10 @@ import pytest
 
 pv = pytest.importorskip("pyvista")
 
-from warp_sshao import cli, inspect_cmd as ic  # noqa: E402
+from warp_sshao.cli import main as cli  # noqa: E402
+from warp_sshao.viz import inspect as ic  # noqa: E402
 from warp_sshao.errors import InputError  # noqa: E402
-from warp_sshao.scene import load_scene  # noqa: E402
+from warp_sshao.scene.files import load_scene  # noqa: E402
 from warp_sshao.settings import Settings  # noqa: E402
 
 pv.OFF_SCREEN = True
@@ -223,7 +224,7 @@ def test_methods_without_sh_and_truth_itself():
 
 
 def test_cli_screenshot_and_errors(tmp_path, capsys, data):
-    from warp_sshao import parallel
+    from warp_sshao.runtime import parallel
 
     out = tmp_path / "x.png"
     common = ["--samples", "4", "--gt-rays", "16", "--window-size", "400x300", "--threads", "1", "--device", "cpu"]

@@ -81,7 +81,7 @@ def _check(rc, stdout, stderr, elapsed, folder):
 
 
 def test_sigint_during_ground_truth_render(tmp_path):
-    from warp_sshao.occlusion import METHODS
+    from warp_sshao.render.occlusion import METHODS
 
     assert "gt" in METHODS
     rc, out, err, elapsed = _interrupt(

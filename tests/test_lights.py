@@ -1,4 +1,4 @@
-"""Tests of warp_sshao.lights: cap lights, sky, environment maps and their SH."""
+"""Tests of warp_sshao.scene.lights: cap lights, sky, environment maps and their SH."""
 import math
 
 import numpy as np
@@ -7,7 +7,7 @@ import pytest
 
 from warp_sshao import sh
 from warp_sshao.errors import InputError
-from warp_sshao.lights import DistantLight, Environment, Lighting
+from warp_sshao.scene.lights import DistantLight, Environment, Lighting
 from warp_sshao.sampling import square_to_uniform_cone_np, tangent_frame_np
 
 M0 = [0, 2, 6, 12]

@@ -1,4 +1,4 @@
-"""Mesh loading, validation, crease normals and procedural shapes (warp_sshao.meshio)."""
+"""Mesh loading, validation, crease normals and procedural shapes (warp_sshao.scene.meshio)."""
 import math
 import time
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from warp_sshao import meshio
+from warp_sshao.scene import meshio
 from warp_sshao.errors import InputError
 
 
@@ -336,7 +336,7 @@ def test_usd_z_up_stage_is_turned_to_y_up(tmp_path):
     pxr = pytest.importorskip("pxr")
     from pxr import Usd, UsdGeom
 
-    from warp_sshao.meshio import load_mesh
+    from warp_sshao.scene.meshio import load_mesh
 
     def write(path, up):
         stage = Usd.Stage.CreateNew(str(path))

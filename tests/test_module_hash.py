@@ -6,16 +6,17 @@ import importlib
 import pytest
 import warp as wp
 
-MODULES = ["warp_sshao.raster", "warp_sshao.raster.lanes16", "warp_sshao.filtering", "warp_sshao.filtering.lanes16", "warp_sshao.shading",
-           "warp_sshao.parallel", "warp_sshao.peers", "warp_sshao.occlusion.raytraced",
-           *[f"warp_sshao.occlusion.{m}.lanes{n}" for m in ("ssao", "sshao", "ssdo") for n in (1, 16)]]
+MODULES = ["warp_sshao.render.raster", "warp_sshao.render.raster.lanes16", "warp_sshao.render.filtering",
+           "warp_sshao.render.filtering.lanes16", "warp_sshao.render.shading", "warp_sshao.study.probes",
+           "warp_sshao.study.peers", "warp_sshao.render.occlusion.raytraced",
+           *[f"warp_sshao.render.occlusion.{m}.lanes{n}" for m in ("ssao", "sshao", "ssdo") for n in (1, 16)]]
 
 
 @pytest.mark.parametrize("name", MODULES)
 def test_kernel_module_hashes_without_codegen(name):
     base, sep, lanes = name.rpartition(".lanes")
     module = importlib.import_module(base if sep else name)
-    if name == "warp_sshao.raster.lanes16":  # lane kernels made on first use
+    if name == "warp_sshao.render.raster.lanes16":  # lane kernels made on first use
         module.resolve_lanes_kernel(16)
     elif lanes and hasattr(module, "samplers"):
         module.samplers(int(lanes))

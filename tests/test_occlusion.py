@@ -6,9 +6,9 @@ import pytest
 
 from occ_util import CORNER_CAMERA, corner_scene, frame_for, gbuffer_for, plane_scene
 from warp_sshao import sh
-from warp_sshao.camera import Camera
-from warp_sshao.occlusion import METHODS
-from warp_sshao.occlusion.sshao import sshao
+from warp_sshao.scene.camera import Camera
+from warp_sshao.render.occlusion import METHODS
+from warp_sshao.render.occlusion.sshao import sshao
 from warp_sshao.sampling import interleaved_pattern
 from warp_sshao.settings import Settings
 
@@ -143,7 +143,7 @@ def test_ssdo_open_plane_matches_sh_shading():
 def test_warp_kernel_equals_numpy_twin(bands, range_check, samples):
     """The kernel (16 pixel lanes on CPU, 64 pixels wide: 4 full lane groups) against the per-pixel
     numpy twin; 5 samples, an odd count; 40, two chunks of the sample mask (``sshao.MASK_BITS``)."""
-    from warp_sshao.occlusion.sshao_numpy import sshao_numpy
+    from twins.sshao_numpy import sshao_numpy
     from occ_util import merge, quad_grid
 
     v, f = merge([*[(vv, ff) for vv, ff in [corner_scene()]],
@@ -168,8 +168,8 @@ def test_warp_kernel_equals_numpy_twin(bands, range_check, samples):
 def test_fused_frame_equals_sh_buffer_path(deinterleave, lowpass):
     """Shading in the sampling kernel and filtering (irradiance, ao) gives the image and ao of
     filtering the SH buffers and shading them (blur, low-pass and the dot product are linear)."""
-    from warp_sshao.pipeline import render
-    from warp_sshao.scene import load_scene
+    from warp_sshao.render.pipeline import render
+    from warp_sshao.scene.files import load_scene
 
     scene = load_scene("figure1")
     cam = scene.camera.with_size(64, 48)
@@ -186,8 +186,8 @@ def test_fused_frame_equals_sh_buffer_path(deinterleave, lowpass):
 def test_frames_do_not_make_the_derived_gbuffer_channels(method):
     """A frame reads the albedo through the triangle id: depth, albedo, coverage and the geometric
     normal (resolve does not write them) are only made when someone asks, and then match resolve's."""
-    from warp_sshao.pipeline import render
-    from warp_sshao.scene import load_scene
+    from warp_sshao.render.pipeline import render
+    from warp_sshao.scene.files import load_scene
 
     scene = load_scene("figure1")
     cam = scene.camera.with_size(48, 32)
@@ -211,7 +211,7 @@ def test_pixel_lanes_equal_one_pixel_per_thread(monkeypatch, method, bands, fuse
     runs. Both on this CPU, on an image whose width (37) leaves a partial lane group and whose corner
     is background, so that whole groups of empty pixels skip the sample loop: the same result. 70
     samples: SSSHO's three chunks of the sample mask, the last partial (``sshao.MASK_BITS``)."""
-    from warp_sshao import parallel
+    from warp_sshao.runtime import parallel
     v, f = corner_scene()
     cam = Camera(eye=(2.2, 1.8, 2.2), target=(0.6, 0.3, 0.6), fov_y_deg=60, width=37, height=23)
     g, _ = gbuffer_for(v, f, cam)

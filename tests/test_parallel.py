@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from warp_sshao import parallel
+from warp_sshao.runtime import parallel
 
 
 @pytest.fixture

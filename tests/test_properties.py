@@ -11,11 +11,11 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings as hsettings, strategies as st
 
 from raycast import compare_with_raycast
-from warp_sshao import meshio
-from warp_sshao.camera import Camera
+from warp_sshao.scene import meshio
+from warp_sshao.scene.camera import Camera
 from warp_sshao.errors import InputError
-from warp_sshao.raster import rasterize, resolve_gbuffer, upload_scene
-from warp_sshao.scene import DEFAULT_LIGHTING, Mesh, Scene
+from warp_sshao.render.raster import rasterize, resolve_gbuffer, upload_scene
+from warp_sshao.scene.files import DEFAULT_LIGHTING, Mesh, Scene
 from warp_sshao.settings import Settings
 
 PROFILE = dict(max_examples=25, deadline=None, derandomize=True, print_blob=True,
@@ -125,7 +125,7 @@ def _scene(v, f, camera) -> Scene | None:
 @hsettings(**PROFILE)
 @given(soup=soups(max_tris=25), camera=cameras(), settings=render_settings)
 def test_render_random_scene(soup, camera, settings):
-    from warp_sshao.pipeline import render
+    from warp_sshao.render.pipeline import render
 
     v, f = soup
     scene = _scene(v, f, camera)
@@ -162,7 +162,7 @@ def test_render_random_scene(soup, camera, settings):
        method=st.sampled_from(["ssao", "sshao", "ssdo", "gt"]), seed=st.integers(0, 1000))
 def test_render_is_deterministic(soup, camera, method, seed):
     """Same inputs and seed: bit-identical buffers (every channel)."""
-    from warp_sshao.pipeline import render
+    from warp_sshao.render.pipeline import render
 
     v, f = soup
     scene = _scene(v, f, camera)
@@ -179,7 +179,7 @@ def test_render_is_deterministic(soup, camera, method, seed):
 def test_library_degenerate_views(where):
     """A camera inside a closed box, a scene entirely behind the camera and a view of nothing: all
     render, with finite (and, without geometry, all-zero) buffers."""
-    from warp_sshao.pipeline import render
+    from warp_sshao.render.pipeline import render
 
     box = meshio.box((0.0, 0.0, 0.0), 1.0)
     cam = {"inside": Camera(eye=(0.1, 0.05, 0.2), target=(0.0, 0.0, -1.0), width=12, height=10),

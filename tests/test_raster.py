@@ -4,8 +4,8 @@ import pytest
 import warp as wp
 
 from raycast import compare_with_raycast
-from warp_sshao.camera import Camera
-from warp_sshao.raster import (EMPTY_KEY, camera_vertices, rasterize, rasterize_triangles, raster_params, resolve_gbuffer,
+from warp_sshao.scene.camera import Camera
+from warp_sshao.render.raster import (EMPTY_KEY, camera_vertices, rasterize, rasterize_triangles, raster_params, resolve_gbuffer,
                                upload_scene)
 
 
@@ -123,14 +123,14 @@ def test_resolve_contract_and_determinism():
     # geometric normal faces the camera (camera at the origin of camera space)
     assert np.all(np.einsum("...k,...k", g1["geo_normal"][cov], -g1["position"][cov]) >= -1e-6)
     assert np.allclose(g1["depth"][cov], -g1["position"][cov][:, 2])
-    # position lies on the pixel-centre ray: x / -z and y / -z as in CONVENTIONS.md
+    # position lies on the pixel-centre ray: x / -z and y / -z as in docs/conventions.md
     rays = cam.pixel_rays()
     p = g1["position"]
     assert np.allclose(p[cov][:, :2] / g1["depth"][cov][:, None], rays[cov][:, :2], atol=1e-5)
 
 
 def test_threaded_rasterization_equals_single_launch():
-    from warp_sshao import parallel
+    from warp_sshao.runtime import parallel
 
     rng = np.random.default_rng(3)
     v, f = random_soup(rng, 5000)
@@ -150,9 +150,9 @@ def test_threaded_rasterization_equals_single_launch():
 def test_builtin_scenes_match_raycast(name):
     from pathlib import Path
 
-    from warp_sshao.scene import load_scene
+    from warp_sshao.scene.files import load_scene
 
-    spec = name if name != "dynamic" else str(Path(__file__).resolve().parent.parent / "scenes" / "dynamic.toml")
+    spec = name if name != "dynamic" else str(Path(__file__).resolve().parent.parent / "warp_sshao" / "scenes" / "dynamic.toml")
     scene = load_scene(spec)
     v, f, n, a = scene.flatten()
     cam = scene.camera.with_size(64, 48)
@@ -166,7 +166,7 @@ def test_resolve_lanes_equal_resolve_pixels(monkeypatch):
     """On CPU the resolve runs 16 pixels per thread with selects for branches; CUDA runs resolve_pixels,
     one pixel per thread. Both on this CPU, bit for bit, on a width (37) that leaves a partial lane
     group and on a soup that leaves background, edge-on and back-facing triangles in view."""
-    from warp_sshao import parallel
+    from warp_sshao.runtime import parallel
 
     rng = np.random.default_rng(11)
     v, f = random_soup(rng, 60)

@@ -1,4 +1,4 @@
-"""Tests of warp_sshao.occlusion.raytraced (gt and reference): tiny numpy scenes, G-buffers from the
+"""Tests of warp_sshao.render.occlusion.raytraced (gt and reference): tiny numpy scenes, G-buffers from the
 rasterizer, checked against closed forms and against an independent ray caster (trimesh.ray with
 Embree through embreex, i.e. not Warp).
 
@@ -22,12 +22,14 @@ import pytest
 import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-from warp_sshao import parallel, sh
-from warp_sshao.camera import Camera
-from warp_sshao.lights import DistantLight, Environment, Lighting
-from warp_sshao.occlusion import METHODS, Frame
-from warp_sshao.occlusion import raytraced as RT
-from warp_sshao.raster import rasterize, resolve_gbuffer, upload_scene
+from warp_sshao.runtime import parallel
+
+from warp_sshao import sh
+from warp_sshao.scene.camera import Camera
+from warp_sshao.scene.lights import DistantLight, Environment, Lighting
+from warp_sshao.render.occlusion import METHODS, Frame
+from warp_sshao.render.occlusion import raytraced as RT
+from warp_sshao.render.raster import rasterize, resolve_gbuffer, upload_scene
 from warp_sshao.settings import Settings
 
 ALBEDO = np.array([0.8, 0.6, 0.4], np.float32)
@@ -267,7 +269,7 @@ def test_reference_open_plane_cap_light_exact():
     # gt shaded with bands = 4 SH lighting: the truncated product, close to the reference
     light_sh = sh.rotate(lighting.sh(4), PLANE_CAM.view_rotation())
     sht = RT.gt(g, frame, Settings(method="gt", bands=4, gt_rays=64)).shT.numpy()
-    rgb = ALBEDO * np.maximum(np.einsum("hwk,kc->hwc", sht, light_sh), 0.0)  # CONVENTIONS.md shading
+    rgb = ALBEDO * np.maximum(np.einsum("hwk,kc->hwc", sht, light_sh), 0.0)  # docs/conventions.md shading
     n_cam = g.numpy()["sh_normal"][cov][0]
     trunc = ALBEDO * (sh.zonal_rotate_np(sh.clamped_cosine_zonal(4), n_cam, 4) @ light_sh)
     np.testing.assert_allclose(rgb[cov], np.broadcast_to(trunc, rgb[cov].shape), rtol=1e-4)
@@ -513,8 +515,8 @@ def test_want_shv_false_skips_shv_only():
 
 
 def test_pipeline_renders_gt_and_reference():
-    from warp_sshao.pipeline import render
-    from warp_sshao.scene import Mesh, Scene
+    from warp_sshao.render.pipeline import render
+    from warp_sshao.scene.files import Mesh, Scene
 
     light = DistantLight(direction=(0.3, 1.0, 0.2), color=(1.0, 0.5, 0.25))
     v, f, n = plane_scene()

@@ -1,4 +1,4 @@
-"""The render command end to end: EXR channels and header as CONVENTIONS.md fixes them, PNG,
+"""The render command end to end: EXR channels and header as docs/conventions.md fixes them, PNG,
 --compare, --orbit with an animated scene, --bands 1 equal to AO times the light's average."""
 import json
 from pathlib import Path
@@ -6,14 +6,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warp_sshao.cli import main
+from warp_sshao.cli.main import main
 from warp_sshao.io import read_exr
 
-SCENES = Path(__file__).resolve().parent.parent / "scenes"
+SCENES = Path(__file__).resolve().parent.parent / "warp_sshao" / "scenes"
 
 
 def run(*args):
-    from warp_sshao import parallel
+    from warp_sshao.runtime import parallel
 
     try:
         return main(list(args))
@@ -52,7 +52,7 @@ def test_exr_channels_and_header(tmp_path, method):
 
 
 def test_one_band_is_ao_times_light_average(tmp_path):
-    from warp_sshao.scene import load_scene
+    from warp_sshao.scene.files import load_scene
 
     out = tmp_path / "b1.exr"
     assert run("render", "figure1", "--bands", "1", "--width", "32", "--height", "24", "--samples", "8",
@@ -88,8 +88,8 @@ def test_png_compare_and_orbit(tmp_path):
 
 
 def test_animated_mesh_moves_its_shadow():
-    from warp_sshao.pipeline import render
-    from warp_sshao.scene import load_scene
+    from warp_sshao.render.pipeline import render
+    from warp_sshao.scene.files import load_scene
     from warp_sshao.settings import Settings
 
     scene = load_scene(str(SCENES / "dynamic.toml"))
@@ -103,7 +103,7 @@ def test_prim_index_names_the_files_triangles_when_degenerate_ones_are_skipped(t
     import trimesh
 
     from raycast import raycast_camera
-    from warp_sshao.camera import load_camera
+    from warp_sshao.scene.camera import load_camera
 
     # a box whose face list starts and ends with degenerate triangles
     box = trimesh.creation.box((1, 1, 1))

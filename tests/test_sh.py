@@ -51,7 +51,7 @@ def test_basis_orthonormal(bands):
 
 
 def test_basis_matches_conventions_table():
-    # The 6-digit table of CONVENTIONS.md, written out literally.
+    # The 6-digit table of docs/conventions.md, written out literally.
     d = random_dirs(50, 1)
     x, y, z = d.T
     table = np.stack([

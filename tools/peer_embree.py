@@ -6,11 +6,11 @@ import argparse
 
 import numpy as np
 
-from warp_sshao.parallel import quiet_warp, tile_count
-from warp_sshao.peers import camera_space_triangles, embree_trace, hemisphere_rays, warp_trace
-from warp_sshao.pipeline import render_gbuffer, scene_radius
-from warp_sshao.raster import upload_scene
-from warp_sshao.scene import load_scene
+from warp_sshao.runtime.parallel import quiet_warp, tile_count
+from warp_sshao.study.peers import camera_space_triangles, embree_trace, hemisphere_rays, warp_trace
+from warp_sshao.render.pipeline import render_gbuffer, scene_radius
+from warp_sshao.render.raster import upload_scene
+from warp_sshao.scene.files import load_scene
 from warp_sshao.settings import Settings
 
 

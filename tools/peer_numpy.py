@@ -3,19 +3,23 @@
     python tools/peer_numpy.py [--width 1280 --height 720 --samples 16 --bands 3]
 """
 import argparse
+import os
+import sys
 import time
 
 import numpy as np
 import warp as wp
 
-from warp_sshao.occlusion import Frame
-from warp_sshao.occlusion.sshao import sshao
-from warp_sshao.occlusion.sshao_numpy import sshao_numpy
-from warp_sshao.parallel import quiet_warp
-from warp_sshao.pipeline import render_gbuffer, scene_radius
-from warp_sshao.raster import upload_scene
+from warp_sshao.render.occlusion import Frame
+from warp_sshao.render.occlusion.sshao import sshao
+from warp_sshao.runtime.parallel import quiet_warp
+from warp_sshao.render.pipeline import render_gbuffer, scene_radius
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+from twins.sshao_numpy import sshao_numpy  # noqa: E402  (the test twin)
+from warp_sshao.render.raster import upload_scene
 from warp_sshao.sampling import interleaved_pattern
-from warp_sshao.scene import load_scene
+from warp_sshao.scene.files import load_scene
 from warp_sshao.settings import Settings
 
 

@@ -9,9 +9,9 @@ import time
 import numpy as np
 import warp as wp
 
-from warp_sshao.parallel import quiet_warp
-from warp_sshao.raster import rasterize, resolve_gbuffer, upload_scene
-from warp_sshao.scene import load_scene
+from warp_sshao.runtime.parallel import quiet_warp
+from warp_sshao.render.raster import rasterize, resolve_gbuffer, upload_scene
+from warp_sshao.scene.files import load_scene
 
 
 def main():

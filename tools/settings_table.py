@@ -40,7 +40,7 @@ def table() -> str:
 
 
 def main(path: str) -> None:
-    from warp_sshao.validate import update_readme
+    from warp_sshao.study.validate import update_readme
 
     update_readme(Path(path), table(), BEGIN, END)
 

@@ -1,4 +1,4 @@
-"""Output files (CONVENTIONS.md, "Output files"): multi-channel float32 EXR, tone-mapped sRGB PNG.
+"""Output files (docs/conventions.md, "Output files"): multi-channel float32 EXR, tone-mapped sRGB PNG.
 
 Every writer goes through ``atomic_output``: the data goes to a temporary file beside the target
 and is renamed into place, so a failed or interrupted run leaves no partial file.
@@ -119,3 +119,15 @@ def write_animation(path: str | Path, frames: list[np.ndarray], fps: float = 24.
     with atomic_output(path) as tmp:
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
                        duration=int(round(1000.0 / fps)), loop=0)
+
+
+def label_image(img: np.ndarray, text: str) -> np.ndarray:
+    """`img` (uint8 RGB) with `text` on a black box in its top-left corner."""
+    from PIL import Image, ImageDraw
+
+    im = Image.fromarray(img)
+    d = ImageDraw.Draw(im)
+    box = d.textbbox((4, 3), text)
+    d.rectangle((box[0] - 3, box[1] - 2, box[2] + 3, box[3] + 2), fill=(0, 0, 0))
+    d.text((4, 3), text, fill=(255, 255, 255))
+    return np.asarray(im)

@@ -1,8 +1,8 @@
-"""Real spherical harmonics: the project's single source of SH (CONVENTIONS.md, "Spherical harmonics").
+"""Real spherical harmonics: the project's single source of SH (docs/conventions.md, "Spherical harmonics").
 
 Basis: real, orthonormal SH on the unit sphere, *no* Condon-Shortley phase, coefficient index
 k = l(l+1) + m, ``bands`` L means l = 0..L-1 (L^2 coefficients, L = 1..4). With a unit direction
-(x, y, z) the basis is the polynomial table of CONVENTIONS.md; the constants below are its exact values
+(x, y, z) the basis is the polynomial table of docs/conventions.md; the constants below are its exact values
     K_lm = sqrt((2l+1)/(4 pi) * (l-|m|)!/(l+|m|)!) * (sqrt(2) if m != 0)
 times the integer factors of the associated Legendre polynomials, e.g. Y6 = sqrt(5/pi)/4 (3z^2 - 1).
 
@@ -29,7 +29,7 @@ MAX_BANDS = 4
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
 
-# Exact normalisation constants of the CONVENTIONS.md table (its 6-digit values, to full precision).
+# Exact normalisation constants of the docs/conventions.md table (its 6-digit values, to full precision).
 _K0 = 0.5 * math.sqrt(1.0 / math.pi)  # 0.282095   Y0
 _K1 = math.sqrt(3.0 / (4.0 * math.pi))  # 0.488603   Y1..Y3
 _K4 = 0.5 * math.sqrt(15.0 / math.pi)  # 1.092548   Y4, Y5, Y7
@@ -67,7 +67,7 @@ ZONAL3 = wp.constant(_ZONAL[3])
 # ----------------------------------------------------------------------------------------------
 @wp.func(inline=True)
 def sh_basis(d: wp.vec3, bands: int) -> vec16:
-    """Y_0..Y_{bands^2-1} at the unit direction d (CONVENTIONS.md table); entries >= bands^2 are 0."""
+    """Y_0..Y_{bands^2-1} at the unit direction d (docs/conventions.md table); entries >= bands^2 are 0."""
     x = d[0]
     y = d[1]
     z = d[2]

@@ -1,0 +1,3 @@
+"""The ``warp-sshao`` command: ``main`` dispatches to one module per command; ``options`` holds what
+the commands share.
+"""

@@ -1,0 +1,148 @@
+"""``warp-sshao bench``: median time of every stage after warm-up (compilation excluded), the ratios
+that matter, printed as a table and written as JSON. Benchmarks are commands, never timed tests."""
+from __future__ import annotations
+
+from . import options
+
+import math
+from pathlib import Path
+
+def add_arguments(p) -> None:
+    p.add_argument("scene", nargs="?", default="figure1", help="scene to time (default figure1)")
+    p.add_argument("--width", type=int, default=1280, help="image width, 1..16384 (default 1280)")
+    p.add_argument("--height", type=int, default=720, help="image height, 1..16384 (default 720)")
+    p.add_argument("--samples", type=int, default=16, help="screen-space samples per pixel, 1..4096 (default 16)")
+    p.add_argument("--bands", type=int, default=3, help="SH bands, 1..4 (default 3)")
+    p.add_argument("--repeat", type=int, default=7, help="timed repetitions per stage (median reported), 1..1000 (default 7)")
+    p.add_argument("--gt-rays", type=int, default=256, dest="gt_rays",
+                   help="rays per pixel of the ground-truth rate, traced at a quarter of the width and height "
+                        "(default 256)")
+    p.add_argument("--stage", choices=("all", "raster"), default="all",
+                   help="'raster': only the rasterizer on the stress scene (1M triangles) (default all)")
+    p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    p.add_argument("--readme", metavar="README.md",
+                   help="replace the section between <!-- bench:begin --> and <!-- bench:end --> with the table")
+    p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
+    p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+
+
+def run(args) -> int:
+    from ..study.bench import _format_table, _write_json, host_scaling, median_time, median_times_interleaved, thread_speedup
+    import numpy as np
+    import warp as wp
+
+    from ..runtime import parallel
+    from ..errors import InputError
+    from ..render.filtering import deinterleave, lowpass_vector
+    from ..render.occlusion import METHODS, Frame
+    from ..render.pipeline import camera_light_sh, render, render_gbuffer, scene_radius
+    from ..render.raster import rasterize, resolve_gbuffer, upload_scene
+    from ..scene.files import load_scene
+    from ..settings import Settings
+    from ..render.shading import shade_fused
+
+    if not 1 <= args.repeat <= 1000:
+        raise InputError(f"--repeat: expected 1..1000, got {args.repeat}")
+    for key in ("width", "height"):
+        if not 1 <= getattr(args, key) <= 16384:
+            raise InputError(f"--{key}: expected 1..16384 pixels, got {getattr(args, key)}")
+    settings = Settings(samples=args.samples, bands=args.bands, gt_rays=args.gt_rays)
+    if args.json:
+        from ..io import check_output_path
+        check_output_path(args.json, (".json",))
+    device = options.init_warp(args.device, args.threads)
+    sync = lambda: wp.synchronize_device(device)  # noqa: E731
+    rep = args.repeat
+    ms: dict[str, float] = {}
+
+    def stress_raster_ms() -> float:
+        stress = load_scene("stress")
+        cam = stress.camera.with_size(args.width, args.height)
+        ds = upload_scene(*stress.flatten(), device=device)
+        return median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3, stress.n_triangles
+
+    if args.stage == "raster":
+        t, n = stress_raster_ms()
+        print(f"raster stress ({n} triangles, {args.width}x{args.height}, {device}, "
+              f"{parallel.tile_count(device)} threads): median {t:.1f} ms over {rep} runs, "
+              f"{n / (t * 1e-3) / 1e6:.1f} M triangles/s")
+        if args.json:
+            _write_json(args.json, {"device": str(device), "threads": parallel.tile_count(device),
+                                    "raster_stress_ms": t, "triangles": n})
+        return 0
+
+    scene = load_scene(args.scene)
+    cam = scene.camera.with_size(args.width, args.height)
+    ds = upload_scene(*scene.flatten(), device=device)
+    radius = scene_radius(scene, settings)
+    light_sh = camera_light_sh(scene.lighting, cam, settings.bands)
+    g = render_gbuffer(ds, cam)
+    vis = rasterize(ds, cam)
+    nb = settings.bands ** 2
+    g_l = lowpass_vector(settings.bands, math.radians(settings.lowpass_sigma_deg))
+    # The frame an engine runs (pipeline.render with want_sh=False): SSSHO shades in its sampling
+    # kernel and the filters run on (irradiance, ao). "sshao_sh_buffers" is the kernel writing the
+    # shT and shV buffers instead (EXR output, inspection).
+    frame = Frame(camera=cam, radius=radius, light_sh=light_sh, scene=ds, lighting=scene.lighting,
+                  world_to_camera=cam.view_rotation(), want_shv=False,
+                  fused_light=light_sh * np.array(g_l)[:nb, None])
+    from dataclasses import replace
+    frame_sh = replace(frame, want_shv=True, fused_light=None)
+
+    ms["raster"] = median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3
+    ms["resolve"] = median_time(lambda: resolve_gbuffer(vis, ds), rep, sync) * 1e3
+    methods = {m: (lambda m=m: METHODS[m](g, frame, settings)) for m in ("ssao", "sshao", "ssdo")}
+    methods["sshao_sh_buffers"] = lambda: METHODS["sshao"](g, frame_sh, settings)
+    ms.update({k: v * 1e3 for k, v in median_times_interleaved(methods, rep, sync).items()})
+    occ = METHODS["sshao"](g, frame, settings)
+    ms["filter"] = median_time(lambda: deinterleave(occ.lit, g, radius), rep, sync) * 1e3
+    ms["shade"] = median_time(lambda: shade_fused(occ.lit, g), rep, sync) * 1e3
+
+    def frame_of(method):
+        return lambda: render(scene, settings.with_(method=method), cam, device=device, dscene=ds, want_sh=False)
+
+    frame_sshao = frame_of("sshao")
+    frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao}, rep, sync)
+    ms.update({k: v * 1e3 for k, v in frames.items()})
+    threads = parallel.tile_count(device)
+    speedup = ceiling = None
+    if wp.get_device(device).is_cpu and threads > 1:
+        speedup = thread_speedup(frame_sshao, threads, rep, sync)
+        ceiling = host_scaling((cam.height, cam.width), threads, rep, device, sync)
+    stress_ms, stress_tris = stress_raster_ms()
+
+    gt_rate = embree_rate = None
+    if "gt" in METHODS:
+        gcam = cam.with_size(max(1, args.width // 4), max(1, args.height // 4))
+        gg = render_gbuffer(ds, gcam)
+        gframe = Frame(camera=gcam, radius=radius, light_sh=light_sh, scene=ds, lighting=scene.lighting,
+                       world_to_camera=gcam.view_rotation())
+        n_rays = float(gg.coverage.numpy().sum()) * settings.gt_rays
+        t = median_time(lambda: METHODS["gt"](gg, gframe, settings), rep, sync)
+        gt_rate = n_rays / t / 1e6
+        from ..study.peers import embree_rate_on_gbuffer
+        embree_rate = embree_rate_on_gbuffer(gg, gframe, settings, ds)
+
+    out = {
+        "device": str(device), "threads": threads, "scene": args.scene,
+        "settings": {"width": args.width, "height": args.height, "samples": args.samples, "bands": args.bands,
+                     "repeat": rep, "radius": radius, "gt_rays_per_pixel": settings.gt_rays},
+        "stages_ms": ms,
+        "ratios": {"sshao_over_ssao": ms["sshao"] / ms["ssao"], "frame_sshao_over_frame_ssao": ms["frame_sshao"] / ms["frame_ssao"],
+                   "ssdo_over_sshao": ms["ssdo"] / ms["sshao"],
+                   "sshao_sh_buffers_over_ssao": ms["sshao_sh_buffers"] / ms["ssao"]},
+        "raster_stress_ms": stress_ms, "stress_triangles": stress_tris,
+        "raster_stress_mtris_per_s": stress_tris / (stress_ms * 1e-3) / 1e6,
+        "thread_speedup": speedup, "host_speedup": ceiling, "gt_mrays_per_s": gt_rate, "embree_mrays_per_s": embree_rate,
+    }
+    table = _format_table(out)
+    print(table)
+    if args.json:
+        _write_json(args.json, out)
+    if args.readme:
+        from ..study.validate import update_readme
+        cmd = (f"warp-sshao bench {args.scene} --width {args.width} --height {args.height} --samples {args.samples} "
+               f"--bands {args.bands} --repeat {rep}")
+        update_readme(Path(args.readme), f"Measured by `{cmd}` on this machine ({out['device']}, "
+                      f"{out['threads']} threads):\n\n```\n{table}\n```", "<!-- bench:begin -->", "<!-- bench:end -->")
+    return 0

@@ -1,0 +1,116 @@
+"""``warp-sshao validate``: arguments and the run; the study itself is ``study.validate``."""
+from __future__ import annotations
+
+from ..study.validate import README_BEGIN, README_END
+from . import options
+
+from pathlib import Path
+
+def add_arguments(p) -> None:
+    p.add_argument("scenes", nargs="*", default=["figure1", "corner"],
+                   help="built-in scene names, scene .toml files or mesh files (default: figure1 corner)")
+    p.add_argument("--out", default="out/val", help="output folder, created with its parents (default out/val)")
+    p.add_argument("--full", action="store_true",
+                   help="the complete sweep: 320x240, 1024 truth rays, "
+                        "both sample distances, range check on/off")
+    p.add_argument("--width", type=int, help="image width (default 160, --full 320)")
+    p.add_argument("--height", type=int, help="image height (default 120, --full 240)")
+    p.add_argument("--samples", default="4,8,16,32", help="comma-separated sample counts (default 4,8,16,32)")
+    p.add_argument("--bands", default="1,2,3,4", help="comma-separated band counts (default 1,2,3,4)")
+    p.add_argument("--methods", default="ssao,ssdo,sshao", help="comma-separated methods (default ssao,ssdo,sshao)")
+    p.add_argument("--gt-rays", type=int, dest="gt_rays", help="rays per pixel of the truth (default 256, --full 1024)")
+    p.add_argument("--repeat", type=int, default=3, help="timed repetitions per row, median reported (default 3)")
+    p.add_argument("--readme", metavar="README.md",
+                   help=f"replace the section between {README_BEGIN} and {README_END} in this file with the summary")
+    p.add_argument("--camera", metavar="FILE.json", help="camera JSON used for every scene")
+    p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
+    p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
+    from ..errors import InputError
+
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        vals = []
+    if not vals or any(not lo <= v <= hi for v in vals):
+        raise InputError(f"--{name}: expected comma-separated whole numbers in [{lo}, {hi}], got {text!r}")
+    return vals
+
+
+def run(args) -> int:
+    from ..study.validate import (FILTERS, band_limit_row, evaluate_claims, evaluate_row, make_plots, make_report,
+                                  summary_markdown, trace_truth, update_readme, write_csv, write_grid)
+    from tqdm import tqdm
+
+    from ..scene.camera import load_camera
+    from ..errors import InputError
+    from ..scene.files import load_scene
+    from ..settings import Settings
+
+    samples = _int_list(args.samples, "samples", 1, 4096)
+    bands = _int_list(args.bands, "bands", 1, 4)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in ("ssao", "ssdo", "sshao")]
+    if not methods or bad:
+        raise InputError(f"--methods: expected a comma-separated list of ssao, ssdo, sshao, got {args.methods!r}")
+    if not 1 <= args.repeat <= 100:
+        raise InputError(f"--repeat: expected 1..100, got {args.repeat}")
+    width = args.width or (320 if args.full else 160)
+    height = args.height or (240 if args.full else 120)
+    for key, v in (("width", width), ("height", height)):
+        if not 1 <= v <= 4096:
+            raise InputError(f"--{key}: expected 1..4096 pixels, got {v}")
+    gt_rays = args.gt_rays or (1024 if args.full else 256)
+    Settings(gt_rays=gt_rays)  # validates
+    scenes = [load_scene(s) for s in args.scenes]
+    camera_override = load_camera(args.camera) if args.camera else None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out '{out}' exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
+    device = options.init_warp(args.device, args.threads)
+
+    filters = list(FILTERS)
+    distances = ["sphere", "volume"] if args.full else [Settings().distances]
+    ranges = [True, False] if args.full else [True]
+    rows, grids = [], {}
+    for scene in scenes:
+        cam = (camera_override or scene.camera).with_size(width, height)
+        truth = trace_truth(scene, cam, gt_rays, device, progress=not args.quiet)
+        grid = {"reference": truth["ref_rgb"], "gt (3 bands)": truth["gt_rgb"][3]}
+        # blur == on and lowpass == off for the methods without SH vectors: those rows would repeat
+        combos = [(m, n, b, f, d, r) for m in methods for n in samples for b in bands for f in filters
+                  for d in distances for r in ranges if m == "sshao" or f in ("on", "off")]
+        for m, n, b, f, d, r in tqdm(combos, desc=f"validate {scene.name}", disable=args.quiet, leave=False):
+            settings = Settings(method=m, samples=n, bands=b, distances=d, range_check=r, seed=0,
+                                **{k: v for k, v in FILTERS[f].items() if v is not None})
+            row, res = evaluate_row(scene, cam, settings, truth, device, args.repeat)
+            row.update(scene=scene.name, method=m, samples=n, bands=b, filter=f, distances=d, range_check=r)
+            rows.append(row)
+            if n == 16 and b == 3 and f == "on" and r and d == Settings().distances:
+                grid[m] = res.rgb.numpy()
+        grids[scene.name] = (grid, truth)
+        for b in bands:  # the band-limiting error itself: gt shaded with b bands vs the reference
+            e = band_limit_row(truth, b)
+            e.update(scene=scene.name, method=f"gt{b}", samples=gt_rays, bands=b, filter="-",
+                     distances="-", range_check="-")
+            rows.append(e)
+    write_csv(out / "results.csv", rows)
+    claims = evaluate_claims(rows)
+    plots = make_plots(rows, out)
+    images = {name: write_grid(out / f"grid_{name}.png", grid, truth) for name, (grid, truth) in grids.items()}
+    report = make_report(rows, claims, plots, images, width, height, gt_rays, str(device))
+    (out / "report.md").write_text(report)
+    if args.readme:
+        update_readme(Path(args.readme), summary_markdown(rows, claims, width, height, gt_rays, out))
+    print(f"wrote {out / 'results.csv'} ({len(rows)} rows), {out / 'report.md'}, {len(plots)} plots, "
+          f"{len(images)} image grids")
+    for c in claims:
+        print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
+    return 0

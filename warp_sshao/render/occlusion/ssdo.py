@@ -1,0 +1,123 @@
+"""SSDO baseline (Ritschel et al. 2009, direct term): each unoccluded sample direction adds the incident
+light from that direction, cosine-weighted: L_o = albedo * sum_{open i} c_i L_in(w_i).
+
+Same samples, pattern, radius and occlusion test as SSSHO. L_in is evaluated from the same
+camera-space lighting SH that SSSHO shades with, so the two differ only in where lighting enters:
+SSDO lights every sample (3 SH dot products per sample) and can only blur the resulting radiance,
+while SSSHO keeps occlusion in SH, low-pass filters it, and lights once per pixel.
+"""
+import functools
+import time
+
+import numpy as np
+import warp as wp
+
+from ...runtime import buffers
+from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
+from ..raster import GBuffer, pixel_albedo
+from ...settings import Settings
+from ...sh import sh_basis
+from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, OcclusionParams, OcclusionResult,
+                     cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix,
+                     mapped_occluded, pattern_row, sample_rows)
+
+OX, OY, OZ, DX, DY, DZ, C = range(7)  # rows of the SSDO pattern table
+
+
+def ssdo_rows(pattern: np.ndarray) -> np.ndarray:
+    r = sample_rows(pattern)
+    return np.stack([r[k] for k in ("ox", "oy", "oz", "dx", "dy", "dz", "c")])
+
+
+def _make_sampler(lanes: int, bands: int):
+    """The SSDO sampling kernel for `lanes` pixel lanes and one band count (the SH sums unroll at
+    compile time, which keeps the lane loop free of inner loops and in SIMD lanes on CPU)."""
+    nb = bands * bands
+    Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
+    Pattern = wp.types.matrix(shape=(7, lanes), dtype=wp.float32)
+    State = lane_state_type(lanes, MAP_FRAME_ROWS)
+
+    def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
+                            gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
+                            gb_prim: wp.array2d(dtype=wp.int32), face_albedo: wp.array(dtype=wp.vec3),
+                            pattern: wp.array2d(dtype=Pattern),
+                            light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
+                            out_radiance: wp.array2d(dtype=wp.vec3)):
+        r, group = wp.tid()
+        row = row0 + r
+        c0 = group * wp.static(lanes)
+        # the lanes' points and frames, filled here: a matrix passed to or returned from a function
+        # is copied, and the copies cost more than the loop below
+        st = State()
+        covered = int(0)
+        j = int(0)
+        while j < wp.static(lanes):
+            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
+            for k in range(MAP_FRAME_ROWS):
+                st[k, j] = v[k]
+            covered += wp.where(v[MD] > 0.0, 1, 0)
+            j += 1
+        n = wp.where(covered > 0, p.samples, 0)  # a group of background pixels skips the samples
+        q = pattern_row(p, row, c0)
+        lm = light[0]
+        occ = Lanes()
+        acc_r = Lanes()
+        acc_g = Lanes()
+        acc_b = Lanes()
+        i = int(0)
+        while i < n:
+            pt = pattern[q, i]
+            j = int(0)
+            while j < wp.static(lanes):  # across pixels: SIMD lanes on CPU
+                f = wp.mat33(st[MF, j], st[MF + 1, j], st[MF + 2, j], st[MF + 3, j], st[MF + 4, j],
+                             st[MF + 5, j], st[MF + 6, j], st[MF + 7, j], st[MF + 8, j])
+                h = mapped_occluded(p, planes, wp.vec4(st[MU, j], st[MU + 1, j], st[MU + 2, j], st[MU + 3, j]),
+                                    wp.vec4(st[MV, j], st[MV + 1, j], st[MV + 2, j], st[MV + 3, j]),
+                                    wp.vec4(st[MD, j], st[MD + 1, j], st[MD + 2, j], st[MD + 3, j]), st[MNEAR, j],
+                                    wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]))
+                c = pt[C, j]
+                occ[j] += c * h
+                y = sh_basis(f * wp.vec3(pt[DX, j], pt[DY, j], pt[DZ, j]), wp.static(bands))
+                co = c * (1.0 - h)  # open samples gather the light from their direction
+                for k in range(wp.static(nb)):
+                    acc_r[j] += co * y[k] * lm[k, 0]
+                    acc_g[j] += co * y[k] * lm[k, 1]
+                    acc_b[j] += co * y[k] * lm[k, 2]
+                j += 1
+            i += 1
+        j = int(0)
+        while j < wp.static(lanes):
+            col = c0 + j
+            if col < p.width:
+                shaded = st[MD, j] > 0.0
+                out_ao[row, col] = wp.where(shaded, wp.clamp(1.0 - occ[j], 0.0, 1.0), 0.0)
+                albedo = pixel_albedo(gb_prim[row, col], face_albedo)
+                e = wp.max(wp.vec3(acc_r[j], acc_g[j], acc_b[j]), wp.vec3(0.0))
+                out_radiance[row, col] = wp.where(shaded, wp.cw_mul(albedo, e), wp.vec3(0.0))
+            j += 1
+
+    module = lane_module(__name__, lanes, SIMD_OPTIONS)
+    return wp.Kernel(sample_direct_light, key=f"sample_direct_light_{lanes}_{bands}", module=wp.get_module(module))
+
+
+@functools.cache
+def samplers(lanes: int) -> dict:
+    """The kernels for `lanes` pixel lanes, keyed by band count, made on first use, all at once
+    (``sshao.samplers``)."""
+    return {bands: _make_sampler(lanes, bands) for bands in range(1, 5)}
+
+
+def ssdo(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
+    device = gbuffer.device
+    lanes = pixel_lanes(device)
+    params = derive_params(settings, frame, lanes)
+    pattern = cached_table(("ssdo",), settings, lanes, device, ssdo_rows)
+    res = OcclusionResult(ao=buffers.empty(gbuffer.shape, float, device), bands=settings.bands,
+                          radiance=buffers.empty(gbuffer.shape, wp.vec3, device))
+    t0 = time.perf_counter()
+    launch_rows(samplers(lanes)[settings.bands], gbuffer.shape,
+                [params, *lane_views(gbuffer), gbuffer.plane, gbuffer.prim_index, gbuffer.face_albedo,
+                 pattern, light_matrix(frame.light_sh, device), res.ao, res.radiance], device, lanes)
+    wp.synchronize_device(device)
+    res.timings["sample"] = time.perf_counter() - t0
+    return res

@@ -1,0 +1,212 @@
+"""Tiling over a thread pool.
+
+Warp's CPU backend runs one launch on one thread but releases the GIL while it runs, so launching
+independent tiles from a pool uses every core (DESIGN.md, habits). On CUDA one launch already fills
+the device, so there is a single tile.
+"""
+from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
+
+import warp as wp
+
+_CPU_FLAGS = getattr(wp.config, "cpu_compiler_flags", None) or "-march=native"  # Warp's own default
+
+# Module options of the kernels with sample loops, which run across pixel lanes (CPU_LANES): 16 lanes
+# of float32 fill one AVX-512 register, which clang uses only when asked (-mprefer-vector-width=512;
+# figure1 1280x720, 16 samples: SSAO kernel 17.5 -> 13.4 ms, SSSHO 23.8 -> 16.8 ms against 8 lanes in
+# 256-bit registers; on a CPU without AVX-512 a lane group takes two registers). -ffp-contract=fast
+# fuses Warp's one-operation-per-statement multiplies and adds into FMAs; interleave 1 keeps one
+# vector body (SSAO kernel 15.1 -> 14.0 ms). -mstackrealign -mstack-alignment=64 puts the lane
+# matrices kept on the stack at a fixed cache-line offset: without it a kernel's speed followed the
+# caller's stack depth (a one-line change in run_tiles moved the SSAO kernel 18 -> 16 ms, SSSHO not
+# at all). CUDA ignores these.
+SIMD_OPTIONS = {
+    "enable_backward": False,
+    "cpu_compiler_flags": (f"{_CPU_FLAGS} -ffp-contract=fast -mllvm -force-vector-interleave=1"
+                           " -mprefer-vector-width=512 -mstackrealign -mstack-alignment=64"),
+}
+# Arithmetic-bound per-pixel kernels without a sample loop: FMAs only (the blur: ~5%).
+FMA_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": f"{_CPU_FLAGS} -ffp-contract=fast"}
+
+wp.set_module_options({"enable_backward": False})
+
+_POOL: ThreadPoolExecutor | None = None
+_THREADS: int | None = None
+
+
+def quiet_warp() -> None:
+    """Silence Warp's banner and per-module load lines (config.log_level in Warp >= 1.19,
+    config.quiet before); warnings and errors still print."""
+    if hasattr(wp.config, "log_level") and hasattr(wp, "LOG_WARNING"):
+        wp.config.log_level = wp.LOG_WARNING
+    wp.config.quiet = True
+
+
+def cpu_threads() -> int:
+    """Worker count: WARP_SSHAO_THREADS if set, else the cores this process may use."""
+    if _THREADS is not None:
+        return _THREADS
+    env = os.environ.get("WARP_SSHAO_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def set_threads(n: int | None) -> None:
+    """Override the worker count (None: back to the default). Used by the benchmark."""
+    global _THREADS, _POOL
+    _THREADS = None if n is None else max(1, int(n))
+    if _POOL is not None:
+        _POOL.shutdown(wait=True)
+        _POOL = None
+
+
+def tile_count(device) -> int:
+    return cpu_threads() if wp.get_device(device).is_cpu else 1
+
+
+def split(n: int, parts: int) -> list[tuple[int, int]]:
+    """Split range(n) into at most `parts` contiguous, non-empty [begin, end) pieces."""
+    parts = max(1, min(parts, n))
+    bounds = [n * k // parts for k in range(parts + 1)]
+    return [(bounds[k], bounds[k + 1]) for k in range(parts) if bounds[k + 1] > bounds[k]]
+
+
+def run_tiles(fn: Callable[[int, int, int], None], n: int, device, per_thread: int = 1,
+              max_tiles: int | None = None) -> None:
+    """Call fn(tile_index, begin, end) for each tile of range(n), concurrently on CPU.
+    `per_thread` > 1 cuts more tiles than workers so that uneven tiles (sky rows next to dense
+    geometry) balance over the pool (``guided_split``); tile_index then exceeds the worker count.
+    `max_tiles` caps the count for small work (one tile runs in the calling thread, with no
+    hand-off). The workers pull the tiles (``run_items``): one hand-off to the pool per worker, not
+    per tile (a hand-off costs ~60 us here, a launch ~15 us)."""
+    workers = tile_count(device)
+    parts = workers * (per_thread if wp.get_device(device).is_cpu else 1)
+    if max_tiles is not None and max_tiles < parts:
+        # the tile budget: a whole number per worker where there are enough for each
+        parts = max(1, max_tiles - max_tiles % workers if max_tiles >= workers else max_tiles)
+    if parts <= workers:
+        tiles = split(n, parts)
+    else:
+        smallest = -(-n // (4 * parts))
+        if max_tiles is not None:
+            smallest = max(smallest, -(-n // max_tiles))
+        tiles = guided_split(n, workers, smallest)
+    if len(tiles) <= 1:
+        for k, (b, e) in enumerate(tiles):
+            fn(k, b, e)
+        return
+    run_items(lambda item: fn(item[0], *item[1]), list(enumerate(tiles)))
+
+
+def guided_split(n: int, workers: int, smallest: int) -> list[tuple[int, int]]:
+    """Split range(n) into contiguous tiles of decreasing size (guided self-scheduling): each takes
+    1/(2 workers) of what is left, but at least `smallest` (a remainder under half of that joins the
+    tile before it). Pulled in order, the large tiles keep the launches few and the small last ones
+    let the workers finish together. Figure1 1280x720 SSSHO frames on two workers, idle worker time
+    per frame over all stages and the part of it spent waiting for the other worker's last tile,
+    medians of 30 frames, two runs: 16 equal row tiles 7.4 / 3.3 and 7.8 / 4.4 ms; these tiles (13,
+    from 180 rows down to 12) 5.2 / 1.9 and 5.5 / 2.2 ms. At most ceil(n / smallest) tiles."""
+    tiles: list[tuple[int, int]] = []
+    b = 0
+    while b < n:
+        e = min(n, b + max(smallest, -(-(n - b) // (2 * workers))))
+        if tiles and e - b < smallest / 2:
+            tiles[-1] = (tiles[-1][0], e)
+        else:
+            tiles.append((b, e))
+        b = e
+    return tiles
+
+
+def run_items(fn: Callable[[object], None], items: list) -> None:
+    """Call fn(item) for each item on the pool's workers, each worker pulling the next item until none
+    is left. The calling thread only waits, so Ctrl-C reaches it at once; an exception anywhere stops
+    the workers after their current item and reaches the caller."""
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=cpu_threads(), thread_name_prefix="warp_sshao")
+    todo = iter(items)
+    lock = threading.Lock()
+    stop = threading.Event()
+    missing = object()
+
+    def drain() -> None:
+        while not stop.is_set():
+            with lock:
+                item = next(todo, missing)
+            if item is missing:
+                return
+            try:
+                fn(item)
+            except BaseException:
+                stop.set()
+                raise
+
+    futures = [_POOL.submit(drain) for _ in range(min(cpu_threads(), len(items)))]
+    try:
+        for f in futures:
+            f.result()
+    except BaseException:
+        stop.set()
+        raise
+
+
+# Row tiles per worker for per-pixel kernels, as equal tiles: the shrinking tiles (``guided_split``)
+# go down to a quarter of one. Enough to balance uneven rows, few enough that the per-launch cost
+# (~20 us) stays negligible.
+ROW_TILES_PER_THREAD = 8
+# Pixels a row tile carries at least, so that on small images its launch (~15 us of Python holding the
+# GIL) and the hand-off stay small against its run; an image under this size runs as one launch.
+MIN_TILE_PIXELS = 1 << 14
+
+_LOADED: set[tuple[str, str]] = set()
+
+
+def ensure_loaded(module_name: str, device) -> None:
+    """Compile/load a Warp module once before its kernels are launched from several threads."""
+    dev = wp.get_device(device)
+    key = (module_name, str(dev))
+    if key not in _LOADED:
+        wp.load_module(module_name, device=dev)
+        _LOADED.add(key)
+
+
+# Pixels per kernel thread of the sample-loop kernels on CPU ("pixel lanes", occlusion.common): one
+# AVX-512 register of float32 (figure1 1280x720, 16 samples, against the sample loops in 8 SIMD lanes
+# of session 2: SSAO kernel 31 -> 13.4 ms, SSSHO 48 -> 16.8 ms; 32 lanes: 15.2 and 24.7 ms). On CUDA a
+# thread shades one pixel.
+CPU_LANES = 16
+
+
+def pixel_lanes(device) -> int:
+    return CPU_LANES if wp.get_device(device).is_cpu else 1
+
+
+def lane_module(name: str, lanes: int, options: dict) -> str:
+    """The Warp module of module `name`'s kernels built for `lanes` pixel lanes, with `options`: one
+    module per lane count, so that a device compiles only the variant it runs."""
+    module = f"{name}.lanes{lanes}"
+    wp.set_module_options(options, module=module)
+    return module
+
+
+def launch_rows(kernel, shape: tuple[int, int], inputs: list, device, lanes: int = 1) -> None:
+    """Launch a 2D per-pixel kernel whose first argument is `row0`, one tile of rows per worker.
+    Kernels index their full-size outputs with ``row0 + row`` (``row, col = wp.tid()``); with `lanes`
+    > 1 each thread shades `lanes` consecutive pixels from column ``col * lanes``."""
+    height, width = shape
+    ensure_loaded(kernel.module.name, device)
+
+    def work(_k: int, r0: int, r1: int) -> None:
+        wp.launch(kernel, dim=(r1 - r0, -(-width // lanes)), inputs=[r0, *inputs], device=device)
+
+    run_tiles(work, height, device, per_thread=ROW_TILES_PER_THREAD, max_tiles=height * width // MIN_TILE_PIXELS)
+

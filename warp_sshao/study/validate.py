@@ -1,0 +1,277 @@
+"""``warp-sshao validate``: every screen-space method against the ray-traced truth, with its cost.
+
+For each scene and camera one ground-truth trace (``gt`` at 4 bands: the SH projections of lower band
+counts are its leading coefficients) and one ``reference`` trace (lights not band-limited) are made
+and reused by every row. Each row is one (scene, method, samples, bands, filter) render; its shaded
+image is compared with the truth shaded with the same bands (the screen-space error), and the truth
+itself with the reference (the band-limiting error). Writes results.csv, report.md, plots and image
+grids, and optionally the README's results section.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+FILTERS = {
+    "on": dict(deinterleave=True, lowpass_sigma_deg=None),
+    "off": dict(deinterleave=False, lowpass_sigma_deg=0.0),
+    "blur": dict(deinterleave=True, lowpass_sigma_deg=0.0),
+    "lowpass": dict(deinterleave=False, lowpass_sigma_deg=None),
+}
+README_BEGIN = "<!-- validate:begin -->"
+README_END = "<!-- validate:end -->"
+
+
+def trace_truth(scene, cam, gt_rays: int, device, progress: bool) -> dict:
+    """One gt (4 bands) and one reference trace for this scene and camera, reused by every row."""
+    import numpy as np
+
+    from ..render.pipeline import camera_light_sh, render
+    from ..render.raster import upload_scene
+    from ..settings import Settings
+
+    ds = upload_scene(*scene.flatten(), device=device)
+    s = Settings(method="gt", bands=4, gt_rays=gt_rays)
+    gt = render(scene, s, cam, device=device, dscene=ds, progress=progress)
+    ref = render(scene, s.with_(method="reference"), cam, device=device, dscene=ds, progress=progress)
+    g = gt.gbuffer.numpy()
+    sht = gt.occlusion.shT.numpy().astype(np.float64)
+    light4 = camera_light_sh(scene.lighting, cam, 4)
+    gt_rgb = {}
+    for b in (1, 2, 3, 4):
+        nb = b * b
+        e = np.maximum(sht[..., :nb] @ light4[:nb], 0.0)  # albedo * shT . L with b bands
+        gt_rgb[b] = (g["albedo"] * e).astype(np.float32)
+    return {"dscene": ds, "mask": g["coverage"] > 0, "ao": gt.occlusion.ao.numpy(), "sht": sht,
+            "gt_rgb": gt_rgb, "ref_rgb": ref.rgb.numpy(), "radius": gt.radius}
+
+
+def evaluate_row(scene, cam, settings, truth, device, repeat: int):
+    import numpy as np
+
+    from .metrics import compare
+    from ..render.pipeline import render
+
+    times = []
+    res = None
+    for k in range(repeat + 1):  # the first run compiles kernels and fills caches
+        res = render(scene, settings, cam, device=device, dscene=truth["dscene"])
+        if k:
+            times.append(res.timings)
+    occ = res.occlusion
+    sht = occ.shT.numpy() if occ.shT is not None else None
+    m = compare(occ.ao.numpy(), truth["ao"], res.rgb.numpy(), truth["gt_rgb"][settings.bands], truth["mask"],
+                sht, truth["sht"], settings.bands)
+    ref = compare(occ.ao.numpy(), truth["ao"], res.rgb.numpy(), truth["ref_rgb"], truth["mask"])
+    m["ref_rgb_rmse"] = ref["rgb_rmse"]
+    for stage in ("sample", "filter", "shade"):
+        m[f"{stage}_ms"] = float(np.median([t[stage] for t in times])) * 1e3
+    m["frame_ms"] = float(np.median([sum(t.values()) - t.get("upload", 0.0) for t in times])) * 1e3
+    return m, res
+
+
+def band_limit_row(truth, bands: int) -> dict:
+    from .metrics import image_metrics
+
+    m = image_metrics(truth["gt_rgb"][bands], truth["ref_rgb"], truth["mask"])
+    return {"ao_rmse": 0.0, "ao_psnr": float("inf"), "sht_rel_l2": 0.0, "rgb_rmse": m["rgb_rmse"],
+            "rgb_psnr": m["rgb_psnr"], "ssim": m["ssim"], "flip": m["flip"], "ref_rgb_rmse": m["rgb_rmse"],
+            "sample_ms": float("nan"), "filter_ms": float("nan"), "shade_ms": float("nan"), "frame_ms": float("nan")}
+
+
+COLUMNS = ["scene", "method", "samples", "bands", "filter", "distances", "range_check", "ao_rmse", "ao_psnr",
+           "sht_rel_l2", "rgb_rmse", "rgb_psnr", "ssim", "flip", "ref_rgb_rmse", "sample_ms", "filter_ms",
+           "shade_ms", "frame_ms"]
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    from ..io import atomic_output
+
+    with atomic_output(path) as tmp:
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=COLUMNS)
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: (f"{r[k]:.6g}" if isinstance(r[k], float) else r[k]) for k in COLUMNS})
+
+
+def _find(rows, **kw):
+    return [r for r in rows if all(r.get(k) == v for k, v in kw.items())]
+
+
+def evaluate_claims(rows: list[dict]) -> list[dict]:
+    """The seed's claims as measured rows (each with the figures that decide it)."""
+    import numpy as np
+
+    from ..settings import Settings
+
+    d = Settings().distances
+    base = dict(filter="on", distances=d, range_check=True)
+    claims = []
+    cost = []
+    for r in _find(rows, method="sshao", **base):
+        a = _find(rows, method="ssao", scene=r["scene"], samples=r["samples"], bands=r["bands"], **base)
+        if a:
+            cost.append(r["sample_ms"] / a[0]["sample_ms"])
+    if cost:
+        claims.append({"claim": "SSSHO's sampling cost within 1.5x of SSAO's at equal samples",
+                       "measured": f"median ratio {np.median(cost):.2f} (max {np.max(cost):.2f}) over {len(cost)} rows",
+                       "holds": bool(np.median(cost) <= 1.5)})
+    pairs = []
+    for r in _find(rows, method="sshao", scene="figure1", bands=3, **base):
+        a = _find(rows, method="ssao", scene="figure1", samples=r["samples"], bands=3, **base)
+        if a:
+            pairs.append((r["samples"], r["rgb_rmse"], a[0]["rgb_rmse"]))
+    if pairs:
+        claims.append({"claim": "SSSHO's shaded error below SSAO+SH lighting's on figure1 (3 bands)",
+                       "measured": "; ".join(f"N={n}: {x:.4f} vs {y:.4f}" for n, x, y in pairs),
+                       "holds": all(x < y for _, x, y in pairs)})
+    for with_, without, what in (("lowpass", "off", "alone lowers the shaded error of noisy (unblurred)"),
+                                 ("on", "blur", "after the blur lowers the shaded error of")):
+        low = []
+        for r in _find(rows, method="sshao", samples=4, filter=with_, distances=d, range_check=True):
+            o = _find(rows, method="sshao", samples=4, filter=without, scene=r["scene"], bands=r["bands"],
+                      distances=d, range_check=True)
+            if o and r["bands"] > 1:
+                low.append((r["scene"], r["bands"], r["rgb_rmse"], o[0]["rgb_rmse"]))
+        if low:
+            claims.append({"claim": f"the SH low-pass {what} 4-sample renders",
+                           "measured": "; ".join(f"{s} L={b}: {x:.4f} vs {y:.4f} without" for s, b, x, y in low),
+                           "holds": all(x < y for *_, x, y in low)})
+    filt = []
+    for r in _find(rows, method="sshao", samples=4, filter="on", distances=d, range_check=True):
+        o = _find(rows, method="sshao", samples=4, filter="off", scene=r["scene"], bands=r["bands"], distances=d,
+                  range_check=True)
+        if o:
+            filt.append((r["scene"], r["bands"], r["rgb_rmse"], o[0]["rgb_rmse"]))
+    if filt:
+        claims.append({"claim": "both filters (blur + SH low-pass) lower the shaded error of 4-sample renders",
+                       "measured": "; ".join(f"{s} L={b}: {x:.4f} vs {y:.4f} unfiltered" for s, b, x, y in filt),
+                       "holds": all(x < y for *_, x, y in filt)})
+    one = []
+    for r in _find(rows, method="sshao", bands=1, **base):
+        a = _find(rows, method="ssao", scene=r["scene"], samples=r["samples"], bands=1, **base)
+        if a:
+            one.append(abs(r["ao_rmse"] - a[0]["ao_rmse"]) + abs(r["rgb_rmse"] - a[0]["rgb_rmse"]))
+    if one:
+        claims.append({"claim": "with one band SSSHO equals AO (SSAO's ao and shading)",
+                       "measured": f"max |difference| of ao RMSE + image RMSE {max(one):.2e} over {len(one)} rows",
+                       "holds": bool(max(one) < 1e-4)})
+    return claims
+
+
+def make_plots(rows: list[dict], out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..io import atomic_output
+    from ..settings import Settings
+
+    d = Settings().distances
+    names = []
+    for scene in sorted({r["scene"] for r in rows}):
+        fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+        for m, style in (("ssao", "o-"), ("ssdo", "s-"), ("sshao", "^-")):
+            for f, alpha in (("on", 1.0), ("off", 0.4)):
+                sel = sorted(_find(rows, scene=scene, method=m, bands=3, filter=f, distances=d, range_check=True),
+                             key=lambda r: r["samples"])
+                if sel:
+                    ax[0].plot([r["sample_ms"] + r["filter_ms"] for r in sel], [r["rgb_rmse"] for r in sel], style,
+                               alpha=alpha, label=f"{m} filter {f}")
+                    ax[1].plot([r["samples"] for r in sel], [r["ao_rmse"] for r in sel], style, alpha=alpha,
+                               label=f"{m} filter {f}")
+        ax[0].set_xlabel("sample + filter time (ms)")
+        ax[0].set_ylabel("shaded RMSE vs truth (3 bands)")
+        ax[1].set_xlabel("samples per pixel")
+        ax[1].set_ylabel("ao RMSE vs truth")
+        ax[1].set_xscale("log", base=2)
+        for a in ax:
+            a.grid(alpha=0.3)
+        ax[0].legend(fontsize=7)
+        fig.suptitle(f"{scene}: error versus cost")
+        fig.tight_layout()
+        name = f"error_cost_{scene}.png"
+        with atomic_output(out / name) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+        plt.close(fig)
+        names.append(name)
+    return names
+
+
+def write_grid(path: Path, grid: dict, truth: dict) -> str:
+    import numpy as np
+
+    from ..io import label_image, to_display, write_png
+
+    ref = truth["gt_rgb"][3]
+    panels, errs = [], []
+    scale = float(np.percentile(ref[truth["mask"]], 99)) if truth["mask"].any() else 1.0
+    for name, img in grid.items():
+        panels.append(label_image(to_display(img), name))
+        err = np.abs(img - ref).sum(axis=-1) / max(3 * 0.1 * scale, 1e-9)
+        heat = np.stack([np.clip(err, 0, 1), np.clip(err - 1, 0, 1) * 0.5, np.zeros_like(err)], -1)
+        errs.append(label_image((heat * 255).astype(np.uint8), f"|{name} - gt|"))
+    h, w = panels[0].shape[:2]
+    gap = np.full((h, 3, 3), 255, np.uint8)
+    top = np.concatenate(sum(([p, gap] for p in panels), [])[:-1], axis=1)
+    bottom = np.concatenate(sum(([p, gap] for p in errs), [])[:-1], axis=1)
+    write_png(path, np.concatenate([top, np.full((3, top.shape[1], 3), 255, np.uint8), bottom], axis=0))
+    return path.name
+
+
+def _table(rows: list[dict], cols: list[str]) -> str:
+    def fmt(v):
+        if isinstance(v, float):
+            return "inf" if math.isinf(v) else "-" if math.isnan(v) else f"{v:.4g}"
+        return str(v)
+
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(r[c]).replace("|", "\\|") for c in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def summary_rows(rows: list[dict]) -> list[dict]:
+    from ..settings import Settings
+
+    d = Settings().distances
+    return [r for r in rows if r["method"].startswith("gt") or
+            (r["bands"] == 3 and r["distances"] == d and r["range_check"] is True and r["samples"] in (4, 16)
+             and r["filter"] in ("on", "off"))]
+
+
+def make_report(rows, claims, plots, images, width, height, gt_rays, device) -> str:
+    parts = [f"# Validation report\n\n{width}x{height}, truth: {gt_rays} stratified rays per pixel, device {device}. "
+             "Shaded errors compare with the truth shaded with the same bands; `ref_rgb_rmse` with the reference "
+             "(not band-limited); rows `gtL` give the band-limiting error alone.\n",
+             "## Claims\n", _table(claims, ["claim", "measured", "holds"]), "\n## Summary (3 bands)\n",
+             _table(summary_rows(rows), COLUMNS), "\n## Plots\n"]
+    parts += [f"![{p}]({p})\n" for p in plots]
+    parts.append("\n## Images (16 samples, 3 bands, filters on; bottom row: error against the truth)\n")
+    parts += [f"![{p}]({p})\n" for p in images.values()]
+    parts += ["\n## All rows\n", _table(rows, COLUMNS), "\n"]
+    return "\n".join(parts)
+
+
+def summary_markdown(rows, claims, width, height, gt_rays, out: Path) -> str:
+    cols = ["scene", "method", "samples", "filter", "ao_rmse", "sht_rel_l2", "rgb_rmse", "ssim", "flip", "sample_ms"]
+    return "\n".join([
+        f"Produced by `warp-sshao validate {' '.join(sorted({r['scene'] for r in rows}))} --out {out} --readme README.md` "
+        f"({width}x{height}, truth {gt_rays} rays per pixel, 3 bands; full tables in `{out}/report.md`).\n",
+        _table(claims, ["claim", "measured", "holds"]), "", _table(summary_rows(rows), cols)])
+
+
+def update_readme(path: Path, body: str, begin: str = README_BEGIN, end: str = README_END) -> None:
+    """Replace the text between the `begin` and `end` markers of `path` with `body`."""
+    from ..errors import InputError
+    from ..io import atomic_output
+
+    text = path.read_text() if path.exists() else ""
+    if begin not in text or end not in text:
+        raise InputError(f"--readme '{path}': markers {begin} ... {end} not found")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    with atomic_output(path) as tmp:
+        Path(tmp).write_text(f"{head}{begin}\n{body}\n{end}{tail}")

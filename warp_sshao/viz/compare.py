@@ -1,0 +1,58 @@
+"""``render --compare``: several methods side by side with labels and a close-up, like the seed's
+Figure 1 (basic SSAO, the proposed method, a side-by-side close-up)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..io import label_image, to_display, write_png
+
+LABELS = {"ssao": "SSAO + SH light", "sshao": "SSSHO (proposed)", "ssdo": "SSDO", "gt": "ray-traced SH truth",
+          "reference": "ray-traced reference"}
+
+
+def closeup_window(ao: np.ndarray, coverage: np.ndarray, frac: float = 1 / 3) -> tuple[int, int, int, int]:
+    """(row0, row1, col0, col1) of a window around the most occluded covered region."""
+    h, w = ao.shape
+    wh, ww = max(4, int(h * frac)), max(4, int(w * frac))
+    darkness = np.where(coverage > 0, 1.0 - ao, 0.0)
+    c = np.cumsum(np.cumsum(np.pad(darkness, ((1, 0), (1, 0))), 0), 1)
+    sums = c[wh:, ww:] - c[:-wh, ww:] - c[wh:, :-ww] + c[:-wh, :-ww]
+    r, q = np.unravel_index(np.argmax(sums), sums.shape)
+    return int(r), int(r + wh), int(q), int(q + ww)
+
+
+def render_comparison(scene, camera, settings, methods, device, out, progress=True) -> dict:
+    from tqdm import tqdm
+
+    from ..render.pipeline import render
+
+    results, timings = {}, {}
+    for m in tqdm(methods, desc="methods", disable=not progress, leave=False):
+        t0 = time.perf_counter()
+        results[m] = render(scene, settings.with_(method=m), camera, device=device, progress=progress, want_sh=False)
+        timings[m] = time.perf_counter() - t0
+    panels = [label_image(to_display(r.display_image()), LABELS.get(m, m)) for m, r in results.items()]
+    first = results[methods[0]]
+    r0, r1, c0, c1 = closeup_window(first.occlusion.ao.numpy(), first.gbuffer.coverage.numpy())
+    pair = methods[:2] if len(methods) > 1 else methods
+    crops = [to_display(results[m].display_image())[r0:r1, c0:c1] for m in pair]
+    crop = np.concatenate(crops, axis=1)
+    h = camera.height
+    scale = max(1, h // crop.shape[0])
+    crop = np.repeat(np.repeat(crop, scale, 0), scale, 1)[:h]
+    pad = np.zeros((h, crop.shape[1], 3), np.uint8)
+    pad[: crop.shape[0]] = crop
+    panels.append(label_image(pad, "close-up: " + " | ".join(pair)))
+    # mark the close-up window on the first panel
+    frame = panels[0].copy()
+    frame[r0, c0:c1] = frame[r1 - 1, c0:c1] = (255, 64, 64)
+    frame[r0:r1, c0] = frame[r0:r1, c1 - 1] = (255, 64, 64)
+    panels[0] = frame
+    gap = np.full((h, 4, 3), 255, np.uint8)
+    row = panels[0]
+    for p in panels[1:]:
+        row = np.concatenate([row, gap, p], axis=1)
+    write_png(out, row)
+    return timings
