@@ -1,14 +1,12 @@
 import os
 import sys
 
-import pytest
-
 sys.path.insert(0, os.path.dirname(__file__))
 os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
 
 
-@pytest.fixture(scope="session", autouse=True)
-def _warp_quiet():
+def pytest_configure(config):
+    """Warp quiet and initialised once, before any test runs."""
     import warp as wp
 
     from warp_sshao.runtime.parallel import quiet_warp

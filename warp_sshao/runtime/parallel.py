@@ -1,7 +1,7 @@
 """Tiling over a thread pool.
 
 Warp's CPU backend runs one launch on one thread but releases the GIL while it runs, so launching
-independent tiles from a pool uses every core (DESIGN.md, habits). On CUDA one launch already fills
+independent tiles from a pool uses every core. On CUDA one launch already fills
 the device, so there is a single tile.
 """
 from __future__ import annotations
@@ -180,8 +180,8 @@ def ensure_loaded(module_name: str, device) -> None:
 
 
 # Pixels per kernel thread of the sample-loop kernels on CPU ("pixel lanes", occlusion.common): one
-# AVX-512 register of float32 (figure1 1280x720, 16 samples, against the sample loops in 8 SIMD lanes
-# of session 2: SSAO kernel 31 -> 13.4 ms, SSSHO 48 -> 16.8 ms; 32 lanes: 15.2 and 24.7 ms). On CUDA a
+# AVX-512 register of float32 (figure1 1280x720, 16 samples, against SIMD across 8 samples of one
+# pixel: SSAO kernel 31 -> 13.4 ms, SSSHO 48 -> 16.8 ms; 32 lanes: 15.2 and 24.7 ms). On CUDA a
 # thread shades one pixel.
 CPU_LANES = 16
 
