@@ -11,15 +11,23 @@ from dataclasses import dataclass, fields, replace
 from .errors import InputError
 
 DISTANCES = ("volume", "sphere")
-METHODS = ("gbuffer", "ssao", "sshao", "ssdo", "gt", "reference")
+VISIBILITIES = ("points", "horizon", "bitmask")
+METHODS = ("gbuffer", "ssao", "sshao", "ssdo", "gtao", "vbao", "gt", "reference")
 MAX_RADIUS = 1e30  # finite radii stay far inside float32
 
 
 @dataclass(frozen=True)
 class Settings:
     method: str = "sshao"
-    """Which image to make: gbuffer, ssao, sshao (the paper), ssdo, gt (ray-traced SH truth) or
-    reference (ray-traced, lighting not band-limited)."""
+    """Which image to make: gbuffer, ssao, sshao (the paper), ssdo, gtao (horizon-based AO), vbao
+    (visibility-bitmask AO), gt (ray-traced SH truth) or reference (ray-traced, lighting not
+    band-limited)."""
+    visibility: str = "points"
+    """SSSHO's visibility estimate: "points" (the paper: N point samples in the hemisphere's volume,
+    occluded where the G-buffer is closer), "horizon" (per slice, everything below the highest sample
+    is occluded, GTAO's) or "bitmask" (32 sectors per slice set between each sample's front and back,
+    the visibility bitmask's); the visible arcs are projected into shV and shT exactly. Cost: points
+    ~N depth fetches; horizon and bitmask 2 x slices x steps fetches."""
     samples: int = 16
     """Screen-space samples per pixel, N >= 1 (1..4096). Cost: linear in N for ssao/sshao/ssdo."""
     bands: int = 3
@@ -53,6 +61,20 @@ class Settings:
     (figure1, corner, spheres; 4 and 16 samples; 2-4 bands; blur on): shaded RMSE relative to no
     low-pass, mean (worst) 4 deg 0.990 (1.007), 8 deg 0.988 (1.122), 12 deg 1.059 (1.532), 18 deg
     1.379 (2.904). Cost: none (folded into the blur's last pass or the lighting vector)."""
+    slices: int = 2
+    """Slices per pixel of gtao, vbao and sshao with horizon or bitmask visibility, 1..64; the 4x4
+    interleave rotates them per pixel (16 x slices directions per block). Cost: linear."""
+    steps: int = 4
+    """Depth fetches per slice and side (gtao, vbao, horizon/bitmask sshao), 1..256, spread out to the
+    screen extent of R (denser near the pixel, XeGTAO's power 2). Cost: linear."""
+    thickness: float | str = "0.5R"
+    """Occluder thickness of the bitmask (vbao, sshao --visibility bitmask): a sample occludes the
+    sectors between its surface point and that point pushed back by this much along its camera ray.
+    World units (> 0), or a multiple of R written "<k>R" (e.g. "0.5R"). Cost: 0."""
+    falloff: float = 0.0
+    """Horizon falloff (gtao, sshao --visibility horizon) as a fraction of R, 0..1: samples farther than
+    (1 - falloff) R raise the horizon less, to nothing at R (XeGTAO's falloff, its default 0.615);
+    0 is the hard cut at R that the ray-traced truth uses. Cost: 0."""
     gt_rays: int = 256
     """Rays per pixel of the ray-traced truth (1..65536), stratified. Cost: linear."""
 
@@ -85,6 +107,18 @@ def validate(s: Settings) -> None:
     _int(s, "bands", 1, 4)
     _int(s, "seed", 0, 2**31 - 1)
     _int(s, "gt_rays", 1, 65536)
+    _int(s, "slices", 1, 64)
+    _int(s, "steps", 1, 256)
+    if s.visibility not in VISIBILITIES:
+        raise InputError(f"setting 'visibility': expected one of {', '.join(VISIBILITIES)}, got {s.visibility!r}")
+    object.__setattr__(s, "thickness", _thickness(s.thickness))
+    try:
+        fo = float(s.falloff)
+    except (TypeError, ValueError):
+        fo = float("nan")
+    if not 0.0 <= fo <= 1.0:
+        raise InputError(f"setting 'falloff': expected a fraction of R in [0, 1], got {s.falloff!r}")
+    object.__setattr__(s, "falloff", fo)
     if s.radius is not None:
         try:
             r = float(s.radius)
@@ -107,6 +141,29 @@ def validate(s: Settings) -> None:
     if not 0.0 <= sig <= 90.0:
         raise InputError(f"setting 'lowpass_sigma_deg': expected degrees in [0, 90], got {s.lowpass_sigma_deg!r}")
     object.__setattr__(s, "lowpass_sigma_deg", sig)
+
+
+def _thickness(v) -> float | str:
+    """A thickness in world units (a finite number > 0) or a multiple of R ("<k>R", k > 0), normalised."""
+    text = v.strip() if isinstance(v, str) else None
+    try:
+        if text is not None and text[-1:] in ("R", "r"):
+            k = float(text[:-1])
+            if math.isfinite(k) and k > 0.0:
+                return f"{k:g}R"
+        elif not isinstance(v, bool):
+            t = float(v)
+            if math.isfinite(t) and 0.0 < t <= MAX_RADIUS:
+                return t
+    except (TypeError, ValueError):
+        pass
+    raise InputError(f"setting 'thickness': expected world units > 0 or a multiple of R such as '0.5R', got {v!r}")
+
+
+def thickness_world(settings: Settings, radius: float) -> float:
+    """The bitmask's thickness in world units for occlusion radius `radius`."""
+    t = settings.thickness
+    return float(t[:-1]) * radius if isinstance(t, str) else float(t)
 
 
 def settings_from_dict(d: dict, source: str, base: Settings | None = None) -> Settings:

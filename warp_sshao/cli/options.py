@@ -51,7 +51,8 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
     d = Settings()
     if method_default is not None:
         p.add_argument("--method", choices=METHODS, default=None,
-                       help=f"gbuffer | ssao | sshao (the paper) | ssdo | gt (ray-traced SH truth) | reference "
+                       help=f"gbuffer | ssao | sshao (the paper) | ssdo | gtao (horizon AO) | vbao (visibility-bitmask "
+                            f"AO) | gt (ray-traced SH truth) | reference "
                             f"(ray-traced, not band-limited) (default: the scene's, else {method_default})")
     p.add_argument("--samples", type=int, help=f"screen-space samples per pixel N, 1..4096 (default {d.samples}); cost ~N")
     p.add_argument("--bands", type=int, help=f"SH bands L, 1..4 (default {d.bands}); 1 = plain AO")
@@ -72,12 +73,22 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
                    help=f"SH Gaussian low-pass std. dev. in degrees, 0..90, 0 = off (default {d.lowpass_sigma_deg})")
     p.add_argument("--gt-rays", dest="gt_rays", type=int,
                    help=f"rays per pixel of the ray-traced truth, 1..65536 (default {d.gt_rays})")
+    p.add_argument("--visibility", choices=("points", "horizon", "bitmask"),
+                   help=f"SSSHO's visibility: point samples (the paper), per-slice horizons or a 32-sector bitmask "
+                        f"per slice (default {d.visibility})")
+    p.add_argument("--slices", type=int, help=f"slices per pixel of gtao, vbao, horizon/bitmask sshao, 1..64 "
+                                              f"(default {d.slices}); cost ~slices x steps")
+    p.add_argument("--steps", type=int, help=f"depth fetches per slice and side, 1..256 (default {d.steps})")
+    p.add_argument("--thickness", help=f"bitmask occluder thickness: world units, or a multiple of R as '0.5R' "
+                                       f"(default {d.thickness})")
+    p.add_argument("--falloff", type=float, help=f"horizon falloff over the outer fraction of R, 0..1, 0 = hard cut "
+                                                 f"(default {d.falloff})")
 
 
 def settings_from_args(args, base: Settings) -> Settings:
     changes = {}
     for name in ("method", "samples", "bands", "radius", "seed", "distances", "range_check", "interleave", "deinterleave",
-                 "lowpass_sigma_deg", "gt_rays"):
+                 "lowpass_sigma_deg", "gt_rays", "visibility", "slices", "steps", "thickness", "falloff"):
         v = getattr(args, name, None)
         if v is not None:
             changes[name] = v

@@ -149,7 +149,8 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
         return result
 
     t0 = time.perf_counter()
-    screen_space = settings.method in ("ssao", "sshao", "ssdo")
+    screen_space = settings.method in ("ssao", "sshao", "ssdo", "gtao", "vbao")
+    ao_only = settings.method in ("ssao", "gtao", "vbao")  # shaded ao x unshadowed SH irradiance
     nb = settings.bands * settings.bands
     lowpass = screen_space and settings.method == "sshao" and settings.lowpass_sigma_deg > 0.0
     g_l = lowpass_vector(settings.bands, math.radians(settings.lowpass_sigma_deg)) if lowpass else None
@@ -169,12 +170,14 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     t0 = time.perf_counter()
     # SSAO's and the fused SSSHO frame's second blur pass shades too (deinterleave_shade_ao,
     # deinterleave_shade): their "shade" time is then 0
-    shaded = screen_space and settings.deinterleave and (occ.lit is not None or settings.method == "ssao")
+    shaded = screen_space and settings.deinterleave and (occ.lit is not None or ao_only)
     if shaded and occ.lit is not None:
         result.rgb, occ.ao = deinterleave_shade(occ.lit, g, radius)
         occ.lit = None
     elif shaded:
         result.rgb, occ.ao = deinterleave_shade_ao(occ.ao, g, radius, irradiance_quadric(light_sh, settings.bands))
+        if occ.shV is not None:  # GTAO's and VBAO's bent normal
+            occ.shV = deinterleave(occ.shV, g, radius)
     elif screen_space and settings.deinterleave:
         if occ.shT is not None:  # ao follows from the filtered shT (band 0) when shading
             occ.shT = deinterleave(occ.shT, g, radius, g_l)

@@ -27,7 +27,7 @@ import warp as wp
 from ...scene.camera import Camera
 from ...sampling import PATTERN_SETS, interleaved_pattern, tangent_frame
 from ...settings import Settings
-from ...sh import vec16
+from ...sh import monomial_matrix_np, vec16
 
 wp.set_module_options({"enable_backward": False})  # funcs and structs only: they compile into the callers' modules
 
@@ -324,3 +324,9 @@ def mapped_occluded(p: OcclusionParams, planes: wp.array2d(dtype=float), u: wp.v
 
 
 K0_INV = wp.constant(1.0 / (0.5 * math.sqrt(1.0 / math.pi)))  # 1 / Y0: ao = shT_0 / Y0
+
+
+def fused_light_matrix(light_sh: np.ndarray, bands: int) -> np.ndarray:
+    """(bands^2, 3) B with shT . L = sum_j m_j B_j for the monomial sums m of shT
+    (``sh.rotated_monomials``): the constants of ``sh_from_monomials`` folded into the lighting."""
+    return monomial_matrix_np(bands).T @ np.asarray(light_sh, np.float64)[: bands * bands]

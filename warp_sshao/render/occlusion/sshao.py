@@ -32,10 +32,11 @@ import warp as wp
 from ...runtime import buffers
 from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ..raster import GBuffer
+from .horizon import slice_occlusion
 from ...settings import Settings
-from ...sh import monomial_matrix_np, rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
+from ...sh import rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
 from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix,
+                     cached_table, derive_params, fused_light_matrix, lane_column, lane_state_type, lane_views, light_matrix,
                      mapped_occluded, pattern_row, pattern_table, sample_rows)
 
 OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of the SSSHO pattern table; MOMENTS: first moment row
@@ -222,17 +223,14 @@ def samplers(lanes: int) -> dict:
             for bands in range(1, 5) for want_shv, fused in ((False, False), (True, False), (False, True))}
 
 
-def fused_light_matrix(light_sh: np.ndarray, bands: int) -> np.ndarray:
-    """(bands^2, 3) B with shT . L = sum_j m_j B_j for the monomial sums m of shT
-    (``sh.rotated_monomials``): the constants of ``sh_from_monomials`` folded into the lighting."""
-    return monomial_matrix_np(bands).T @ np.asarray(light_sh, np.float64)[: bands * bands]
-
-
 def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarray | None = None) -> OcclusionResult:
     """`pattern`: optional (S, N, 4) pattern (``sampling.interleaved_pattern``'s layout) replacing the
     seeded one, S = 1 without interleave (tests use it to run one set, or one large set, at every
     pixel). With ``frame.fused_light`` set the result carries ``lit`` (unclamped irradiance and ao,
-    before filtering) instead of shT, and ao is None (lit's 4th channel holds it)."""
+    before filtering) instead of shT, and ao is None (lit's 4th channel holds it). ``settings.visibility``
+    "horizon" or "bitmask" replaces the point samples by the slice walk (``horizon``)."""
+    if settings.visibility != "points" and pattern is None:
+        return slice_occlusion(gbuffer, frame, settings, bitmask=settings.visibility == "bitmask", ao_only=False)
     device = gbuffer.device
     lanes = pixel_lanes(device)
     fused = frame.fused_light is not None
