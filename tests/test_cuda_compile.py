@@ -26,3 +26,18 @@ def test_kernel_module_compiles_for_cuda(name, tmp_path):
     out = wp.compile_aot_module(name, arch=90, module_dir=tmp_path, use_ptx=True)
     assert out and all(p.exists() and p.stat().st_size > 0 for p in out)
     assert all(p.suffix == ".ptx" for p in out)
+
+
+# the slice-walk variants, one module each (``horizon.variant_tag``): GTAO with the bent normal, and
+# SSSHO's horizon and bitmask kernels with shV and fused
+HORIZON_VARIANTS = [(False, 1, 2, False, True), (False, 3, 3, False, False), (True, 3, 0, True, False)]
+
+
+@pytest.mark.skipif(not _nvrtc_available(), reason="this Warp build has no NVRTC to compile CUDA with")
+@pytest.mark.parametrize("variant", HORIZON_VARIANTS)
+def test_horizon_kernels_compile_for_cuda(variant, tmp_path):
+    from warp_sshao.render.occlusion import horizon
+    kernel = horizon.sampler(1, *variant)
+    out = wp.compile_aot_module(kernel.module.name, arch=90, module_dir=tmp_path, use_ptx=True)
+    assert kernel.module.name.endswith(".lanes1")
+    assert out and all(p.exists() and p.stat().st_size > 0 and p.suffix == ".ptx" for p in out)

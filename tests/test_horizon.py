@@ -53,3 +53,127 @@ def test_open_plane_is_exactly_open(method, visibility):
     else:  # the bent normal's shV (band 1): the open hemisphere's
         want_v = sh.zonal_rotate_np(sh.hemisphere_zonal(2), n, 2)
         assert np.abs(res.shV.numpy()[cov][:, :4] - want_v).max() < 1e-5
+
+
+def floor_pixels(g, cam):
+    """World positions of the covered pixels and a mask of those on the floor y = 0."""
+    m = cam.view_matrix()
+    pos = g.position.numpy()
+    world = ((pos.reshape(-1, 3) - m[:3, 3]) @ m[:3, :3]).reshape(pos.shape)
+    cov = g.coverage.numpy() > 0
+    return world, cov & (np.abs(world[..., 1]) < 1e-4)
+
+
+# floor y = 0 between a wall at x = 0 (height H1) and a ramp rising from x = W at ALPHA, leaning
+# away, of slant length L; both 40 long in z (infinite for the pixels near z = 0)
+H1, W, ALPHA, L = 0.6, 1.2, math.radians(50.0), 0.8
+WEDGE_CAMERA = Camera(eye=(0.6, 2.2, 1.3), target=(0.6, 0.0, 0.0), fov_y_deg=55, width=48, height=40)
+
+
+def wedge_scene():
+    ramp_dir = (L * math.cos(ALPHA), L * math.sin(ALPHA), 0.0)
+    return merge([quad_grid((-5, 0, -20), (10, 0, 0), (0, 0, 40), 8),
+                  quad_grid((0, 0, -20), (0, H1, 0), (0, 0, 40), 4),
+                  quad_grid((W, 0, -20), ramp_dir, (0, 0, 40), 4)])
+
+
+def wedge_ao(xw):
+    """R infinite: each side's face, infinite along z, occludes exactly the directions below the
+    elevation e of its top edge in the cross-section: a wedge with b = pi/2 - e, V = (sin b1 + sin b2)/2
+    = (cos e1 + cos e2) / 2."""
+    e1 = np.arctan2(H1, xw)
+    e2 = np.arctan2(L * math.sin(ALPHA), W - xw + L * math.cos(ALPHA))
+    return 0.5 * (np.cos(e1) + np.cos(e2))
+
+
+# measured error (ao - exact) on the wedge's floor pixels, mean and largest |.|, with the tolerances
+# the test allows; see docs/horizon.md
+WEDGE_CASES = [("gtao", "points", dict(slices=8, steps=32), 0.02, 0.06),
+               ("vbao", "points", dict(slices=8, steps=32, thickness=100.0), 0.02, 0.06),
+               ("sshao", "horizon", dict(slices=8, steps=32), 0.02, 0.06),
+               ("sshao", "bitmask", dict(slices=8, steps=32, thickness=100.0), 0.02, 0.06),
+               ("sshao", "points", dict(samples=256, distances="sphere"), 0.02, 0.1)]
+
+
+@pytest.mark.parametrize("method,visibility,kw,mean_tol,max_tol", WEDGE_CASES)
+def test_wedge_between_wall_and_ramp(method, visibility, kw, mean_tol, max_tol):
+    v, f = wedge_scene()
+    g, _ = gbuffer_for(v, f, WEDGE_CAMERA)
+    world, floor = floor_pixels(g, WEDGE_CAMERA)
+    sel = floor & (world[..., 0] > 0.05) & (world[..., 0] < W - 0.05) & (np.abs(world[..., 2]) < 0.5)
+    want = wedge_ao(world[sel][:, 0])
+    assert sel.sum() > 100 and want.min() < 0.8 and want.max() - want.min() > 0.1  # a real, varying wedge
+    res = run(method, visibility, g, frame_for(WEDGE_CAMERA, math.inf, bands=1), bands=1, **kw)
+    err = res.ao.numpy()[sel] - want
+    assert abs(err.mean()) < mean_tol and np.abs(err).max() < max_tol, (err.mean(), np.abs(err).max())
+
+
+@pytest.mark.parametrize("method,visibility,bands,fused", [
+    ("gtao", "points", 3, False), ("sshao", "bitmask", 3, True), ("sshao", "horizon", 4, False)])
+def test_pixel_lanes_equal_one_pixel_per_thread(monkeypatch, method, visibility, bands, fused):
+    """The CPU build (16 pixel lanes) and the one-lane build CUDA runs, on this CPU: an image width (37)
+    with a partial lane group and background in a corner (``test_occlusion``'s twin)."""
+    from occ_util import corner_scene
+    from warp_sshao.runtime import parallel
+    v, f = corner_scene()
+    cam = Camera(eye=(2.2, 1.8, 2.2), target=(0.6, 0.3, 0.6), fov_y_deg=60, width=37, height=23)
+    g, _ = gbuffer_for(v, f, cam)
+    cov = g.coverage.numpy() > 0
+    assert 0.1 < cov.mean() < 0.95
+    light = np.random.default_rng(3).uniform(0.0, 1.0, (bands * bands, 3))
+    frame = frame_for(cam, 0.5, light_sh=light, bands=bands)
+    if fused:
+        frame.fused_light, frame.want_shv = light, False
+
+    def outputs():
+        res = run(method, visibility, g, frame, bands=bands, slices=3, steps=5)
+        return {k: getattr(res, k).numpy() for k in ("ao", "shV", "shT", "lit") if getattr(res, k) is not None}
+
+    many = outputs()
+    monkeypatch.setattr(parallel, "CPU_LANES", 1)
+    one = outputs()
+    assert many.keys() == one.keys() and len(many) >= 1
+    ao = many["lit"][..., 3] if fused else many["ao"]
+    assert (ao[cov] < 0.9).mean() > 0.05  # the corner occludes
+    for k in many:
+        assert np.abs(many[k] - one[k]).max() < 1e-5, k
+        assert np.all(many[k][~cov] == 0.0), k
+
+
+SPHERE_C, SPHERE_R = np.array([0.0, 0.45, 0.0]), 0.2
+SPHERE_CAMERA = Camera(eye=(0.0, 2.0, 1.6), target=(0.0, 0.0, 0.0), fov_y_deg=50, width=48, height=40)
+
+
+def sphere_scene():
+    from warp_sshao.scene.meshio import uv_sphere
+    s = uv_sphere(tuple(SPHERE_C), SPHERE_R, 24, 48)
+    floor = quad_grid((-5, 0, -5), (10, 0, 0), (0, 0, 10), 8)
+    v, f = merge([floor, (np.asarray(s.vertices), np.asarray(s.faces))])
+    return v, f
+
+
+# (estimator, settings, expected mean error range, largest |error| allowed): the floor's ao
+# 1 - cos(t) (r/d)^2 under a floating sphere. The horizon estimator takes the sphere for a column
+# down to the floor (over-occludes); the bitmask with a thickness of the sphere's diameter and the
+# points see it as what it is, up to their sampling.
+SPHERE_CASES = [("gtao", "points", dict(slices=8, steps=32), (-0.25, -0.02), 0.5),
+                ("sshao", "horizon", dict(slices=8, steps=32), (-0.25, -0.02), 0.5),
+                ("vbao", "points", dict(slices=8, steps=32, thickness=0.4), (-0.02, 0.02), 0.12),
+                ("sshao", "bitmask", dict(slices=8, steps=32, thickness=0.4), (-0.02, 0.02), 0.12),
+                ("sshao", "points", dict(samples=256), (-0.02, 0.02), 0.12)]
+
+
+@pytest.mark.parametrize("method,visibility,kw,mean_range,max_tol", SPHERE_CASES)
+def test_floor_under_a_floating_sphere(method, visibility, kw, mean_range, max_tol):
+    v, f = sphere_scene()
+    g, _ = gbuffer_for(v, f, SPHERE_CAMERA)
+    world, floor = floor_pixels(g, SPHERE_CAMERA)
+    radius = 1.2
+    dvec = SPHERE_C[None] - world[floor]
+    d = np.linalg.norm(dvec, axis=1)
+    want = 1.0 - dvec[:, 1] / d * (SPHERE_R / d) ** 2
+    near = d < radius - 0.05
+    assert near.sum() > 100 and want[near].min() < 0.85  # the sphere occludes these pixels visibly
+    res = run(method, visibility, g, frame_for(SPHERE_CAMERA, radius, bands=1), bands=1, **kw)
+    err = res.ao.numpy()[floor][near] - want[near]
+    assert mean_range[0] < err.mean() < mean_range[1] and np.abs(err).max() < max_tol, (err.mean(), np.abs(err).max())

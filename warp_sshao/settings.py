@@ -69,7 +69,7 @@ class Settings:
     screen extent of R (denser near the pixel, XeGTAO's power 2). Cost: linear."""
     thickness: float | str = "0.5R"
     """Occluder thickness of the bitmask (vbao, sshao --visibility bitmask): a sample occludes the
-    sectors between its surface point and that point pushed back by this much along its camera ray.
+    sectors between its surface point and that point pushed back by this much in depth (view-space z).
     World units (> 0), or a multiple of R written "<k>R" (e.g. "0.5R"). Cost: 0."""
     falloff: float = 0.0
     """Horizon falloff (gtao, sshao --visibility horizon) as a fraction of R, 0..1: samples farther than

@@ -91,10 +91,14 @@ def run(args) -> int:
 
     ms["raster"] = median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3
     ms["resolve"] = median_time(lambda: resolve_gbuffer(vis, ds), rep, sync) * 1e3
-    methods = {m: (lambda m=m: METHODS[m](g, frame, settings)) for m in ("ssao", "sshao", "ssdo")}
-    methods["sshao_sh_buffers"] = lambda: METHODS["sshao"](g, frame_sh, settings)
+    # "sshao" is the paper's point estimator; sshao_horizon / sshao_bitmask the slice walk's SSSHO
+    points = settings.with_(visibility="points")
+    methods = {m: (lambda m=m: METHODS[m](g, frame, points)) for m in ("ssao", "sshao", "ssdo", "gtao", "vbao")}
+    for vis in ("horizon", "bitmask"):
+        methods[f"sshao_{vis}"] = lambda vis=vis: METHODS["sshao"](g, frame, settings.with_(visibility=vis))
+    methods["sshao_sh_buffers"] = lambda: METHODS["sshao"](g, frame_sh, points)
     ms.update({k: v * 1e3 for k, v in median_times_interleaved(methods, rep, sync).items()})
-    occ = METHODS["sshao"](g, frame, settings)
+    occ = METHODS["sshao"](g, frame, points)
     ms["filter"] = median_time(lambda: deinterleave(occ.lit, g, radius), rep, sync) * 1e3
     ms["shade"] = median_time(lambda: shade_fused(occ.lit, g), rep, sync) * 1e3
 
@@ -130,7 +134,10 @@ def run(args) -> int:
         "stages_ms": ms,
         "ratios": {"sshao_over_ssao": ms["sshao"] / ms["ssao"], "frame_sshao_over_frame_ssao": ms["frame_sshao"] / ms["frame_ssao"],
                    "ssdo_over_sshao": ms["ssdo"] / ms["sshao"],
-                   "sshao_sh_buffers_over_ssao": ms["sshao_sh_buffers"] / ms["ssao"]},
+                   "sshao_sh_buffers_over_ssao": ms["sshao_sh_buffers"] / ms["ssao"],
+                   "sshao_bitmask_over_ssao": ms["sshao_bitmask"] / ms["ssao"],
+                   "sshao_horizon_over_ssao": ms["sshao_horizon"] / ms["ssao"],
+                   "gtao_over_ssao": ms["gtao"] / ms["ssao"], "vbao_over_ssao": ms["vbao"] / ms["ssao"]},
         "raster_stress_ms": stress_ms, "stress_triangles": stress_tris,
         "raster_stress_mtris_per_s": stress_tris / (stress_ms * 1e-3) / 1e6,
         "thread_speedup": speedup, "host_speedup": ceiling, "gt_mrays_per_s": gt_rate, "embree_mrays_per_s": embree_rate,

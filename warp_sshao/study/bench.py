@@ -101,6 +101,8 @@ def _format_table(out: dict) -> str:
     r = out["ratios"]
     print(f"sshao/ssao (sampling kernels) {r['sshao_over_ssao']:.3f}   frame sshao/ssao {r['frame_sshao_over_frame_ssao']:.3f}"
           f"   ssdo/sshao {r['ssdo_over_sshao']:.3f}")
+    print(f"sshao bitmask/ssao {r['sshao_bitmask_over_ssao']:.3f}   sshao horizon/ssao {r['sshao_horizon_over_ssao']:.3f}"
+          f"   gtao/ssao {r['gtao_over_ssao']:.3f}   vbao/ssao {r['vbao_over_ssao']:.3f}")
     print(f"raster stress: {out['raster_stress_ms']:.1f} ms for {out['stress_triangles']} triangles "
           f"({out['raster_stress_mtris_per_s']:.1f} M triangles/s)")
     if out["thread_speedup"] is not None:

@@ -19,15 +19,15 @@ step reads the G-buffer's inverse depth at its exact sub-pixel position from the
 (``GBuffer.plane``), so the point p = lambda e it reconstructs lies in the slice plane exactly (the
 shortcut of snapping to pixel centres moves it off the plane and reads occlusion on an open plane).
 p - x = (lambda - |x|) a + lambda t d: its angle th from v is atan2(lambda t, |x| - lambda). Occluders
-are pushed back along their camera ray by the depth bias (``common.DEPTH_BIAS`` R), as the point test
-wants a sample that much behind the surface; only points within R of x count (hard cut; ``falloff``
+are pushed back in depth by the depth bias (``common.DEPTH_BIAS`` R), as the point test wants a
+sample that much behind the surface; only points within R of x count (hard cut; ``falloff``
 blends the horizon of points in the outer part of R to the tangent plane, XeGTAO's falloff).
 
 Visibility per slice, inside the normal's half circle [g - pi/2, g + pi/2] (g the angle of the normal
 projected into the slice):
   horizon: per side, the sample direction closest to v; everything beyond it is occluded (GTAO).
   bitmask: 32 sectors of pi/32 spanning the half circle; a sample occludes the sectors whose centres
-    lie between its front angle and the angle of the point pushed back by the thickness along its ray.
+    lie between its front angle and the angle of the point pushed back in depth by the thickness.
 
 Estimators. Occluded arcs [lo, hi] enter through the antiderivatives J_ab(th) = int_0^th c^a s^b |s|
 (c = cos, s = sin), a + b <= D, exact (a Fourier series of degree D + 1, ``j_table``): per slice the
@@ -66,6 +66,9 @@ SECTOR_ANGLE = wp.constant(math.pi / SECTORS)
 # float32 all-ones, and the sector count, for the bit masks
 ONES = wp.constant(wp.uint32(0xFFFFFFFF))
 FSECTORS = wp.constant(float(SECTORS))
+_Sectors1 = wp.types.vector(length=SECTORS + 1, dtype=wp.float32)
+SECTOR_COS = wp.constant(_Sectors1(*np.cos(np.arange(SECTORS + 1) * math.pi / SECTORS)))
+SECTOR_SIN = wp.constant(_Sectors1(*np.sin(np.arange(SECTORS + 1) * math.pi / SECTORS)))
 
 # rows of the horizon pattern table: per (slice j, step k) entry j * K + k, the slice direction and the
 # step's fraction of t_max
@@ -82,7 +85,7 @@ class HorizonParams:
     steps: int
     t_cap: float  # the widest ray angle a walk goes to (tan), the screen's diagonal
     thickness: float  # world units (bitmask)
-    falloff: float  # fraction of R over which the horizon weight falls to 0 (0: hard cut)
+    inv_falloff: float  # 1 / (falloff R), the falloff's slope (kernels built with the falloff)
     inv_slices: float
 
 
@@ -91,7 +94,7 @@ def horizon_params(settings: Settings, frame: Frame, p: OcclusionParams) -> Hori
     h.slices, h.steps = settings.slices, settings.steps
     h.t_cap = math.tan(min(2.0 * math.atan(math.hypot(p.tan_x, p.tan_y)), math.radians(89.0)))
     h.thickness = thickness_world(settings, p.radius)
-    h.falloff = float(settings.falloff)
+    h.inv_falloff = 1.0 / (settings.falloff * p.radius) if settings.falloff > 0.0 else 0.0
     h.inv_slices = 1.0 / settings.slices
     return h
 
@@ -184,10 +187,11 @@ def fast_atan2(y: float, x: float) -> float:
     return wp.where(y < 0.0, -r, r)
 
 
-def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bool, ao_only: bool):
+def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bool, ao_only: bool, falloff: bool):
     """The slice-walk kernel for `lanes` pixel lanes: horizon or bitmask visibility, shT (and ao) to
     `bands`, shV to `bands_v` (0: none), or, fused, the shaded (irradiance, ao) (``sshao``'s modes).
-    `ao_only`: GTAO and VBAO, bands 1 without shT, with bands_v 0 or 2 (the bent normal)."""
+    `ao_only`: GTAO and VBAO, bands 1 without shT, with bands_v 0 or 2 (the bent normal). `falloff`:
+    the horizon's falloff (a division per step, so the hard cut's kernels go without)."""
     nb = bands * bands
     nbv = bands_v * bands_v
     degree = max(bands, bands_v - 1)
@@ -197,6 +201,14 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
     nq, nm = len(qexp), len(mexp)
     kmax = degree + 1
     jt = j_table(degree)
+    # J's nonzero Fourier terms (about a third: each integrand has one parity) as (Q entry, column of
+    # the basis (th, sin k th, cos k th - 1), coefficient)
+    terms = [(e, col, jt[e, col]) for e in range(nq) for col in range(2 * kmax + 1) if jt[e, col] != 0.0]
+    IntJ = wp.types.vector(length=len(terms), dtype=wp.int32)
+    j_e = wp.constant(IntJ(*[e for e, _, _ in terms]))
+    j_col = wp.constant(IntJ(*[col for _, col, _ in terms]))
+    j_coef = wp.constant(wp.types.vector(length=len(terms), dtype=wp.float32)(*[c for _, _, c in terms]))
+    Basis = wp.types.vector(length=2 * kmax + 1, dtype=wp.float32)
     JTab = wp.types.matrix(shape=(nq, 2 * kmax + 1), dtype=wp.float32)
     jtab = wp.constant(JTab(*jt.astype(np.float32).ravel()))
     # M_pqr += cos^p(phi) sin^q(phi) Q_{r, p+q}: per M entry its Q entry and its power of (cos, sin)
@@ -223,9 +235,9 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
     # per lane: x (0..2), |x| (3), frame columns e1 (4..6), e2 (7..9), v (10..12), normal (13..15),
     # t_max (16), R^2 (17)
     State = wp.types.matrix(shape=(18, lanes), dtype=wp.float32)
-    # per lane and slice: screen map U0, U1, V0, V1, D0, D1 (0..5), n.d and |n_p| (7, 8; row 6 spare),
-    # horizon cosines or sector base angle (9, 10), cos/sin phi (11, 12)
-    Slice = wp.types.matrix(shape=(13, lanes), dtype=wp.float32)
+    # per lane and slice: screen map U0, U1, V0, V1, D0, D1 (0..5), n.v, n.d, |n_p| (6..8),
+    # horizon cosines or sector base angle (9, 10), cos/sin phi (11, 12), the horizons' limits (13, 14)
+    Slice = wp.types.matrix(shape=(15, lanes), dtype=wp.float32)
     QAcc = wp.types.matrix(shape=(nq, lanes), dtype=wp.float32)
     MAcc = wp.types.matrix(shape=(nm, lanes), dtype=wp.float32)
     Lit = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)
@@ -290,6 +302,7 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                 nv = -(st[13, j] * ax[0] + st[14, j] * ax[1] + st[15, j] * ax[2])
                 nd = st[13, j] * d[0] + st[14, j] * d[1] + st[15, j] * d[2]
                 npl = wp.max(wp.sqrt(nv * nv + nd * nd), 1.0e-30)
+                sv[6, j] = nv
                 sv[7, j] = nd
                 sv[8, j] = npl
                 if wp.static(bitmask):
@@ -298,6 +311,8 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                     # horizon cosines start at the tangent plane: cos(g +- pi/2) = -+ sin g
                     sv[9, j] = -nd / npl
                     sv[10, j] = nd / npl
+                    sv[13, j] = sv[9, j]
+                    sv[14, j] = sv[10, j]
                 sv[11, j] = cp
                 sv[12, j] = sp
                 j += 1
@@ -321,18 +336,22 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                         ig = inv0 + planes[kk, 1] * (fc - float(ic) - 0.5) + planes[kk, 2] * (fr - float(ir) - 0.5)
                         ig = wp.where(ig > 0.0, ig, inv0)
                         ok = on_screen and inv0 > 0.0
-                        # the point on the ray, pushed back by the bias along it: lambda in units of e
-                        ilen = 1.0 / wp.sqrt(1.0 + t * t)
-                        lam = 1.0 / wp.where(ok, ig * de, 1.0) + p.bias * ilen
+                        # p = lambda e at depth g = 1/ig, pushed back in depth by the bias: lambda = (g + bias) / de.
+                        # Angles and the test |p - x| < R are scale-free, so everything is taken times
+                        # q = ig de > 0: (p - x) . v = xn - lambda -> xn q - u, (p - x) . d -> t u,
+                        # u = 1 + bias ig; no division beyond the screen map's
+                        qs = wp.where(ok, ig * de, 1.0)
+                        u = 1.0 + p.bias * ig
                         xn = st[3, j]
-                        fa = xn - lam  # (p - x) . v
-                        fb = lam * t  # (p - x) . d
+                        fa = xn * qs - u
+                        fb = t * u
                         rho2 = fa * fa + fb * fb
-                        ok = ok and rho2 < st[17, j]
+                        ok = ok and rho2 < st[17, j] * qs * qs
                         if wp.static(bitmask):
-                            lb = lam + h.thickness * ilen
+                            # the back point: pushed back in depth by the thickness
+                            ub = u + h.thickness * ig
                             th_f = fast_atan2(fb, fa)
-                            th_b = fast_atan2(lb * t, xn - lb)
+                            th_b = fast_atan2(t * ub, xn * qs - ub)
                             base = sv[9, j]
                             u0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
                             u1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
@@ -345,15 +364,19 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                             set_ = ok and last >= first and last >= 0 and first <= 31
                             masks[j] = masks[j] | wp.where(set_, bits, wp.uint32(0))
                         else:
-                            hc = fa / wp.sqrt(wp.max(rho2, 1.0e-30))
-                            lim = wp.where(sgn > 0.0, -sv[7, j], sv[7, j]) / sv[8, j]
-                            wgt = wp.where(h.falloff > 0.0,
-                                           wp.clamp((p.radius - wp.sqrt(rho2)) / (h.falloff * p.radius), 0.0, 1.0), 1.0)
-                            hc = lim + (hc - lim) * wgt
-                            if side == 0:
-                                sv[9, j] = wp.where(ok, wp.max(sv[9, j], hc), sv[9, j])
-                            else:
-                                sv[10, j] = wp.where(ok, wp.max(sv[10, j], hc), sv[10, j])
+                            rho_q = wp.sqrt(wp.max(rho2, 1.0e-30))
+                            hc = fa / rho_q
+                            lim = wp.where(side == 0, sv[13, j], sv[14, j])
+                            if wp.static(falloff):
+                                # weight (R - |p - x|) / (falloff R) = (R q - rho_q) / (falloff R q), in [0, 1]
+                                wgt = wp.clamp((p.radius * qs - rho_q) * h.inv_falloff / qs, 0.0, 1.0)
+                                hc = lim + (hc - lim) * wgt
+                            h0 = sv[9, j]
+                            h1 = sv[10, j]
+                            cur = wp.where(side == 0, h0, h1)
+                            upd = wp.where(ok, wp.max(cur, hc), cur)
+                            sv[9, j] = wp.where(side == 0, upd, h0)
+                            sv[10, j] = wp.where(side == 0, h1, upd)
                         j += 1
                 k += 1
             # the slice's occluded arcs -> Q: sum over their ends of +-J(th). Horizon: [g - pi/2, th_-] and
@@ -388,8 +411,11 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                         trans[j] = wp.where(has, tr & (tr - wp.uint32(1)), tr)
                         pend[j] = wp.where(has, pend[j], wp.uint32(0))
                         th = sv[9, j] + float(i) * SECTOR_ANGLE
-                        c = wp.cos(th)
-                        s = wp.sin(th)
+                        # (cos, sin) of th: the sector base's, rotated by i sectors
+                        cb = sv[7, j] / sv[8, j]
+                        sb = -sv[6, j] / sv[8, j]
+                        c = cb * SECTOR_COS[i] - sb * SECTOR_SIN[i]
+                        s = sb * SECTOR_COS[i] + cb * SECTOR_SIN[i]
                     else:
                         sgn = wp.where(it < 2, 1.0, -1.0)
                         hc = wp.where(it < 2, sv[9, j], sv[10, j])
@@ -496,22 +522,23 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                         out_shv[row, col] = wp.where(shaded, o, vec16())
             j += 1
 
-    tag = variant_tag(bitmask, bands, bands_v, fused, ao_only)
+    tag = variant_tag(bitmask, bands, bands_v, fused, ao_only, falloff)
     module = lane_module(f"{__name__}.{tag}", lanes, SIMD_OPTIONS)
     key = f"sample_slices_{tag}_{lanes}"
     return wp.Kernel(sample_slices, key=key, module=wp.get_module(module))
 
 
-def variant_tag(bitmask: bool, bands: int, bands_v: int, fused: bool, ao_only: bool) -> str:
+def variant_tag(bitmask: bool, bands: int, bands_v: int, fused: bool, ao_only: bool, falloff: bool) -> str:
     """The name of one kernel variant, and of the Warp module it is built in: each variant compiles on
     first use, alone (a process builds only what it runs)."""
     kind = ("vbao" if bitmask else "gtao") if ao_only else ("bitmask" if bitmask else "horizon")
-    return f"{kind}_b{bands}_v{bands_v}" + ("_lit" if fused else "")
+    return f"{kind}_b{bands}_v{bands_v}" + ("_lit" if fused else "") + ("_falloff" if falloff else "")
 
 
 @functools.cache
-def sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bool, ao_only: bool) -> wp.Kernel:
-    return _make_sampler(lanes, bitmask, bands, bands_v, fused, ao_only)
+def sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bool, ao_only: bool,
+            falloff: bool = False) -> wp.Kernel:
+    return _make_sampler(lanes, bitmask, bands, bands_v, fused, ao_only, falloff and not bitmask)
 
 
 def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask: bool, ao_only: bool) -> OcclusionResult:
@@ -535,7 +562,7 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     light = fused_light_matrix(frame.fused_light, bands) if fused else np.zeros((0, 3))
     light_open = frame.fused_light if fused else np.zeros((0, 3))
     t0 = time.perf_counter()
-    launch_rows(sampler(lanes, bitmask, bands, bands_v, fused, ao_only), shape,
+    launch_rows(sampler(lanes, bitmask, bands, bands_v, fused, ao_only, settings.falloff > 0.0), shape,
                 [params, hp, gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.plane, table,
                  light_matrix(light, device), light_matrix(light_open, device), res.ao, res.shV, res.shT, res.lit],
                 device, lanes)
