@@ -61,12 +61,15 @@ class Settings:
     (figure1, corner, spheres; 4 and 16 samples; 2-4 bands; blur on): shaded RMSE relative to no
     low-pass, mean (worst) 4 deg 0.990 (1.007), 8 deg 0.988 (1.122), 12 deg 1.059 (1.532), 18 deg
     1.379 (2.904). Cost: none (folded into the blur's last pass or the lighting vector)."""
-    slices: int = 2
+    slices: int = 1
     """Slices per pixel of gtao, vbao and sshao with horizon or bitmask visibility, 1..64; the 4x4
-    interleave rotates them per pixel (16 x slices directions per block). Cost: linear."""
-    steps: int = 4
-    """Depth fetches per slice and side (gtao, vbao, horizon/bitmask sshao), 1..256, spread out to the
-    screen extent of R (denser near the pixel, XeGTAO's power 2). Cost: linear."""
+    interleave rotates them per pixel (16 x slices directions per block, merged by the blur). Steps
+    matter more than slices at equal fetches (sshao bitmask, AO PSNR vs the ray-traced truth, 5 scenes,
+    320x240, R = 0.5: 1 x 8 mean 29.7 dB, 2 x 4 26.5 dB). Cost: linear, plus a per-slice SH projection."""
+    steps: int = 8
+    """Depth fetches per slice and side (gtao, vbao, horizon/bitmask sshao), 1..256, evenly spread out
+    to the screen extent of R; the defaults (1 x 8 x 2 sides) fetch as often as SSAO's 16 samples.
+    Cost: linear."""
     thickness: float | str = "0.5R"
     """Occluder thickness of the bitmask (vbao, sshao --visibility bitmask): a sample occludes the
     sectors between its surface point and that point pushed back by this much in depth (view-space z).

@@ -13,8 +13,10 @@ exact for off-axis pixels.
 The walk. The slice plane contains the eye, so it projects to a screen line through the pixel; the
 camera ray e(t) = a + t d (a = x/|x|, t = tan of its angle to a) lands at column (U0 + U1 t) / (D0 + D1 t)
 and row (V0 + V1 t) / (D0 + D1 t) at depth D0 + D1 t per unit of e (a screen map like
-``common.lane_column``'s). K steps per side, t = +-t_max f_k with f_k = ((k + jitter) / K)^2 (XeGTAO's
-distribution power 2) and t_max the ray angle of the circle of radius R about x (asin(R/|x|)). Each
+``common.lane_column``'s). K steps per side, t = +-t_max f_k with f_k = (k + jitter) / K, uniform (XeGTAO
+packs them towards the pixel with a power 2; with the hard cut at R the horizon is set near R, and the
+uniform steps measured better: docs/horizon.md) and t_max the tangent of the ray angle of the circle of
+radius R about x (asin(R/|x|)). Each
 step reads the G-buffer's inverse depth at its exact sub-pixel position from the pixel's depth plane
 (``GBuffer.plane``), so the point p = lambda e it reconstructs lies in the slice plane exactly (the
 shortcut of snapping to pixel centres moves it off the plane and reads occlusion on an open plane).
@@ -102,13 +104,13 @@ def horizon_params(settings: Settings, frame: Frame, p: OcclusionParams) -> Hori
 def horizon_rows(settings: Settings) -> np.ndarray:
     """(3, 16, S K) pattern rows: per set s of the 4x4 interleave, slice j's direction phi = (j + u_s) pi / S
     with u_s = (perm_s + jitter) / 16 (the 16 sets together stratify phi over 16 S slices), and step k's
-    fraction f_k = ((k + v_s) / K)^2 with v_s a second stratified jitter in (0, 1]."""
+    fraction f_k = (k + v_s) / K with v_s a second stratified jitter in (0, 1]."""
     s_count, k_count = settings.slices, settings.steps
     rng = np.random.default_rng(settings.seed)
     u = (np.argsort(rng.random(PATTERN_SETS)) + rng.random(PATTERN_SETS)) / PATTERN_SETS
     v = (np.argsort(rng.random(PATTERN_SETS)) + 1.0 - rng.random(PATTERN_SETS)) / PATTERN_SETS
     phi = (np.arange(s_count)[None, :] + u[:, None]) * (math.pi / s_count)  # (16, S)
-    frac = ((np.arange(k_count)[None, :] + v[:, None]) / k_count) ** 2  # (16, K)
+    frac = (np.arange(k_count)[None, :] + v[:, None]) / k_count  # (16, K)
     rows = np.empty((3, PATTERN_SETS, s_count, k_count))
     rows[CPHI] = np.cos(phi)[:, :, None]
     rows[SPHI] = np.sin(phi)[:, :, None]
@@ -236,8 +238,9 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
     # t_max (16), R^2 (17)
     State = wp.types.matrix(shape=(18, lanes), dtype=wp.float32)
     # per lane and slice: screen map U0, U1, V0, V1, D0, D1 (0..5), n.v, n.d, |n_p| (6..8),
-    # horizon cosines or sector base angle (9, 10), cos/sin phi (11, 12), the horizons' limits (13, 14)
-    Slice = wp.types.matrix(shape=(15, lanes), dtype=wp.float32)
+    # horizon cosines or sector base angle (9, 10), cos/sin phi (11, 12), the horizons' limits (13, 14),
+    # each side's walk length in t (15, 16)
+    Slice = wp.types.matrix(shape=(17, lanes), dtype=wp.float32)
     QAcc = wp.types.matrix(shape=(nq, lanes), dtype=wp.float32)
     MAcc = wp.types.matrix(shape=(nm, lanes), dtype=wp.float32)
     Lit = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)
@@ -315,6 +318,28 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                     sv[14, j] = sv[10, j]
                 sv[11, j] = cp
                 sv[12, j] = sp
+                # each side walks to R or to where its screen line leaves the image (or its ray the
+                # front of the camera), whichever comes first: no step is spent off screen
+                tp = st[16, j]
+                tm = st[16, j]
+                for e in range(5):
+                    # t at which column (e 0, 1), row (2, 3) reaches a border, or the depth 0 (4)
+                    num = float(0.0)
+                    den = float(1.0)
+                    if e < 2:
+                        num = float(e) * p.fwidth * sv[4, j] - sv[0, j]
+                        den = sv[1, j] - float(e) * p.fwidth * sv[5, j]
+                    elif e < 4:
+                        num = float(e - 2) * p.fheight * sv[4, j] - sv[2, j]
+                        den = sv[3, j] - float(e - 2) * p.fheight * sv[5, j]
+                    else:
+                        num = -sv[4, j]
+                        den = sv[5, j]
+                    tb = num / wp.where(den != 0.0, den, 1.0e-30)
+                    tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
+                    tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
+                sv[15, j] = tp
+                sv[16, j] = tm
                 j += 1
             k = int(0)
             while k < h.steps:
@@ -323,7 +348,7 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                     sgn = float(1 - 2 * side)
                     j = int(0)
                     while j < wp.static(lanes):
-                        t = sgn * st[16, j] * frac[FRAC, j]
+                        t = sgn * wp.where(side == 0, sv[15, j], sv[16, j]) * frac[FRAC, j]
                         de = sv[4, j] + sv[5, j] * t
                         inv_de = 1.0 / de
                         fc = (sv[0, j] + sv[1, j] * t) * inv_de
