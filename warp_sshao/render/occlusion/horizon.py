@@ -15,9 +15,9 @@ camera ray e(t) = a + t d (a = x/|x|, t = tan of its angle to a) lands at column
 and row (V0 + V1 t) / (D0 + D1 t) at depth D0 + D1 t per unit of e (a screen map like
 ``common.lane_column``'s). K steps per side, t = +-t_max f_k with f_k = (k + jitter) / K, uniform (XeGTAO
 packs them towards the pixel with a power 2; with the hard cut at R the horizon is set near R, and the
-uniform steps measured better: docs/horizon.md) and t_max the tangent of the ray angle of the circle of
-radius R about x (asin(R/|x|)). Each
-step reads the G-buffer's inverse depth at its exact sub-pixel position from the pixel's depth plane
+uniform steps measured better: docs/horizon.md). t_max is the tangent of the ray angle of the circle of
+radius R about x (asin(R/|x|)), or less where the side's screen line leaves the image first. Each step
+reads the G-buffer's inverse depth at its exact sub-pixel position from the pixel's depth plane
 (``GBuffer.plane``), so the point p = lambda e it reconstructs lies in the slice plane exactly (the
 shortcut of snapping to pixel centres moves it off the plane and reads occlusion on an open plane).
 p - x = (lambda - |x|) a + lambda t d: its angle th from v is atan2(lambda t, |x| - lambda). Occluders
