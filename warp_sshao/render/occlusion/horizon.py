@@ -203,14 +203,7 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
     nq, nm = len(qexp), len(mexp)
     kmax = degree + 1
     jt = j_table(degree)
-    # J's nonzero Fourier terms (about a third: each integrand has one parity) as (Q entry, column of
-    # the basis (th, sin k th, cos k th - 1), coefficient)
-    terms = [(e, col, jt[e, col]) for e in range(nq) for col in range(2 * kmax + 1) if jt[e, col] != 0.0]
-    IntJ = wp.types.vector(length=len(terms), dtype=wp.int32)
-    j_e = wp.constant(IntJ(*[e for e, _, _ in terms]))
-    j_col = wp.constant(IntJ(*[col for _, col, _ in terms]))
-    j_coef = wp.constant(wp.types.vector(length=len(terms), dtype=wp.float32)(*[c for _, _, c in terms]))
-    Basis = wp.types.vector(length=2 * kmax + 1, dtype=wp.float32)
+    # J's Fourier coefficients, one row per Q entry: (alpha0, A_1..A_K, B_1..B_K)
     JTab = wp.types.matrix(shape=(nq, 2 * kmax + 1), dtype=wp.float32)
     jtab = wp.constant(JTab(*jt.astype(np.float32).ravel()))
     # M_pqr += cos^p(phi) sin^q(phi) Q_{r, p+q}: per M entry its Q entry and its power of (cos, sin)
