@@ -1,12 +1,15 @@
 import os
 import sys
 
+import pytest
+
 sys.path.insert(0, os.path.dirname(__file__))
 os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
 
 
-def pytest_configure(config):
-    """Warp quiet and initialised once, before any test runs."""
+@pytest.fixture(scope="package", autouse=True)
+def _warp_quiet():
+    """Warp quiet and initialised once, inside pytest's output capture (Warp's no-CUDA line)."""
     import warp as wp
 
     from warp_sshao.runtime.parallel import quiet_warp
