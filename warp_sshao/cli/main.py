@@ -9,6 +9,7 @@ import argparse
 import os
 import sys
 
+from .. import __version__
 from ..errors import InputError
 from . import bench, inspect, render, scenes, validate
 
@@ -31,11 +32,18 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
+DESCRIPTION = ("Screen Space Spherical Harmonics Occlusion (SSSHO) rendered with NVIDIA Warp, measured against "
+               "a ray-traced truth.")
+EPILOG = ("'warp-sshao' alone, or with only a scene, renders it (the 'render' command). "
+          "'warp-sshao COMMAND --help' lists a command's options. "
+          "Exit codes: 0 success, 2 bad input, 1 internal failure, 130 interrupted.")
+
+
 def _build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="warp-sshao", description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = _Parser(prog="warp-sshao", description=DESCRIPTION, epilog=EPILOG)
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     ap.add_argument("--debug", action="store_true", help="show tracebacks on errors")
-    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND", title="commands")
     for name, (mod, helptext) in COMMANDS.items():
         p = sub.add_parser(name, help=helptext, description=helptext)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
@@ -75,7 +83,7 @@ def _main(argv: list[str]) -> int:
     quiet_warp()  # the CLI owns the terminal
     parser = _build_parser()
     rest = [a for a in argv if a != "--debug"]
-    if not rest or (rest[0] not in COMMANDS and rest[0] not in ("-h", "--help")):
+    if not rest or (rest[0] not in COMMANDS and rest[0] not in ("-h", "--help", "--version")):
         argv = ["render", *argv]  # `warp-sshao` alone (or with a scene) renders
     args = parser.parse_args(argv)
     debug = getattr(args, "debug", False)
