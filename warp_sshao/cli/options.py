@@ -154,11 +154,26 @@ def _init_capturing_stderr(wp) -> str:
         return tmp.read().decode(errors="replace")
 
 
-def init_warp(device: str | None, threads: int | None):
+COMPILE_NOTE = "warp-sshao: compiling kernels, once per machine: ~20 s"
+
+
+def announce_compilation(quiet: bool = False) -> None:
+    """Say once on stderr, before the first kernel module that the cache lacks compiles, why this run
+    waits (a first run compiles each method's kernels for 10-25 s)."""
+    from ..runtime.parallel import on_first_compile
+
+    def note() -> None:
+        print(COMPILE_NOTE, file=sys.stderr, flush=True)
+
+    on_first_compile(None if quiet else note)
+
+
+def init_warp(device: str | None, threads: int | None, quiet: bool = False):
     if threads is not None and threads < 1:
         raise InputError(f"--threads: expected >= 1, got {threads}")
     import warp as wp
 
+    announce_compilation(quiet)
     captured = _init_capturing_stderr(wp)
     wants_cuda = device is not None and str(device).startswith("cuda")
     if threads is not None:

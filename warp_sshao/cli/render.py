@@ -77,7 +77,7 @@ def run(args) -> int:
         options.check_memory(px, scene.n_triangles, f"{camera.width}x{camera.height} x {args.orbit} frames",
                          extra_bytes=px * args.orbit * options.BYTES_PER_GIF_PIXEL)
     out = _output_path(args)
-    device = options.init_warp(args.device, args.threads)
+    device = options.init_warp(args.device, args.threads, quiet=args.quiet)
     t0 = time.perf_counter()
     if methods:
         from ..viz.compare import render_comparison
@@ -92,8 +92,12 @@ def run(args) -> int:
     else:
         from tqdm import tqdm
 
-        from ..render.pipeline import render
+        from ..render.pipeline import render, warm_up
 
+        # compile and load the frame's kernels first: the stage times and the total are the render's own
+        want_sh = out.suffix.lower() == ".exr"
+        dscene = warm_up(scene, settings, camera, device, want_sh=want_sh)
+        t0 = time.perf_counter()
         # A stage bar, shown only when the render takes over a second; the ray-traced methods draw
         # their own per-pixel bar instead.
         t_start = time.perf_counter()
@@ -101,8 +105,8 @@ def run(args) -> int:
         try:
             with tqdm(total=1 if settings.method == "gbuffer" else 4, desc=settings.method, delay=1.0,
                       disable=not staged, leave=False) as bar:
-                result = render(scene, settings, camera, device=device, progress=not args.quiet,
-                                want_sh=out.suffix.lower() == ".exr", on_stage=lambda _stage: bar.update(1))
+                result = render(scene, settings, camera, device=device, dscene=dscene, progress=not args.quiet,
+                                want_sh=want_sh, on_stage=lambda _stage: bar.update(1))
         except KeyboardInterrupt:
             if staged and time.perf_counter() - t_start > 1.0:
                 sys.stderr.write("\n")  # end the bar's line before the CLI's one-line message

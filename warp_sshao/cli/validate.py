@@ -74,7 +74,7 @@ def run(args) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
-    device = options.init_warp(args.device, args.threads)
+    device = options.init_warp(args.device, args.threads, quiet=args.quiet)
 
     filters = list(FILTERS)
     distances = ["sphere", "volume"] if args.full else [Settings().distances]

@@ -118,6 +118,23 @@ def render_gbuffer(dscene: DeviceScene, camera: Camera, timings: dict | None = N
     return g
 
 
+WARM_UP_SIZE = 16  # pixels per side of warm_up's frame: every kernel runs, in a few milliseconds
+WARM_UP_RAYS = 16  # rays per pixel of its ray-traced frame (a runtime parameter of the same kernels)
+
+
+def warm_up(scene, settings: Settings, camera: Camera | None = None, device=None, t: float = 0.0,
+            dscene: DeviceScene | None = None, want_sh: bool = True) -> DeviceScene:
+    """Render a WARM_UP_SIZE-square frame with `settings` so that every Warp module the frame needs is
+    compiled and loaded (the first use compiles for seconds); a ``render`` after it times only its
+    own work. Returns the uploaded scene, for that render to reuse."""
+    camera = (camera or scene.camera).with_size(WARM_UP_SIZE, WARM_UP_SIZE)
+    if dscene is None:
+        dscene = upload_scene(*scene.flatten(t), device=device)
+    render(scene, settings.with_(gt_rays=min(settings.gt_rays, WARM_UP_RAYS)), camera, t=t, dscene=dscene,
+           want_sh=want_sh)
+    return dscene
+
+
 def render(scene, settings: Settings, camera: Camera | None = None, device=None, t: float = 0.0,
            dscene: DeviceScene | None = None, progress: bool = False, want_sh: bool = True,
            on_stage=None) -> RenderResult:

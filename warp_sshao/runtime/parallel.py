@@ -168,13 +168,45 @@ ROW_TILES_PER_THREAD = 8
 MIN_TILE_PIXELS = 1 << 14
 
 _LOADED: set[tuple[str, str]] = set()
+_ON_COMPILE: list = []  # at most one callback, called before the first compilation of the process
+_LOAD_LOCK = threading.Lock()
+
+
+def on_first_compile(callback: Callable[[], None] | None) -> None:
+    """Call `callback()` once, just before ``ensure_loaded`` first compiles a module that the kernel
+    cache does not hold (e.g. to tell the user why the first run waits); None removes it."""
+    _ON_COMPILE[:] = [] if callback is None else [callback]
+
+
+def is_compiled(module_name: str, device) -> bool:
+    """Whether the kernel cache already holds module `module_name`'s binary for `device` (or the
+    process has it loaded), so that loading it compiles nothing. Reads where Warp would write it; if
+    this Warp version names its cache files otherwise, answers True (nothing is announced)."""
+    dev = wp.get_device(device)
+    module = wp.get_module(module_name)
+    if (module_name, str(dev)) in _LOADED or not module.kernels:
+        return True
+    try:  # the names Module.load compiles to (Warp 1.20), for the block size wp.load_module picks
+        from warp._src.context import _resolve_launch_block_dim
+
+        block_dim = _resolve_launch_block_dim(dev, None if dev.is_cpu else module.options["block_dim"])
+        folder = os.path.join(wp.config.kernel_cache_dir, module.get_module_identifier(block_dim))
+        return os.path.exists(os.path.join(folder, module._get_compile_output_name(dev, block_dim=block_dim)))
+    except Exception:  # pragma: no cover - a Warp that names its cache files otherwise
+        return True
 
 
 def ensure_loaded(module_name: str, device) -> None:
     """Compile/load a Warp module once before its kernels are launched from several threads."""
     dev = wp.get_device(device)
     key = (module_name, str(dev))
-    if key not in _LOADED:
+    if key in _LOADED:
+        return
+    with _LOAD_LOCK:
+        if key in _LOADED:
+            return
+        if _ON_COMPILE and not is_compiled(module_name, dev):
+            _ON_COMPILE.pop()()
         wp.load_module(module_name, device=dev)
         _LOADED.add(key)
 

@@ -26,12 +26,15 @@ def closeup_window(ao: np.ndarray, coverage: np.ndarray, frac: float = 1 / 3) ->
 def render_comparison(scene, camera, settings, methods, device, out, progress=True) -> dict:
     from tqdm import tqdm
 
-    from ..render.pipeline import render
+    from ..render.pipeline import render, warm_up
 
     results, timings = {}, {}
+    dscene = None
     for m in tqdm(methods, desc="methods", disable=not progress, leave=False):
+        dscene = warm_up(scene, settings.with_(method=m), camera, device, dscene=dscene, want_sh=False)
         t0 = time.perf_counter()
-        results[m] = render(scene, settings.with_(method=m), camera, device=device, progress=progress, want_sh=False)
+        results[m] = render(scene, settings.with_(method=m), camera, device=device, dscene=dscene, progress=progress,
+                            want_sh=False)
         timings[m] = time.perf_counter() - t0
     panels = [label_image(to_display(r.display_image()), LABELS.get(m, m)) for m, r in results.items()]
     first = results[methods[0]]
