@@ -281,9 +281,11 @@ def _messages(stderr: str) -> list[str]:
 
 @pytest.mark.parametrize("case", ["behind-camera", "empty-view", "inside-geometry"])
 def test_degenerate_views_render(tmp_path, case):
-    if case == "behind-camera":
+    extra = []
+    if case == "behind-camera":  # without the ground a bare mesh stands on, which this camera would see
         scene = _box_obj(tmp_path)
         cam = {**GOOD_CAMERA, "eye": [0, 0, 5], "target": [0, 0, 10]}
+        extra = ["--no-ground"]
     elif case == "empty-view":  # figure1's ground is below; looking straight up sees only sky
         scene = "figure1"
         cam = {**GOOD_CAMERA, "eye": [0, 1, 0], "target": [0, 5, 0], "up": [0, 0, -1], "fov_y_deg": 40}
@@ -291,7 +293,7 @@ def test_degenerate_views_render(tmp_path, case):
         scene = _box_obj(tmp_path)
         cam = {**GOOD_CAMERA, "eye": [0.1, 0.05, 0.2], "target": [0, 0, -1]}
     _write(tmp_path, "cam.json", json.dumps(cam))
-    r = run_cli(["render", scene, "--camera", "cam.json", "--out", "x.exr", "--samples", "4"], tmp_path)
+    r = run_cli(["render", scene, "--camera", "cam.json", "--out", "x.exr", "--samples", "4", *extra], tmp_path)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr and "CUDA" not in r.stderr, r.stderr
     chans, _ = _read(tmp_path / "x.exr")

@@ -122,3 +122,65 @@ def test_render_cli_announces_compilation_on_stderr(monkeypatch, tmp_path, capsy
         assert COMPILE_NOTE not in capsys.readouterr().err
     finally:
         parallel.on_first_compile(None)
+
+
+def _tower_obj(path: Path) -> Path:
+    """A Z-up tower: a 0.3 x 0.3 x 1.2 box standing on z = 0 (12 triangles)."""
+    import trimesh
+
+    m = trimesh.creation.box((0.3, 0.3, 1.2))
+    v = m.vertices + (0.0, 0.0, 0.6)
+    lines = [f"v {x} {y} {z}" for x, y, z in v] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in m.faces]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _render_gbuffer(tmp_path, scene, *extra):
+    import json
+
+    import numpy as np
+
+    from warp_sshao.io import read_exr
+
+    out = tmp_path / "g.exr"
+    assert main(["render", str(scene), "--method", "gbuffer", "--width", "48", "--height", "36", "--quiet",
+                 "--out", str(out), *extra]) == 0
+    ch, header = read_exr(out)
+    cam = json.loads(str(header["camera"]))
+    # camera space -> world: p_world = eye + R^T p_cam (rows of R: right, up, -forward)
+    from warp_sshao.scene.camera import Camera
+
+    c = Camera(**cam)
+    p_cam = np.stack([ch["position.X"], ch["position.Y"], ch["position.Z"]], -1).astype(np.float64)
+    world = p_cam @ c.view_rotation() + np.asarray(c.eye)
+    return ch["prim_index"].astype(int), world
+
+
+def test_bare_mesh_stands_upright_on_a_ground_and_fills_the_frame(tmp_path):
+    import numpy as np
+
+    tower = _tower_obj(tmp_path / "tower.obj")
+    prim, world = _render_gbuffer(tmp_path, tower, "--up", "z")
+    mesh = (prim >= 0) & (prim < 12)
+    ground = prim >= 12
+    rows, cols = np.nonzero(mesh)
+    height, width = rows.max() - rows.min() + 1, cols.max() - cols.min() + 1
+    assert height >= 0.75 * 36, height  # fills the frame along its tighter side
+    assert height > 2.5 * width, (height, width)  # the file's +Z is up in the image
+    assert ground[-1].all()  # the ground runs under it to the bottom of the image
+    assert np.allclose(world[ground][:, 1], 0.0, atol=1e-3)  # at the tower's foot (file z = 0 -> y = 0)
+    assert (world[mesh][:, 1] > -1e-3).all()  # the tower stands on it
+    assert world[mesh][:, 1].max() > 1.1
+
+    prim_y, world_y = _render_gbuffer(tmp_path, tower)  # read as +Y up, the tower lies on its side
+    lying = (prim_y >= 0) & (prim_y < 12)
+    assert world_y[lying][:, 1].max() < 0.31
+
+    prim_ng, _ = _render_gbuffer(tmp_path, tower, "--up", "z", "--no-ground")
+    assert 0 <= prim_ng.max() < 12 and (prim_ng[-1] == -1).all()
+
+
+def test_up_and_ground_refused_for_a_scene(capsys):
+    assert main(["render", "corner", "--up", "z", "--out", "x.png"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "bare mesh file only" in err

@@ -156,15 +156,21 @@ def test_mesh_file_scene(tmp_path):
     p = tmp_path / "ball.ply"
     trimesh.creation.icosphere(subdivisions=2, radius=2.0).export(p)
     s = load_scene(str(p))
-    assert len(s.meshes) == 1 and s.lighting == DEFAULT_LIGHTING
+    assert [m.name for m in s.meshes] == ["ball", "ground"] and s.lighting == DEFAULT_LIGHTING
     assert np.allclose(s.meshes[0].albedo, 0.8)
     assert s.source == str(p)
-    # framed: every vertex projects inside the image
+    lo, hi = s.meshes[0].vertices.min(axis=0), s.meshes[0].vertices.max(axis=0)
+    assert np.isclose(s.meshes[1].vertices[:, 1], lo[1]).all()  # the ground touches the ball's lowest point
+    assert np.isclose(s.settings["radius"], 0.1 * np.linalg.norm(hi - lo))  # R from the ball, not the ground
+    # framed: every vertex projects inside the image, and the ball fills most of it
     cam = s.camera
     vc = np.c_[s.meshes[0].vertices, np.ones(len(s.meshes[0].vertices))] @ cam.view_matrix().T
     x = vc[:, 0] / -vc[:, 2] / (cam.tan_half_fov * cam.aspect)
     y = vc[:, 1] / -vc[:, 2] / cam.tan_half_fov
     assert (vc[:, 2] < 0).all() and np.abs(x).max() < 1 and np.abs(y).max() < 1
+    assert np.abs(y).max() > 0.7
+    bare = load_scene(str(p), ground=False)
+    assert len(bare.meshes) == 1 and bare.settings == {} and bare.camera.eye == cam.eye
 
 
 def test_mesh_file_scene_errors(tmp_path):

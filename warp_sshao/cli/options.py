@@ -41,6 +41,11 @@ def add_scene_args(p: argparse.ArgumentParser) -> None:
                    help=f"built-in scene name (see 'warp-sshao scenes'), scene .toml, or mesh file "
                         f"(PLY/OBJ/STL/GLB/OFF/USD) (default: {DEFAULT_SCENE})")
     p.add_argument("--camera", metavar="FILE.json", help="camera JSON overriding the scene's camera")
+    p.add_argument("--up", choices=("x", "y", "z"), default=None,
+                   help="mesh file only: its up axis, turned to +Y (default y; a USD file is first turned by its "
+                        "stage's upAxis)")
+    p.add_argument("--ground", action=argparse.BooleanOptionalAction, default=None,
+                   help="mesh file only: stand it on a ground plane for its contact shadows (default: on)")
     p.add_argument("--width", type=int, help="image width in pixels, 1..16384 (default: the camera's, 320)")
     p.add_argument("--height", type=int, help="image height in pixels, 1..16384 (default: the camera's, 240)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: CUDA where present, else CPU)")
@@ -94,7 +99,7 @@ def load_inputs(args):
         v = getattr(args, key, None)
         if v is not None and not 1 <= v <= 16384:
             raise InputError(f"--{key}: expected 1..16384 pixels, got {v}")
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, up=getattr(args, "up", None), ground=getattr(args, "ground", None))
     camera = load_camera(args.camera) if getattr(args, "camera", None) else scene.camera
     if args.width or args.height:
         camera = camera.with_size(args.width, args.height)

@@ -185,9 +185,17 @@ def load_camera(path: str | Path) -> Camera:
         raise InputError(f"camera file '{p}': {e}") from None
 
 
-def frame_bounds(lo, hi, width: int = 320, height: int = 240, fov_y_deg: float = 40.0) -> Camera:
-    """Default camera for a bare mesh: looks at the bounds' centre from the front-above (+Z, +Y),
-    far enough that the bounding sphere fits the vertical and horizontal field of view."""
+FRAME_FILL = 0.9  # the framed bounding box spans this fraction of the image's width or height
+
+
+FRAMED_POINTS = 20000  # at most this many of `points` are projected (an even subsample)
+
+
+def frame_bounds(lo, hi, width: int = 320, height: int = 240, fov_y_deg: float = 40.0, points=None) -> Camera:
+    """Default camera for a bare mesh: looks at the bounds' centre from the front-above (+Z, +Y), +Y up,
+    from the nearest distance at which all of `points` (the mesh's vertices; default the eight corners
+    of the bounding box) lie inside FRAME_FILL of the image, so that the object fills the frame along
+    its tighter side."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     c = 0.5 * (lo + hi)
     diag = float(np.linalg.norm(hi - lo))
@@ -197,11 +205,23 @@ def frame_bounds(lo, hi, width: int = 320, height: int = 240, fov_y_deg: float =
     radius = 0.5 * diag
     if not radius > 0.0:  # a single point: some small size relative to where it is
         radius = 1e-3 * max(1.0, float(np.abs(c).max()))
-    half = math.radians(fov_y_deg) * 0.5
-    half = min(half, math.atan(math.tan(half) * width / height))
-    dist = radius / math.sin(half) * 1.05
+        lo, hi, points = c - radius, c + radius, None
     view = np.array([0.0, 0.45, 1.0])
     view /= np.linalg.norm(view)
+    f = -view
+    r = np.cross(f, (0.0, 1.0, 0.0))
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    if points is None:
+        points = [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    corners = points[:: -(-len(points) // FRAMED_POINTS)] - c
+    tan_y = math.tan(math.radians(fov_y_deg) * 0.5) * FRAME_FILL
+    tan_x = tan_y * width / height
+    # corner k at depth dist + corners[k].f must satisfy |x| <= tan_x depth and |y| <= tan_y depth
+    depth_off = corners @ f
+    need = np.maximum(np.abs(corners @ r) / tan_x, np.abs(corners @ u) / tan_y) - depth_off
+    dist = max(float(need.max()), float((-depth_off).max()) + 0.05 * radius)
     eye = c + view * dist
     return Camera(eye=tuple(eye), target=tuple(c), up=(0.0, 1.0, 0.0), fov_y_deg=fov_y_deg,
                   width=width, height=height, near=max(dist - radius * 1.5, dist * 1e-3) * 0.5,

@@ -2,7 +2,10 @@
 
 ``load_scene(spec)`` accepts a built-in scene name (``list_scenes()``), a ``.toml`` scene file or a
 mesh file (see ``meshio.SUPPORTED_EXTENSIONS``). A bare mesh becomes a scene with albedo 0.8 grey,
-``DEFAULT_LIGHTING`` (key + fill distant lights and a dim sky) and a ``camera.frame_bounds`` camera.
+``DEFAULT_LIGHTING`` (key + fill distant lights and a dim sky), turned so that its up axis (``up``,
+default y) is +Y, standing on a ground plane (``ground``, default on: the contact shadows are what
+the method is about) and framed by a ``camera.frame_bounds`` camera; its occlusion radius is 10% of
+the mesh's own bounding-box diagonal, the ground not counted.
 
 TOML scene files (strict: an unknown key anywhere, a wrong type or a missing referenced file is an
 ``InputError`` naming the file and the key path, e.g. ``mesh[2].albdo``; array indices count from 0)::
@@ -77,6 +80,14 @@ DEFAULT_LIGHTING = Lighting(
 RENDER_KEYS = ("method", "samples", "bands", "radius", "seed", "range_check", "interleave",
                "deinterleave", "lowpass_sigma_deg", "gt_rays")
 WARP_PREFIX = "warp:"
+# rotations taking a mesh file's up axis to the scenes' +Y (right-handed, det +1)
+UP_AXES = {
+    "x": np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),  # +90 deg about Z: x -> y
+    "y": np.eye(3),
+    "z": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),  # -90 deg about X: z -> y
+}
+GROUND_SIZE = 12.0  # side of a bare mesh's ground plane, in the mesh's bounding-box diagonals
+GROUND_ALBEDO = (0.75, 0.75, 0.75)
 
 
 # --------------------------------------------------------------------------------------------
@@ -275,10 +286,19 @@ def list_scenes() -> list[tuple[str, str]]:
     return [(name, desc) for name, (desc, _) in BUILTIN_SCENES.items()]
 
 
-def load_scene(spec, width: int | None = None, height: int | None = None) -> Scene:
+def load_scene(spec, width: int | None = None, height: int | None = None, up: str | None = None,
+               ground: bool | None = None) -> Scene:
     """A built-in scene name, a ``.toml`` scene file or a mesh file -> Scene. ``width``/``height``
-    override the camera's image size."""
+    override the camera's image size. For a mesh file only: ``up`` (x, y or z, default y) is the
+    file's up axis (USD files are first turned +Y up by their stage's upAxis), ``ground`` (default
+    True) puts a ground plane under it; a scene sets both itself."""
     spec_s = str(spec)
+    if up is not None and up not in UP_AXES:
+        raise InputError(f"up axis: expected one of {', '.join(UP_AXES)}, got {up!r}")
+    is_mesh = spec_s not in BUILTIN_SCENES and Path(spec_s).suffix.lower() in meshio.SUPPORTED_EXTENSIONS
+    if (up is not None or ground is not None) and not is_mesh:
+        raise InputError(f"scene '{spec_s}': an up axis and a ground apply to a bare mesh file only "
+                         f"(a scene sets its own camera and ground)")
     if spec_s in BUILTIN_SCENES:
         _, src = BUILTIN_SCENES[spec_s]
         scene = src() if callable(src) else _load_toml(Path(src))
@@ -295,7 +315,7 @@ def load_scene(spec, width: int | None = None, height: int | None = None) -> Sce
         if ext == ".toml":
             scene = _load_toml(p)
         elif ext in meshio.SUPPORTED_EXTENSIONS:
-            scene = _mesh_scene(p)
+            scene = _mesh_scene(p, up or "y", True if ground is None else bool(ground))
         else:
             raise InputError(f"scene '{spec_s}': unsupported file type '{p.suffix}' (expected a built-in scene "
                              f"({names}), a .toml scene file or a mesh: {', '.join(meshio.SUPPORTED_EXTENSIONS)})")
@@ -305,19 +325,35 @@ def load_scene(spec, width: int | None = None, height: int | None = None) -> Sce
     return scene
 
 
-def _frame(lo, hi, src: str) -> Camera:
+def _frame(lo, hi, src: str, points=None) -> Camera:
     try:
-        return frame_bounds(lo, hi, DEFAULT_WIDTH, DEFAULT_HEIGHT)
+        return frame_bounds(lo, hi, DEFAULT_WIDTH, DEFAULT_HEIGHT, points=points)
     except InputError as e:
         raise InputError(f"{src}: {e}") from None
 
 
-def _mesh_scene(p: Path) -> Scene:
+def _mesh_scene(p: Path, up: str = "y", ground: bool = True) -> Scene:
     data = meshio.load_mesh(p)
-    mesh = Mesh.from_data(p.stem, data, DEFAULT_ALBEDO)
-    lo, hi = data.bounds()
-    cam = _frame(lo, hi, f"mesh file '{p}'")
-    return Scene(p.stem, [mesh], DEFAULT_LIGHTING, cam, {}, str(p), f"mesh file {p.name}")
+    if up != "y":
+        turn = np.eye(4)
+        turn[:3, :3] = UP_AXES[up]
+        data = data.transformed(turn)
+    meshes = [Mesh.from_data(p.stem, data, DEFAULT_ALBEDO)]
+    lo, hi = (np.asarray(b, np.float64) for b in data.bounds())
+    diag = float(np.linalg.norm(hi - lo))
+    cam = _frame(lo, hi, f"mesh file '{p}'", data.vertices[np.unique(data.faces)])
+    settings = {}
+    description = f"mesh file {p.name}"
+    if ground:
+        centre = (0.5 * (lo[0] + hi[0]), lo[1], 0.5 * (lo[2] + hi[2]))
+        size = GROUND_SIZE * diag
+        meshes.append(Mesh.from_data("ground", meshio.plane(centre, size, 1), GROUND_ALBEDO))
+        # the far ground stays inside the view volume; R stays the mesh's own (10% of its diagonal)
+        reach = float(np.linalg.norm(np.subtract(cam.eye, centre))) + size
+        cam = replace(cam, far=max(cam.far, 1.1 * reach))
+        settings = {"radius": 0.1 * max(diag, 1e-6)}
+        description += " on a ground plane"
+    return Scene(p.stem, meshes, DEFAULT_LIGHTING, cam, settings, str(p), description)
 
 
 # --------------------------------------------------------------------------------------------
