@@ -17,6 +17,38 @@ import numpy as np
 from .errors import InputError
 
 IMAGE_FORMATS = (".exr", ".png")
+# The EXR channels (docs/conventions.md, "Output files"), in file order: each buffer and its channels.
+# The SH buffers hold one channel per coefficient, "shV.0" .. "shV.<bands^2 - 1>" (``channel_names``).
+EXR_CHANNELS = {
+    "rgb": ("R", "G", "B"),                     # shaded linear radiance
+    "coverage": ("A",),                         # 1 where geometry covers the pixel, else 0
+    "depth": ("Z",),                            # camera-space depth -z, 0 on background
+    "position": ("position.X", "position.Y", "position.Z"),        # camera space
+    "sh_normal": ("sh_normal.X", "sh_normal.Y", "sh_normal.Z"),    # camera space
+    "geo_normal": ("geo_normal.X", "geo_normal.Y", "geo_normal.Z"),  # camera space
+    "albedo": ("albedo.R", "albedo.G", "albedo.B"),
+    "prim_index": ("prim_index",),              # the file's triangle index, -1 on background
+    "ao": ("ao",),
+    "shV": ("shV.{k}",),
+    "shT": ("shT.{k}",),
+    "bent_normal": ("bent_normal.X", "bent_normal.Y", "bent_normal.Z"),  # camera space
+}
+
+
+def channel_names(buffer: str, coefficients: int = 0) -> tuple[str, ...]:
+    """The EXR channel names of `buffer` (``EXR_CHANNELS``); an SH buffer has `coefficients` of them."""
+    names = EXR_CHANNELS[buffer]
+    if "{k}" in names[0]:
+        return tuple(names[0].format(k=k) for k in range(coefficients))
+    return names
+
+
+def split_channels(buffer: str, a: np.ndarray, coefficients: int = 0) -> dict[str, np.ndarray]:
+    """(H, W) or (H, W, C) array -> {channel name: (H, W) array} of `buffer`."""
+    names = channel_names(buffer, coefficients)
+    if a.ndim == 2:
+        return {names[0]: a}
+    return {name: a[..., k] for k, name in enumerate(names)}
 
 
 def check_output_path(path: str | Path, formats=IMAGE_FORMATS) -> Path:

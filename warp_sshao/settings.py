@@ -11,8 +11,22 @@ from dataclasses import dataclass, fields, replace
 from .errors import InputError
 
 DISTANCES = ("volume", "sphere")
-METHODS = ("gbuffer", "ssao", "sshao", "ssdo", "gt", "reference")
+# The one list of method names (``--method``, scene files, validation), each with its one-line
+# description; ``render.occlusion.METHODS`` implements every name but "gbuffer" and checks that it does.
+METHODS = {
+    "gbuffer": "the G-buffer only (shading normals as colours)",
+    "ssao": "screen-space AO, shaded with the SH lighting",
+    "sshao": "screen-space SH occlusion (the paper)",
+    "ssdo": "screen-space directional occlusion",
+    "gt": "ray-traced SH truth",
+    "reference": "ray-traced, lighting not band-limited",
+}
+CHOICES = {"method": tuple(METHODS), "distances": DISTANCES}  # the string settings' allowed values
 MAX_RADIUS = 1e30  # finite radii stay far inside float32
+# The largest image width or height anywhere (cameras, --width/--height of every command): pixel
+# indices and per-pixel seeds stay far inside int32; whether an image fits in memory is the memory
+# guard's call (cli.options.check_memory), not this limit's.
+MAX_SIDE = 16384
 
 
 @dataclass(frozen=True)

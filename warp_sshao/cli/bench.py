@@ -9,8 +9,8 @@ from pathlib import Path
 
 def add_arguments(p) -> None:
     p.add_argument("scene", nargs="?", default="figure1", help="scene to time (default figure1)")
-    p.add_argument("--width", type=int, default=1280, help="image width, 1..16384 (default 1280)")
-    p.add_argument("--height", type=int, default=720, help="image height, 1..16384 (default 720)")
+    p.add_argument("--width", type=int, default=1280, help=f"image width, 1..{options.MAX_SIDE} (default 1280)")
+    p.add_argument("--height", type=int, default=720, help=f"image height, 1..{options.MAX_SIDE} (default 720)")
     p.add_argument("--samples", type=int, default=16, help="screen-space samples per pixel, 1..4096 (default 16)")
     p.add_argument("--bands", type=int, default=3, help="SH bands, 1..4 (default 3)")
     p.add_argument("--repeat", type=int, default=7, help="timed repetitions per stage (median reported), 1..1000 (default 7)")
@@ -44,8 +44,7 @@ def run(args) -> int:
     if not 1 <= args.repeat <= 1000:
         raise InputError(f"--repeat: expected 1..1000, got {args.repeat}")
     for key in ("width", "height"):
-        if not 1 <= getattr(args, key) <= 16384:
-            raise InputError(f"--{key}: expected 1..16384 pixels, got {getattr(args, key)}")
+        options.check_side(key, getattr(args, key))
     settings = Settings(samples=args.samples, bands=args.bands, gt_rays=args.gt_rays)
     if args.json:
         from ..io import check_output_path

@@ -7,7 +7,7 @@ import os
 import sys
 
 from ..errors import InputError
-from ..settings import METHODS, Settings
+from ..settings import MAX_SIDE, METHODS, Settings
 
 DEFAULT_SCENE = "figure1"
 # Per pixel the render keeps ~40 float32 buffers (G-buffer, SH vectors before and after filtering),
@@ -46,8 +46,8 @@ def add_scene_args(p: argparse.ArgumentParser) -> None:
                         "stage's upAxis)")
     p.add_argument("--ground", action=argparse.BooleanOptionalAction, default=None,
                    help="mesh file only: stand it on a ground plane for its contact shadows (default: on)")
-    p.add_argument("--width", type=int, help="image width in pixels, 1..16384 (default: the camera's, 320)")
-    p.add_argument("--height", type=int, help="image height in pixels, 1..16384 (default: the camera's, 240)")
+    p.add_argument("--width", type=int, help=f"image width in pixels, 1..{MAX_SIDE} (default: the camera's, 320)")
+    p.add_argument("--height", type=int, help=f"image height in pixels, 1..{MAX_SIDE} (default: the camera's, 240)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: CUDA where present, else CPU)")
     p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
 
@@ -56,8 +56,8 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
     d = Settings()
     if method_default is not None:
         p.add_argument("--method", choices=METHODS, default=None,
-                       help=f"gbuffer | ssao | sshao (the paper) | ssdo | gt (ray-traced SH truth) | reference "
-                            f"(ray-traced, not band-limited) (default: the scene's, else {method_default})")
+                       help="; ".join(f"{k}: {v}" for k, v in METHODS.items())
+                            + f" (default: the scene's, else {method_default})")
     p.add_argument("--samples", type=int, help=f"screen-space samples per pixel N, 1..4096 (default {d.samples}); cost ~N")
     p.add_argument("--bands", type=int, help=f"SH bands L, 1..4 (default {d.bands}); 1 = plain AO")
     p.add_argument("--radius", type=float_or_inf,
@@ -79,6 +79,12 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
                    help=f"rays per pixel of the ray-traced truth, 1..65536 (default {d.gt_rays})")
 
 
+def check_side(key: str, v: int | None) -> None:
+    """--width / --height: 1..MAX_SIDE pixels (None: not given)."""
+    if v is not None and not 1 <= v <= MAX_SIDE:
+        raise InputError(f"--{key}: expected 1..{MAX_SIDE} pixels, got {v}")
+
+
 def settings_from_args(args, base: Settings) -> Settings:
     changes = {}
     for name in ("method", "samples", "bands", "radius", "seed", "distances", "range_check", "interleave", "deinterleave",
@@ -96,9 +102,7 @@ def load_inputs(args):
     from ..settings import settings_from_dict
 
     for key in ("width", "height"):
-        v = getattr(args, key, None)
-        if v is not None and not 1 <= v <= 16384:
-            raise InputError(f"--{key}: expected 1..16384 pixels, got {v}")
+        check_side(key, getattr(args, key, None))
     scene = load_scene(args.scene, up=getattr(args, "up", None), ground=getattr(args, "ground", None))
     camera = load_camera(args.camera) if getattr(args, "camera", None) else scene.camera
     if args.width or args.height:

@@ -13,8 +13,8 @@ def add_arguments(p) -> None:
     p.add_argument("--full", action="store_true",
                    help="the complete sweep: 320x240, 1024 truth rays, "
                         "both sample distances, range check on/off")
-    p.add_argument("--width", type=int, help="image width (default 160, --full 320)")
-    p.add_argument("--height", type=int, help="image height (default 120, --full 240)")
+    p.add_argument("--width", type=int, help=f"image width, 1..{options.MAX_SIDE} (default 160, --full 320)")
+    p.add_argument("--height", type=int, help=f"image height, 1..{options.MAX_SIDE} (default 120, --full 240)")
     p.add_argument("--samples", default="4,8,16,32", help="comma-separated sample counts (default 4,8,16,32)")
     p.add_argument("--bands", default="1,2,3,4", help="comma-separated band counts (default 1,2,3,4)")
     p.add_argument("--methods", default="ssao,ssdo,sshao", help="comma-separated methods (default ssao,ssdo,sshao)")
@@ -61,8 +61,7 @@ def run(args) -> int:
     width = args.width or (320 if args.full else 160)
     height = args.height or (240 if args.full else 120)
     for key, v in (("width", width), ("height", height)):
-        if not 1 <= v <= 4096:
-            raise InputError(f"--{key}: expected 1..4096 pixels, got {v}")
+        options.check_side(key, v)
     gt_rays = args.gt_rays or (1024 if args.full else 256)
     Settings(gt_rays=gt_rays)  # validates
     scenes = [load_scene(s) for s in args.scenes]

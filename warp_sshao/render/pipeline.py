@@ -13,6 +13,7 @@ import numpy as np
 import warp as wp
 
 from .. import sh
+from ..io import EXR_CHANNELS, split_channels
 from ..scene.camera import Camera
 from .filtering import deinterleave, deinterleave_shade, deinterleave_shade_ao, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
@@ -36,34 +37,20 @@ class RenderResult:
     def channels(self) -> dict[str, np.ndarray]:
         """EXR channels named as in docs/conventions.md (camera space)."""
         g = self.gbuffer.numpy()
-        ch: dict[str, np.ndarray] = {}
-        if self.rgb is not None:
-            rgb = self.rgb.numpy()
-            ch.update({"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2]})
-        ch["A"] = g["coverage"]
-        ch["Z"] = g["depth"]
-        for name in ("position", "sh_normal", "geo_normal"):
-            for k, axis in enumerate("XYZ"):
-                ch[f"{name}.{axis}"] = g[name][..., k]
-        for k, c in enumerate("RGB"):
-            ch[f"albedo.{c}"] = g["albedo"][..., k]
         prim = g["prim_index"]
         if self.prim_map is not None:  # name the file's triangles, counting the skipped degenerate ones
             prim = np.where(prim >= 0, self.prim_map[np.maximum(prim, 0)], -1)
-        ch["prim_index"] = prim.astype(np.float32)
+        g["prim_index"] = prim.astype(np.float32)
         occ = self.occlusion
+        layers = {"rgb": self.rgb, **g, "ao": None, "shV": None, "shT": None, "bent_normal": self.bent_normal}
         if occ is not None:
-            ch["ao"] = occ.ao.numpy()
-            nb = occ.bands * occ.bands
-            for name, arr in (("shV", occ.shV), ("shT", occ.shT)):
-                if arr is not None:
-                    a = arr.numpy()
-                    for k in range(nb):
-                        ch[f"{name}.{k}"] = a[..., k]
-        if self.bent_normal is not None:
-            b = self.bent_normal.numpy()
-            for k, axis in enumerate("XYZ"):
-                ch[f"bent_normal.{axis}"] = b[..., k]
+            layers.update(ao=occ.ao, shV=occ.shV, shT=occ.shT)
+        nb = occ.bands * occ.bands if occ is not None else 0
+        ch: dict[str, np.ndarray] = {}
+        for name in EXR_CHANNELS:
+            a = layers[name]
+            if a is not None:
+                ch.update(split_channels(name, a if isinstance(a, np.ndarray) else a.numpy(), nb))
         return ch
 
     def header(self) -> dict[str, str]:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..settings import MAX_SIDE
 from .meshio import MAX_COORD
 
 MAX_CAMERA_COORD = 10 * MAX_COORD  # eye/target (see meshio.MAX_COORD): distances^2 stay inside float32
@@ -22,7 +23,6 @@ MIN_FRAMED_SIZE = 1e-9  # smallest scene (bounding-box diagonal) frame_bounds fr
 
 CAMERA_KEYS = ("eye", "target", "up", "fov_y_deg", "width", "height", "near", "far")
 REQUIRED_KEYS = ("eye", "target", "up", "fov_y_deg", "width", "height")
-MAX_SIDE = 16384
 
 
 @dataclass(frozen=True)

@@ -17,9 +17,8 @@ TOML scene files (strict: an unknown key anywhere, a wrong type or a missing ref
     target = [0, 0.5, 0]              #   to 320 x 240. No [camera]: framed from the scene bounds.
     fov_y_deg = 45
     [render]                          # scalars passed through as Scene.settings (validated by
-    samples = 16                      #   settings.settings_from_dict): method, samples, bands, radius,
-                                      #   seed, range_check, interleave, deinterleave,
-                                      #   lowpass_sigma_deg, gt_rays
+    samples = 16                      #   settings.settings_from_dict): any field of settings.Settings,
+    distances = "sphere"              #   e.g. method, samples, bands, radius, seed, distances
     [[mesh]]                          # exactly one of `file` or `shape`
     file = "bunny.ply"                # relative to this file; "warp:PATH" is relative to the
     crease_deg = 30                   #   installed warp package. crease_deg (file only): recompute
@@ -61,6 +60,7 @@ import numpy as np
 from . import meshio
 from .camera import CAMERA_KEYS, Camera, camera_from_dict, frame_bounds
 from ..errors import InputError
+from ..settings import FIELD_NAMES
 from .lights import DistantLight, Environment, Lighting
 
 
@@ -77,8 +77,7 @@ DEFAULT_LIGHTING = Lighting(
             DistantLight((-0.8, 0.5, 0.3), (0.5, 0.55, 0.65), 10.0)),  # fill: cool, left
     sky=(0.06, 0.065, 0.075),
 )
-RENDER_KEYS = ("method", "samples", "bands", "radius", "seed", "range_check", "interleave",
-               "deinterleave", "lowpass_sigma_deg", "gt_rays")
+RENDER_KEYS = FIELD_NAMES  # [render] takes exactly the Settings fields
 WARP_PREFIX = "warp:"
 # rotations taking a mesh file's up axis to the scenes' +Y (right-handed, det +1)
 UP_AXES = {

@@ -6,4 +6,8 @@ from .ssao import ssao
 from .ssdo import ssdo
 from .sshao import sshao
 
+from ...settings import METHODS as _NAMES
+
 METHODS = {"ssao": ssao, "sshao": sshao, "ssdo": ssdo, "gt": gt, "reference": reference}
+if set(METHODS) != set(_NAMES) - {"gbuffer"}:  # settings.METHODS is the one list of names
+    raise ImportError(f"occlusion methods {sorted(METHODS)} do not implement settings.METHODS {list(_NAMES)}")
