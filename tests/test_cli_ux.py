@@ -184,3 +184,47 @@ def test_up_and_ground_refused_for_a_scene(capsys):
     assert main(["render", "corner", "--up", "z", "--out", "x.png"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "bare mesh file only" in err
+
+
+def test_tone_map_keeps_mid_grey_and_exposure_is_in_stops():
+    import numpy as np
+
+    from warp_sshao.io import TONE_KNEE, to_display, tonemap
+
+    x = np.linspace(0.0, 50.0, 20001, dtype=np.float32)
+    y = tonemap(x)
+    assert tonemap(np.float32(0.5)) == np.float32(0.5)  # the docstring's promise
+    assert to_display(np.full((1, 1, 3), 0.5, np.float32))[0, 0].tolist() == [188, 188, 188]  # sRGB(0.5)
+    below = x <= TONE_KNEE
+    assert np.array_equal(y[below], x[below])  # identity up to the knee
+    assert (np.diff(y) >= 0).all() and y.max() <= 1.0 and tonemap(np.float32(4.0)) < 1.0 and np.isclose(tonemap(np.float32(2.0)), 0.975, atol=1e-3)
+    slope = np.diff(y) / np.diff(x)
+    assert np.abs(np.diff(slope)).max() < 1e-2  # C1 at the knee: no visible band
+    assert tonemap(np.float32(0.25), exposure=1.0) == np.float32(0.5)
+    assert tonemap(np.float32(1.0), exposure=-1.0) == np.float32(0.5)
+
+
+def test_png_background_is_the_sky_and_default_output_names(tmp_path, monkeypatch):
+    import json
+
+    import numpy as np
+    from PIL import Image
+
+    from warp_sshao.io import read_exr, to_display
+    from warp_sshao.scene.files import load_scene
+
+    monkeypatch.chdir(tmp_path)
+    # figure1 seen from above its ground, looking up: only sky
+    (tmp_path / "cam.json").write_text(json.dumps({"eye": [0, 1, 0], "target": [0, 5, 0], "up": [0, 0, -1],
+                                                   "fov_y_deg": 40, "width": 8, "height": 6}))
+    common = ["figure1", "--camera", "cam.json", "--samples", "2", "--quiet"]
+    assert main(["render", *common]) == 0
+    png = np.asarray(Image.open(tmp_path / "out" / "figure1_sshao.png"))
+    sky = np.asarray(load_scene("figure1").lighting.sky, np.float32)
+    assert (png == to_display(sky[None, None])[0, 0]).all() and png.max() > 0
+    assert main(["render", *common, "--method", "ssao", "--out", "x.exr"]) == 0
+    ch, _ = read_exr(tmp_path / "x.exr")
+    assert (ch["A"] == 0).all() and (ch["R"] == 0).all()  # the EXR keeps radiance 0 off geometry
+    assert main(["render", "corner", "--width", "8", "--height", "6", "--samples", "2", "--quiet",
+                 "--compare", "ssao,sshao"]) == 0
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["corner_compare.png", "figure1_sshao.png"]

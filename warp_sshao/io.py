@@ -112,11 +112,18 @@ def read_exr(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     return chans, header
 
 
-def tonemap(rgb: np.ndarray, exposure: float = 1.0) -> np.ndarray:
-    """Linear radiance -> display [0, 1]: extended Reinhard with white point 4 (keeps values
-    below ~0.5 nearly linear, rolls highlights off instead of clipping)."""
-    x = np.maximum(np.asarray(rgb, np.float32) * np.float32(exposure), np.float32(0.0))
-    return np.clip(x * (1.0 + x * np.float32(1.0 / 16.0)) / (1.0 + x), 0.0, 1.0)
+TONE_KNEE = 0.5  # the tone curve is the identity up to here: mid-grey 0.5 shows as sRGB 188 of 255
+
+
+def tonemap(rgb: np.ndarray, exposure: float = 0.0) -> np.ndarray:
+    """Linear radiance -> display [0, 1], after scaling by 2^`exposure` (stops). The identity up to
+    the knee k = TONE_KNEE (so 0.5 stays 0.5, and shading below it keeps its ratios), then an
+    exponential shoulder k + (1 - k)(1 - exp(-(x - k)/(1 - k))) with slope 1 at the knee that rolls
+    highlights off towards 1 instead of clipping them (x = 1 shows as 0.816, x = 2 as 0.975)."""
+    k = np.float32(TONE_KNEE)
+    x = np.maximum(np.asarray(rgb, np.float32) * np.float32(2.0 ** exposure), np.float32(0.0))
+    shoulder = k + (1 - k) * -np.expm1(-(np.maximum(x, k) - k) / (1 - k))
+    return np.where(x <= k, x, shoulder).astype(np.float32)
 
 
 def srgb_encode(x: np.ndarray) -> np.ndarray:
@@ -127,12 +134,16 @@ def srgb_encode(x: np.ndarray) -> np.ndarray:
     return out
 
 
-def to_display(img: np.ndarray, tone: bool = True) -> np.ndarray:
-    """(H, W[, 3]) linear -> (H, W, 3) uint8 sRGB."""
+def to_display(img: np.ndarray, tone: bool = True, exposure: float = 0.0) -> np.ndarray:
+    """(H, W[, 3]) linear -> (H, W, 3) uint8 sRGB: radiance tone-mapped (``tonemap``), values in [0, 1]
+    such as ao (`tone` False) only scaled by 2^`exposure` and clipped."""
     a = np.asarray(img, np.float32)
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=2)
-    a = tonemap(a) if tone else a
+    if tone:
+        a = tonemap(a, exposure)
+    elif exposure:
+        a = a * np.float32(2.0 ** exposure)
     return (srgb_encode(a) * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
 
 

@@ -14,10 +14,13 @@ from ..errors import InputError
 def add_arguments(p) -> None:
     options.add_scene_args(p)
     options.add_settings_args(p)
-    p.add_argument("--out", default="out/render.png",
+    p.add_argument("--out", default=None,
                    help="output file: .exr (all channels, docs/conventions.md) or .png (tone-mapped sRGB); "
                         ".gif with --orbit; .png with --compare. The folder must exist (out/ is created) "
-                        "(default out/render.png)")
+                        "(default out/SCENE_METHOD.png, out/SCENE_METHOD_orbit.gif, out/SCENE_compare.png)")
+    p.add_argument("--exposure", type=float, default=0.0,
+                   help="PNG/GIF brightness in stops: radiance x 2^EXPOSURE before the tone curve, which keeps "
+                        "values up to 0.5 (mid-grey) as they are and rolls higher ones off towards white (default 0)")
     p.add_argument("--compare", metavar="M1,M2,...",
                    help="render these methods (e.g. ssao,sshao,gt) into one labelled side-by-side PNG with a close-up")
     p.add_argument("--orbit", type=int, metavar="FRAMES",
@@ -27,11 +30,22 @@ def add_arguments(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
 
 
-def _output_path(args) -> Path:
+def default_output(scene_name: str, method: str, orbit: bool = False, compare: bool = False) -> Path:
+    """out/SCENE_METHOD.png (out/SCENE_METHOD_orbit.gif, out/SCENE_compare.png), the scene's name
+    reduced to letters, digits, '-' and '_'."""
+    import re
+
+    stem = re.sub(r"[^A-Za-z0-9_-]+", "_", scene_name).strip("_") or "scene"
+    if compare:
+        return Path("out") / f"{stem}_compare.png"
+    return Path("out") / (f"{stem}_{method}_orbit.gif" if orbit else f"{stem}_{method}.png")
+
+
+def _output_path(args, scene_name: str, method: str) -> Path:
     from ..io import check_output_path
 
     formats = (".gif",) if args.orbit else (".png",) if args.compare else (".exr", ".png")
-    out = Path(args.out)
+    out = Path(args.out) if args.out else default_output(scene_name, method, bool(args.orbit), bool(args.compare))
     if out.suffix.lower() not in formats:
         check_output_path(out, formats)  # raises with the format message
     if out.parent == Path("out") and not out.parent.exists():
@@ -55,13 +69,14 @@ def _summary(out: Path, what: str, timings: dict, elapsed: float) -> str:
     return f"wrote {out} ({what}) in {elapsed:.2f} s | {stages}"
 
 
-def write_result(result, out: Path) -> None:
+def write_result(result, out: Path, lighting=None, exposure: float = 0.0) -> None:
+    """EXR: every channel as rendered; PNG: the display image with `lighting`'s sky as background."""
     from ..io import to_display, write_exr, write_png
 
     if out.suffix.lower() == ".exr":
         write_exr(out, result.channels(), result.header())
     else:
-        write_png(out, to_display(result.display_image(), tone=result.rgb is not None))
+        write_png(out, to_display(result.display_image(lighting), tone=result.rgb is not None, exposure=exposure))
 
 
 def run(args) -> int:
@@ -70,24 +85,28 @@ def run(args) -> int:
         raise InputError(f"--orbit: expected 2..3600 frames, got {args.orbit}")
     if not (args.fps > 0 and math.isfinite(args.fps)):
         raise InputError(f"--fps: expected a positive frame rate, got {args.fps}")
+    if not -20.0 <= args.exposure <= 20.0:
+        raise InputError(f"--exposure: expected stops in [-20, 20], got {args.exposure}")
     methods = _compare_methods(args.compare) if args.compare else None
     scene, camera, settings = options.load_inputs(args)
     if args.orbit:  # every frame stays in memory until the GIF is written
         px = camera.width * camera.height
         options.check_memory(px, scene.n_triangles, f"{camera.width}x{camera.height} x {args.orbit} frames",
                          extra_bytes=px * args.orbit * options.BYTES_PER_GIF_PIXEL)
-    out = _output_path(args)
+    out = _output_path(args, scene.name, settings.method)
     device = options.init_warp(args.device, args.threads, quiet=args.quiet)
     t0 = time.perf_counter()
     if methods:
         from ..viz.compare import render_comparison
 
-        timings = render_comparison(scene, camera, settings, methods, device, out, progress=not args.quiet)
+        timings = render_comparison(scene, camera, settings, methods, device, out, progress=not args.quiet,
+                                    exposure=args.exposure)
         what = f"{', '.join(methods)} side by side, {camera.width}x{camera.height}"
     elif args.orbit:
         from ..viz.animate import render_orbit
 
-        timings = render_orbit(scene, camera, settings, device, out, args.orbit, args.fps, progress=not args.quiet)
+        timings = render_orbit(scene, camera, settings, device, out, args.orbit, args.fps, progress=not args.quiet,
+                               exposure=args.exposure)
         what = f"{args.orbit} frames of {settings.method}, median frame {timings['frame'] * 1e3:.1f} ms"
     else:
         from tqdm import tqdm
@@ -111,7 +130,7 @@ def run(args) -> int:
             if staged and time.perf_counter() - t_start > 1.0:
                 sys.stderr.write("\n")  # end the bar's line before the CLI's one-line message
             raise
-        write_result(result, out)
+        write_result(result, out, scene.lighting, args.exposure)
         timings = result.timings
         count = f"{settings.gt_rays} rays" if settings.method in ("gt", "reference") else f"{settings.samples} samples"
         what = f"{settings.method}, {camera.width}x{camera.height}, {count}, {settings.bands} bands, " \

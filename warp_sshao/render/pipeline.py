@@ -59,10 +59,20 @@ class RenderResult:
                 "bands": str(s.bands), "radius": repr(float(self.radius)), "seed": str(s.seed),
                 "gt_rays": str(s.gt_rays), "software": "warp_sshao"}
 
-    def display_image(self) -> np.ndarray:
-        """(H, W, 3) linear image for PNG: shaded RGB, else ao, else shaded normals."""
+    def display_image(self, lighting=None) -> np.ndarray:
+        """(H, W, 3) linear image for PNG: shaded RGB, else ao, else shaded normals. With `lighting`
+        (the scene's) the shaded image shows its sky or environment where no geometry covers a pixel."""
         if self.rgb is not None:
-            return self.rgb.numpy()
+            rgb = self.rgb.numpy()
+            if lighting is None:
+                return rgb
+            empty = self.gbuffer.coverage.numpy() == 0
+            if empty.any():
+                rgb = rgb.copy()  # on the CPU .numpy() shares the render's buffer
+                rays = self.camera.pixel_rays()[empty]
+                world = (rays / np.linalg.norm(rays, axis=1, keepdims=True)) @ self.camera.view_rotation()
+                rgb[empty] = lighting.background(world)
+            return rgb
         if self.occlusion is not None:
             return np.repeat(self.occlusion.ao.numpy()[..., None], 3, axis=2)
         g = self.gbuffer.numpy()

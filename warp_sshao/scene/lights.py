@@ -259,6 +259,15 @@ class Lighting:
             out += self.environment.lookup(d)
         return out
 
+    def background(self, dirs) -> np.ndarray:
+        """(N, 3) radiance seen past the geometry in unit world directions: the sky plus the
+        environment's texel (the distant lights' small discs are left out of a picture's background)."""
+        d = np.asarray(dirs, np.float64).reshape(-1, 3)
+        out = np.broadcast_to(np.asarray(self.sky), d.shape).copy()
+        if self.environment is not None:
+            out += self.environment.lookup(d)
+        return out
+
     def average(self) -> np.ndarray:
         """(3,) mean radiance over the sphere, (1/4 pi) int L dw."""
         out = np.asarray(self.sky, np.float64).copy()

@@ -23,7 +23,8 @@ def orbit_camera(camera: Camera, angle: float) -> Camera:
                   width=camera.width, height=camera.height, near=camera.near, far=camera.far)
 
 
-def render_orbit(scene, camera, settings, device, out, frames: int, fps: float, progress=True) -> dict:
+def render_orbit(scene, camera, settings, device, out, frames: int, fps: float, progress=True,
+                 exposure: float = 0.0) -> dict:
     from tqdm import tqdm
 
     from ..render.pipeline import render
@@ -33,7 +34,7 @@ def render_orbit(scene, camera, settings, device, out, frames: int, fps: float, 
         cam = orbit_camera(camera, 2.0 * math.pi * k / frames)
         t0 = time.perf_counter()
         res = render(scene, settings, cam, device=device, t=k / fps, want_sh=False)
-        images.append(to_display(res.display_image(), tone=res.rgb is not None))
+        images.append(to_display(res.display_image(scene.lighting), tone=res.rgb is not None, exposure=exposure))
         times.append(time.perf_counter() - t0)
     write_animation(out, images, fps)
     steady = times[1:] if len(times) > 2 else times  # the first frame compiles kernels

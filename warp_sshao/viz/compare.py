@@ -23,7 +23,7 @@ def closeup_window(ao: np.ndarray, coverage: np.ndarray, frac: float = 1 / 3) ->
     return int(r), int(r + wh), int(q), int(q + ww)
 
 
-def render_comparison(scene, camera, settings, methods, device, out, progress=True) -> dict:
+def render_comparison(scene, camera, settings, methods, device, out, progress=True, exposure: float = 0.0) -> dict:
     from tqdm import tqdm
 
     from ..render.pipeline import render, warm_up
@@ -36,11 +36,12 @@ def render_comparison(scene, camera, settings, methods, device, out, progress=Tr
         results[m] = render(scene, settings.with_(method=m), camera, device=device, dscene=dscene, progress=progress,
                             want_sh=False)
         timings[m] = time.perf_counter() - t0
-    panels = [label_image(to_display(r.display_image()), LABELS.get(m, m)) for m, r in results.items()]
+    shown = {m: to_display(r.display_image(scene.lighting), exposure=exposure) for m, r in results.items()}
+    panels = [label_image(img, LABELS.get(m, m)) for m, img in shown.items()]
     first = results[methods[0]]
     r0, r1, c0, c1 = closeup_window(first.occlusion.ao.numpy(), first.gbuffer.coverage.numpy())
     pair = methods[:2] if len(methods) > 1 else methods
-    crops = [to_display(results[m].display_image())[r0:r1, c0:c1] for m in pair]
+    crops = [shown[m][r0:r1, c0:c1] for m in pair]
     crop = np.concatenate(crops, axis=1)
     h = camera.height
     scale = max(1, h // crop.shape[0])
