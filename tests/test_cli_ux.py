@@ -228,3 +228,38 @@ def test_png_background_is_the_sky_and_default_output_names(tmp_path, monkeypatc
     assert main(["render", "corner", "--width", "8", "--height", "6", "--samples", "2", "--quiet",
                  "--compare", "ssao,sshao"]) == 0
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["corner_compare.png", "figure1_sshao.png"]
+
+
+def test_validate_times_the_bench_frame_and_strict_exits_3(tmp_path, monkeypatch, capsys):
+    import csv
+
+    import warp_sshao.render.pipeline as pipeline
+    import warp_sshao.study.validate as study_validate
+    from warp_sshao.study.bench import COST_RATIO_TARGET
+
+    calls = []
+    real_render = pipeline.render
+
+    def spy(*a, **kw):
+        calls.append(kw.get("want_sh", True))
+        return real_render(*a, **kw)
+
+    monkeypatch.setattr(pipeline, "render", spy)
+    args = ["validate", "corner", "--width", "16", "--height", "12", "--samples", "4", "--bands", "2",
+            "--methods", "ssao,sshao", "--gt-rays", "16", "--repeat", "2", "--quiet", "--out", str(tmp_path / "v")]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    rows = list(csv.DictReader(open(tmp_path / "v" / "results.csv")))
+    screen_rows = [r for r in rows if r["method"] in ("ssao", "sshao")]
+    # per row: one render with SH buffers for the errors, then warm-up + 2 timed engine frames
+    assert calls.count(False) == 3 * len(screen_rows) and calls.count(True) == len(screen_rows) + 2  # + 2 truths
+    assert f"within {COST_RATIO_TARGET}x" in out
+
+    failing = [{"claim": "a claim", "measured": "x", "holds": False}]
+    monkeypatch.setattr(study_validate, "evaluate_claims", lambda rows: failing)
+    small = ["validate", "corner", "--width", "16", "--height", "12", "--samples", "4", "--bands", "1",
+             "--methods", "ssao", "--gt-rays", "16", "--repeat", "1", "--quiet", "--out", str(tmp_path / "w")]
+    assert main(small) == 0  # reported, not failed, without --strict
+    capsys.readouterr()
+    assert main([*small, "--strict"]) == 3
+    assert "1 of 1 claims do not hold" in capsys.readouterr().err

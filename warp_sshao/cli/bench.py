@@ -27,7 +27,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..study.bench import _format_table, _write_json, host_scaling, median_time, median_times_interleaved, thread_speedup
+    from ..study.bench import (_format_table, _write_json, engine_frame, host_scaling, median_time,
+                               median_times_interleaved, thread_speedup)
     import numpy as np
     import warp as wp
 
@@ -35,7 +36,7 @@ def run(args) -> int:
     from ..errors import InputError
     from ..render.filtering import deinterleave, lowpass_vector
     from ..render.occlusion import METHODS, Frame
-    from ..render.pipeline import camera_light_sh, render, render_gbuffer, scene_radius
+    from ..render.pipeline import camera_light_sh, render_gbuffer, scene_radius
     from ..render.raster import rasterize, resolve_gbuffer, upload_scene
     from ..scene.files import load_scene
     from ..settings import Settings
@@ -98,7 +99,7 @@ def run(args) -> int:
     ms["shade"] = median_time(lambda: shade_fused(occ.lit, g), rep, sync) * 1e3
 
     def frame_of(method):
-        return lambda: render(scene, settings.with_(method=method), cam, device=device, dscene=ds, want_sh=False)
+        return engine_frame(scene, settings.with_(method=method), cam, device, ds)
 
     frame_sshao = frame_of("sshao")
     frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao}, rep, sync)

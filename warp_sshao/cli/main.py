@@ -1,7 +1,8 @@
 """Command line: ``warp-sshao render|validate|inspect|bench|scenes``. Thin: parsing, validation at the
 boundary, progress and summaries; the work is in the library. Heavy imports stay inside commands.
 
-Exit codes: 0 success, 2 bad input (one line on stderr), 1 internal failure, 130 interrupted.
+Exit codes: 0 success, 2 bad input (one line on stderr), 1 internal failure, 3 a claim of
+``validate --strict`` does not hold, 130 interrupted.
 """
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ DESCRIPTION = ("Screen Space Spherical Harmonics Occlusion (SSSHO) rendered with
                "a ray-traced truth.")
 EPILOG = ("'warp-sshao' alone, or with only a scene, renders it (the 'render' command). "
           "'warp-sshao COMMAND --help' lists a command's options. "
-          "Exit codes: 0 success, 2 bad input, 1 internal failure, 130 interrupted.")
+          "Exit codes: 0 success, 2 bad input, 1 internal failure, 3 a claim of 'validate --strict' fails, "
+          "130 interrupted.")
 
 
 def _build_parser() -> argparse.ArgumentParser:

@@ -4,7 +4,9 @@ from __future__ import annotations
 from ..study.validate import README_BEGIN, README_END
 from . import options
 
+import sys
 from pathlib import Path
+
 
 def add_arguments(p) -> None:
     p.add_argument("scenes", nargs="*", default=["figure1", "corner"],
@@ -25,6 +27,7 @@ def add_arguments(p) -> None:
     p.add_argument("--camera", metavar="FILE.json", help="camera JSON used for every scene")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
     p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+    p.add_argument("--strict", action="store_true", help="exit with status 3 when a claim does not hold")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -112,4 +115,8 @@ def run(args) -> int:
           f"{len(images)} image grids")
     for c in claims:
         print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
+    failed = [c for c in claims if not c["holds"]]
+    if failed and args.strict:
+        print(f"warp-sshao: {len(failed)} of {len(claims)} claims do not hold (--strict)", file=sys.stderr)
+        return 3
     return 0

@@ -7,6 +7,32 @@ import time
 from pathlib import Path
 
 
+# SSSHO's sampling kernel and frame within this factor of SSAO's at equal samples: the cost claim
+# that bench prints and validate decides
+COST_RATIO_TARGET = 1.15
+
+
+def engine_frame(scene, settings, camera, device, dscene):
+    """The frame that bench and validate time: ``pipeline.render`` with want_sh=False, as an engine
+    runs it (SSSHO shades in its sampling kernel; no SH buffers are stored)."""
+    from ..render.pipeline import render
+
+    return lambda: render(scene, settings, camera, device=device, dscene=dscene, want_sh=False)
+
+
+def frame_stage_medians(scene, settings, camera, device, dscene, repeat: int) -> dict:
+    """Median seconds of each stage of ``engine_frame`` over `repeat` runs after one warm-up run
+    (compiles kernels, fills the buffer pool), and of the whole frame without the upload ("frame")."""
+    import numpy as np
+
+    frame = engine_frame(scene, settings, camera, device, dscene)
+    frame()
+    runs = [frame().timings for _ in range(repeat)]
+    out = {k: float(np.median([t[k] for t in runs])) for k in runs[0]}
+    out["frame"] = float(np.median([sum(t.values()) - t.get("upload", 0.0) for t in runs]))
+    return out
+
+
 def median_time(fn, repeat: int, sync) -> float:
     """Median wall time of fn() over `repeat` runs after one warm-up run (compiles kernels)."""
     import numpy as np
@@ -100,7 +126,7 @@ def _format_table(out: dict) -> str:
         print(f"{k:<14}{v:>10.2f}")
     r = out["ratios"]
     print(f"sshao/ssao (sampling kernels) {r['sshao_over_ssao']:.3f}   frame sshao/ssao {r['frame_sshao_over_frame_ssao']:.3f}"
-          f"   ssdo/sshao {r['ssdo_over_sshao']:.3f}")
+          f" (target <= {COST_RATIO_TARGET})   ssdo/sshao {r['ssdo_over_sshao']:.3f}")
     print(f"raster stress: {out['raster_stress_ms']:.1f} ms for {out['stress_triangles']} triangles "
           f"({out['raster_stress_mtris_per_s']:.1f} M triangles/s)")
     if out["thread_speedup"] is not None:

@@ -48,26 +48,22 @@ def trace_truth(scene, cam, gt_rays: int, device, progress: bool) -> dict:
 
 
 def evaluate_row(scene, cam, settings, truth, device, repeat: int):
-    import numpy as np
-
+    """Errors of one render with its SH buffers against the truth, and the stage times of the frame
+    bench times (``study.bench.frame_stage_medians``: the same images, without the SH buffers)."""
+    from .bench import frame_stage_medians
     from .metrics import compare
     from ..render.pipeline import render
 
-    times = []
-    res = None
-    for k in range(repeat + 1):  # the first run compiles kernels and fills caches
-        res = render(scene, settings, cam, device=device, dscene=truth["dscene"])
-        if k:
-            times.append(res.timings)
+    res = render(scene, settings, cam, device=device, dscene=truth["dscene"])
+    times = frame_stage_medians(scene, settings, cam, device, truth["dscene"], repeat)
     occ = res.occlusion
     sht = occ.shT.numpy() if occ.shT is not None else None
     m = compare(occ.ao.numpy(), truth["ao"], res.rgb.numpy(), truth["gt_rgb"][settings.bands], truth["mask"],
                 sht, truth["sht"], settings.bands)
     ref = compare(occ.ao.numpy(), truth["ao"], res.rgb.numpy(), truth["ref_rgb"], truth["mask"])
     m["ref_rgb_rmse"] = ref["rgb_rmse"]
-    for stage in ("sample", "filter", "shade"):
-        m[f"{stage}_ms"] = float(np.median([t[stage] for t in times])) * 1e3
-    m["frame_ms"] = float(np.median([sum(t.values()) - t.get("upload", 0.0) for t in times])) * 1e3
+    for stage in ("sample", "filter", "shade", "frame"):
+        m[f"{stage}_ms"] = times[stage] * 1e3
     return m, res
 
 
@@ -105,6 +101,7 @@ def evaluate_claims(rows: list[dict]) -> list[dict]:
     import numpy as np
 
     from ..settings import Settings
+    from .bench import COST_RATIO_TARGET
 
     d = Settings().distances
     base = dict(filter="on", distances=d, range_check=True)
@@ -115,9 +112,10 @@ def evaluate_claims(rows: list[dict]) -> list[dict]:
         if a:
             cost.append(r["sample_ms"] / a[0]["sample_ms"])
     if cost:
-        claims.append({"claim": "SSSHO's sampling cost within 1.5x of SSAO's at equal samples",
+        claims.append({"claim": f"SSSHO's sampling cost within {COST_RATIO_TARGET}x of SSAO's at equal samples "
+                                f"(the frame bench times)",
                        "measured": f"median ratio {np.median(cost):.2f} (max {np.max(cost):.2f}) over {len(cost)} rows",
-                       "holds": bool(np.median(cost) <= 1.5)})
+                       "holds": bool(np.median(cost) <= COST_RATIO_TARGET)})
     pairs = []
     for r in _find(rows, method="sshao", scene="figure1", bands=3, **base):
         a = _find(rows, method="ssao", scene="figure1", samples=r["samples"], bands=3, **base)
@@ -190,7 +188,8 @@ def make_plots(rows: list[dict], out: Path) -> list[str]:
         ax[1].set_xscale("log", base=2)
         for a in ax:
             a.grid(alpha=0.3)
-        ax[0].legend(fontsize=7)
+        if ax[0].lines:  # rows with 3 bands only
+            ax[0].legend(fontsize=7)
         fig.suptitle(f"{scene}: error versus cost")
         fig.tight_layout()
         name = f"error_cost_{scene}.png"
