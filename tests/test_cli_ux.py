@@ -263,3 +263,46 @@ def test_validate_times_the_bench_frame_and_strict_exits_3(tmp_path, monkeypatch
     capsys.readouterr()
     assert main([*small, "--strict"]) == 3
     assert "1 of 1 claims do not hold" in capsys.readouterr().err
+
+
+def test_inspect_without_display_or_screenshot_is_an_error(monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["inspect", "corner"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no display" in err and "--screenshot FILE.png" in err
+
+
+def test_inspect_screenshot_prints_no_vtk_warning(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "PYVISTA_OFF_SCREEN")}
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    out = tmp_path / "i.png"
+    r = subprocess.run([sys.executable, "-m", "warp_sshao", "inspect", "corner", "--width", "32", "--height", "24",
+                        "--samples", "2", "--gt-rays", "4", "--window-size", "64x48", "--screenshot", str(out)],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and out.is_file(), r.stderr
+    assert r.stderr == "", r.stderr  # no VTK "bad X server connection", no status lines on a pipe
+
+
+def test_status_lines_on_a_terminal_only(monkeypatch, capsys):
+    import sys
+
+    from warp_sshao.cli.options import Status
+
+    status = Status("bench", 2)  # stderr is captured: not a terminal
+    status("one")
+    assert capsys.readouterr().err == ""
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    status = Status("bench", 2)
+    status("one")
+    status("two")
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0] == "warp-sshao bench [1/2] one"
+    assert lines[1].startswith("warp-sshao bench [2/2] two (previous step ") and lines[1].endswith(" s)")
+    quiet = Status("bench", 2, quiet=True)
+    quiet("one")
+    assert capsys.readouterr().err == ""

@@ -24,6 +24,7 @@ def add_arguments(p) -> None:
                    help="replace the section between <!-- bench:begin --> and <!-- bench:end --> with the table")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
     p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+    p.add_argument("--quiet", action="store_true", help="no status lines (the table is still printed)")
 
 
 def run(args) -> int:
@@ -50,8 +51,9 @@ def run(args) -> int:
     if args.json:
         from ..io import check_output_path
         check_output_path(args.json, (".json",))
-    device = options.init_warp(args.device, args.threads)
+    device = options.init_warp(args.device, args.threads, quiet=args.quiet)
     sync = lambda: wp.synchronize_device(device)  # noqa: E731
+    status = options.Status("bench", 1 if args.stage == "raster" else 7, args.quiet)
     rep = args.repeat
     ms: dict[str, float] = {}
 
@@ -62,6 +64,7 @@ def run(args) -> int:
         return median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3, stress.n_triangles
 
     if args.stage == "raster":
+        status(f"rasterizing the stress scene, {rep} times")
         t, n = stress_raster_ms()
         print(f"raster stress ({n} triangles, {args.width}x{args.height}, {device}, "
               f"{parallel.tile_count(device)} threads): median {t:.1f} ms over {rep} runs, "
@@ -89,11 +92,14 @@ def run(args) -> int:
     from dataclasses import replace
     frame_sh = replace(frame, want_shv=True, fused_light=None)
 
+    status(f"raster and resolve ({args.scene}, {args.width}x{args.height}, {rep} runs each after a warm-up)")
     ms["raster"] = median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3
     ms["resolve"] = median_time(lambda: resolve_gbuffer(vis, ds), rep, sync) * 1e3
     methods = {m: (lambda m=m: METHODS[m](g, frame, settings)) for m in ("ssao", "sshao", "ssdo")}
     methods["sshao_sh_buffers"] = lambda: METHODS["sshao"](g, frame_sh, settings)
+    status("sampling kernels: ssao, sshao, ssdo, sshao writing SH buffers")
     ms.update({k: v * 1e3 for k, v in median_times_interleaved(methods, rep, sync).items()})
+    status("filter and shade")
     occ = METHODS["sshao"](g, frame, settings)
     ms["filter"] = median_time(lambda: deinterleave(occ.lit, g, radius), rep, sync) * 1e3
     ms["shade"] = median_time(lambda: shade_fused(occ.lit, g), rep, sync) * 1e3
@@ -102,16 +108,21 @@ def run(args) -> int:
         return engine_frame(scene, settings.with_(method=method), cam, device, ds)
 
     frame_sshao = frame_of("sshao")
+    status("whole frames: ssao, sshao")
     frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao}, rep, sync)
     ms.update({k: v * 1e3 for k, v in frames.items()})
     threads = parallel.tile_count(device)
     speedup = ceiling = None
+    status(f"thread speedup ({threads} threads over 1) and this machine's ceiling"
+           if wp.get_device(device).is_cpu and threads > 1 else "thread speedup: skipped (one worker)")
     if wp.get_device(device).is_cpu and threads > 1:
         speedup = thread_speedup(frame_sshao, threads, rep, sync)
         ceiling = host_scaling((cam.height, cam.width), threads, rep, device, sync)
+    status("raster stress scene (over 1M triangles)")
     stress_ms, stress_tris = stress_raster_ms()
 
     gt_rate = embree_rate = None
+    status(f"ground-truth rays ({settings.gt_rays} per pixel at a quarter of the size), and Embree on the same rays")
     if "gt" in METHODS:
         gcam = cam.with_size(max(1, args.width // 4), max(1, args.height // 4))
         gg = render_gbuffer(ds, gcam)

@@ -163,6 +163,28 @@ def _init_capturing_stderr(wp) -> str:
         return tmp.read().decode(errors="replace")
 
 
+class Status:
+    """Progress of a long command as numbered lines on stderr ("warp-sshao bench [2/7] sampling
+    kernels"), each with the seconds the previous step took. Like the progress bars, only on a
+    terminal (a pipe or a log gets the results and the one-line errors alone) and not when `quiet`."""
+
+    def __init__(self, command: str, steps: int, quiet: bool = False):
+        import time
+
+        self.command, self.steps, self.step = command, steps, 0
+        self.quiet = quiet or not (hasattr(sys.stderr, "isatty") and sys.stderr.isatty())
+        self._clock = time.perf_counter
+        self._t = self._clock()
+
+    def __call__(self, what: str) -> None:
+        self.step += 1
+        if not self.quiet:
+            now = self._clock()
+            took = f" (previous step {now - self._t:.1f} s)" if self.step > 1 else ""
+            print(f"warp-sshao {self.command} [{self.step}/{self.steps}] {what}{took}", file=sys.stderr, flush=True)
+            self._t = now
+
+
 COMPILE_NOTE = "warp-sshao: compiling kernels, once per machine: ~20 s"
 
 

@@ -158,16 +158,20 @@ def inspect_data(scene, camera, settings, device=None, pixels=None, with_gt: boo
 # ----------------------------------------------------------------------------------------------
 # geometry helpers
 # ----------------------------------------------------------------------------------------------
+LOBE_LENGTH_R = 1.0  # an open pixel's lobe reaches this many R along its normal ...
+LOBE_LENGTH_MAX = 0.25  # ... but at most this fraction of the eye-target distance (R = inf would hide the scene)
+
+
 def lobe_size(data: InspectData, scale: float = 1.0) -> float:
-    """World length of an open pixel's lobe along its normal: 0.4 R, at most 10% of the eye-target
-    distance (R = inf or huge R would hide the scene), times `scale`."""
+    """World length of an open pixel's lobe along its normal: LOBE_LENGTH_R R, at most LOBE_LENGTH_MAX
+    of the eye-target distance, times `scale` (figure1: 0.5 world units, readable in the overview)."""
     import math
 
     import numpy as np
 
     d = float(np.linalg.norm(np.subtract(data.camera.target, data.camera.eye)))
     r = data.radius if math.isfinite(data.radius) else d
-    return float(scale) * min(0.4 * r, 0.1 * d)
+    return float(scale) * min(LOBE_LENGTH_R * r, LOBE_LENGTH_MAX * d)
 
 
 def open_value(kind: str, bands: int) -> float:
