@@ -306,3 +306,25 @@ def test_status_lines_on_a_terminal_only(monkeypatch, capsys):
     quiet = Status("bench", 2, quiet=True)
     quiet("one")
     assert capsys.readouterr().err == ""
+
+
+def _cuda_available() -> bool:
+    import warp as wp
+
+    return wp.is_cuda_available()
+
+
+@pytest.mark.skipif(_cuda_available(), reason="this machine has a CUDA device")
+@pytest.mark.parametrize("device", ["cuda", "cuda:0"])
+def test_cuda_without_gpu_is_one_line(tmp_path, device):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    r = subprocess.run([sys.executable, "-m", "warp_sshao", "render", "corner", "--device", device, "--width", "8",
+                        "--height", "6", "--out", str(tmp_path / "x.png")], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith(f"warp-sshao: error: --device {device}: no CUDA device")
+    assert not (tmp_path / "x.png").exists()

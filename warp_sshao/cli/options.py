@@ -212,11 +212,14 @@ def init_warp(device: str | None, threads: int | None, quiet: bool = False):
         set_threads(threads)
     if device is None:  # CPU fallback is the expected case: Warp's "no CUDA driver" line is noise
         return wp.get_device("cuda" if wp.is_cuda_available() else "cpu")
+    avail = ", ".join(str(d) for d in wp.get_devices())
+    why = " ".join(captured.replace("Warp CUDA warning:", "").split())
+    if wants_cuda and not wp.is_cuda_available():  # asking Warp for it would print its raw CUDA errors
+        raise InputError(f"--device {device}: no CUDA device is usable on this machine"
+                         + (f" ({why})" if why else "") + f"; available: {avail}")
     try:
         dev = wp.get_device(device)
     except Exception:
-        avail = ", ".join(str(d) for d in wp.get_devices())
-        why = " ".join(captured.split())
         raise InputError(f"--device: unknown Warp device '{device}' (available: {avail})"
                          + (f"; Warp said: {why}" if wants_cuda and why else "")) from None
     if wants_cuda and captured:  # CUDA was asked for: pass on what Warp had to say about it
