@@ -326,5 +326,5 @@ def test_cuda_without_gpu_is_one_line(tmp_path, device):
                         "--height", "6", "--out", str(tmp_path / "x.png")], env=env, capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 2
-    assert r.stderr.count("\n") == 1 and r.stderr.startswith(f"warp-sshao: error: --device {device}: no CUDA device")
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith(f"warp-sshao: error: --device '{device}': no CUDA device")
     assert not (tmp_path / "x.png").exists()

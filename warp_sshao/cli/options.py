@@ -215,7 +215,7 @@ def init_warp(device: str | None, threads: int | None, quiet: bool = False):
     avail = ", ".join(str(d) for d in wp.get_devices())
     why = " ".join(captured.replace("Warp CUDA warning:", "").split())
     if wants_cuda and not wp.is_cuda_available():  # asking Warp for it would print its raw CUDA errors
-        raise InputError(f"--device {device}: no CUDA device is usable on this machine"
+        raise InputError(f"--device '{device}': no CUDA device is usable on this machine"
                          + (f" ({why})" if why else "") + f"; available: {avail}")
     try:
         dev = wp.get_device(device)
