@@ -328,3 +328,40 @@ def test_cuda_without_gpu_is_one_line(tmp_path, device):
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and r.stderr.startswith(f"warp-sshao: error: --device '{device}': no CUDA device")
     assert not (tmp_path / "x.png").exists()
+
+
+def test_exr_header_has_typed_attributes(tmp_path):
+    import dataclasses
+    import json
+
+    import numpy as np
+    import OpenEXR
+
+    from warp_sshao.scene.camera import Camera
+    from warp_sshao.settings import Settings
+
+    out = tmp_path / "h.exr"
+    assert main(["render", "figure1", "--width", "16", "--height", "12", "--samples", "2", "--seed", "3",
+                 "--no-range-check", "--quiet", "--out", str(out)]) == 0
+    with OpenEXR.File(str(out), separate_channels=True) as f:  # OpenEXR's own reader
+        h = dict(f.header())  # the file object owns the header it returns
+        pos = np.stack([f.channels()[f"position.{a}"].pixels for a in "XYZ"], -1)
+        cov = f.channels()["A"].pixels > 0
+    cam = Camera(**json.loads(h["camera"]))  # the string attributes are still there
+    assert (h["samples"], h["seed"], h["method"], h["software"]) == ("2", "3", "sshao", "warp_sshao")
+    m = h["worldToCamera"]
+    assert m.dtype == np.float32 and m.shape == (4, 4)
+    eye = np.append(h["cameraEye"], 1.0)
+    target = np.append(h["cameraTarget"], 1.0)
+    assert np.allclose(eye @ m, [0, 0, 0, 1], atol=1e-5)  # row vectors: p_cam = p_world M
+    d = np.linalg.norm(np.subtract(cam.target, cam.eye))
+    assert np.allclose(target @ m, [0, 0, -d, 1], atol=1e-5)
+    # a pixel's camera-space position maps back to the world point the camera sees
+    world = np.c_[pos[cov], np.ones(cov.sum())] @ np.linalg.inv(m.astype(np.float64))
+    assert np.allclose(world[:, :3], pos[cov] @ cam.view_rotation() + cam.eye, atol=1e-4)
+    assert h["cameraUp"].dtype == np.float32 and h["cameraFovY"] == cam.fov_y_deg
+    for f in dataclasses.fields(Settings):
+        assert f"settings.{f.name}" in h, f.name
+    assert h["settings.samples"] == 2 and h["settings.seed"] == 3 and h["settings.range_check"] == 0
+    assert h["settings.distances"] == "volume" and h["settings.radius"] == 0.5
+    assert h["softwareVersion"] == warp_sshao.__version__

@@ -90,13 +90,19 @@ def atomic_output(path: str | Path) -> Iterator[str]:
 
 
 def write_exr(path: str | Path, channels: dict[str, np.ndarray], header: dict | None = None) -> None:
-    """Write float32 channels (each (height, width)) and string header attributes."""
+    """Write float32 channels (each (height, width)) and header attributes: strings, ints, floats
+    and float32 arrays of shape (3,) (V3f) or (4, 4) (M44f) as those EXR types; booleans as ints,
+    anything else as a JSON string."""
     import OpenEXR
 
     chans = {name: np.ascontiguousarray(a, dtype=np.float32) for name, a in channels.items()}
     hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     for k, v in (header or {}).items():
-        hdr[k] = v if isinstance(v, str) else json.dumps(v)
+        if isinstance(v, bool):
+            v = int(v)
+        typed = isinstance(v, (str, int, float)) or (isinstance(v, np.ndarray) and v.dtype == np.float32
+                                                     and v.shape in ((3,), (4, 4)))
+        hdr[k] = v if typed else json.dumps(v)
     with atomic_output(path) as tmp:
         with OpenEXR.File(hdr, chans) as f:
             f.write(tmp)

@@ -7,12 +7,12 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import warp as wp
 
-from .. import sh
+from .. import __version__, sh
 from ..io import EXR_CHANNELS, split_channels
 from ..scene.camera import Camera
 from .filtering import deinterleave, deinterleave_shade, deinterleave_shade_ao, lowpass_vector, sh_lowpass
@@ -53,11 +53,25 @@ class RenderResult:
                 ch.update(split_channels(name, a if isinstance(a, np.ndarray) else a.numpy(), nb))
         return ch
 
-    def header(self) -> dict[str, str]:
+    def header(self) -> dict:
+        """EXR header attributes (docs/conventions.md, "Output files"): the string attributes (camera
+        JSON, method, samples, bands, radius, seed, gt_rays, software), and typed ones: worldToCamera
+        (M44f, Imath's row-vector convention p_cam = p_world M: the transpose of Camera.view_matrix),
+        cameraEye / cameraTarget / cameraUp (V3f), cameraFovY (degrees) / cameraNear / cameraFar
+        (float), every Settings field as "settings.<name>" (int, float, string; booleans 0/1; radius
+        the R used) and softwareVersion (the package version; OpenEXR drops an attribute named "version")."""
         s = self.settings
-        return {"camera": json.dumps(self.camera.to_json_dict()), "method": s.method, "samples": str(s.samples),
+        c = self.camera
+        typed = {"worldToCamera": np.ascontiguousarray(c.view_matrix().T, np.float32),
+                 "cameraEye": np.asarray(c.eye, np.float32), "cameraTarget": np.asarray(c.target, np.float32),
+                 "cameraUp": np.asarray(c.up, np.float32), "cameraFovY": float(c.fov_y_deg),
+                 "cameraNear": float(c.near), "cameraFar": float(c.far), "softwareVersion": __version__}
+        for f in fields(Settings):
+            v = float(self.radius) if f.name == "radius" else getattr(s, f.name)
+            typed[f"settings.{f.name}"] = int(v) if isinstance(v, bool) else v
+        return {"camera": json.dumps(c.to_json_dict()), "method": s.method, "samples": str(s.samples),
                 "bands": str(s.bands), "radius": repr(float(self.radius)), "seed": str(s.seed),
-                "gt_rays": str(s.gt_rays), "software": "warp_sshao"}
+                "gt_rays": str(s.gt_rays), "software": "warp_sshao", **typed}
 
     def display_image(self, lighting=None) -> np.ndarray:
         """(H, W, 3) linear image for PNG: shaded RGB, else ao, else shaded normals. With `lighting`
