@@ -365,3 +365,44 @@ def test_exr_header_has_typed_attributes(tmp_path):
     assert h["settings.samples"] == 2 and h["settings.seed"] == 3 and h["settings.range_check"] == 0
     assert h["settings.distances"] == "volume" and h["settings.radius"] == 0.5
     assert h["softwareVersion"] == warp_sshao.__version__
+
+
+EXTRA_MODULES = {"pyvista": "inspect", "pxr": "usd", "matplotlib": "study", "skimage": "study",
+                 "flip_evaluator": "study", "embreex": "peers"}
+
+
+def test_render_needs_no_extra(tmp_path, monkeypatch):
+    """With every extra's modules unimportable, render still writes PNG and EXR (mesh file too)."""
+    import sys
+
+    for name in EXTRA_MODULES:
+        monkeypatch.setitem(sys.modules, name, None)  # `import name` raises ImportError
+    tower = _tower_obj(tmp_path / "tower.obj")
+    for scene, out in (("corner", "a.png"), (str(tower), "b.exr")):
+        assert main(["render", scene, "--width", "16", "--height", "12", "--samples", "2", "--quiet",
+                     "--out", str(tmp_path / out)]) == 0
+
+
+@pytest.mark.parametrize("argv, extra", [(["inspect", "corner", "--screenshot", "x.png"], "inspect"),
+                                         (["validate", "corner"], "study")])
+def test_missing_extra_is_one_line_naming_it(tmp_path, monkeypatch, capsys, argv, extra):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if EXTRA_MODULES.get(name) == extra else real(name, *a))
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"pip install 'warp-sshao[{extra}]'" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_extras_split_the_dependencies():
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    core = " ".join(project["dependencies"])
+    extras = project["optional-dependencies"]
+    for package in ("pyvista", "usd-core", "matplotlib", "scikit-image", "flip-evaluator", "embreex"):
+        assert package not in core
+    assert extras["test"][0] == "warp-sshao[inspect,usd,study,peers]"  # CI's '.[test]' gets everything
+    assert set(extras) >= {"inspect", "usd", "study", "peers", "test"}

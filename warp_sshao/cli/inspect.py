@@ -61,6 +61,7 @@ def run(args) -> int:
 
     if not (math.isfinite(args.lobe_scale) and args.lobe_scale > 0):
         raise InputError(f"--lobe-scale: expected a positive number, got {args.lobe_scale}")
+    options.require("inspect", "warp-sshao inspect")
     if not args.screenshot and not has_display():
         raise InputError("inspect: no display to open a window on (DISPLAY is not set, or PYVISTA_OFF_SCREEN is); "
                          "add --screenshot FILE.png to render the view off screen, or run with a display")

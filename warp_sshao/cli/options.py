@@ -17,6 +17,20 @@ BYTES_PER_PIXEL = 750
 BYTES_PER_GIF_PIXEL = 4  # --orbit keeps every frame: RGB uint8 + its palette image
 
 
+# the optional extras of pyproject.toml: extra -> the modules it installs
+EXTRAS = {"inspect": ("pyvista",), "usd": ("pxr",), "study": ("matplotlib", "skimage", "flip_evaluator")}
+
+
+def require(extra: str, what: str) -> None:
+    """InputError (one line, exit 2) naming the extra to install when a module of `extra` is missing."""
+    import importlib.util
+
+    missing = [m for m in EXTRAS[extra] if importlib.util.find_spec(m) is None]
+    if missing:
+        raise InputError(f"{what} needs the '{extra}' extra ({', '.join(missing)} not installed): "
+                         f"pip install 'warp-sshao[{extra}]'")
+
+
 def float_or_inf(text: str) -> float:
     try:
         v = float(text)

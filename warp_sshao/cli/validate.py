@@ -53,6 +53,7 @@ def run(args) -> int:
     from ..scene.files import load_scene
     from ..settings import Settings
 
+    options.require("study", "warp-sshao validate")
     samples = _int_list(args.samples, "samples", 1, 4096)
     bands = _int_list(args.bands, "bands", 1, 4)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]

@@ -271,7 +271,7 @@ BUILTIN_SCENES: dict[str, tuple[str, Path | Callable[[], Scene]]] = {
     "corner": ("floor and two walls meeting in a right-angled inside corner", SCENES_DIR / "corner.toml"),
     "spheres": ("spheres of several radii on a plane, some touching it, some floating above",
                 SCENES_DIR / "spheres.toml"),
-    "bunny": ("Stanford bunny (from the warp-lang package, needs usd-core) on a ground plane",
+    "bunny": ("Stanford bunny (from the warp-lang package, needs the 'usd' extra) on a ground plane",
               SCENES_DIR / "bunny.toml"),
     "stress": ("over 1,000,000 triangles: tessellated wavy terrain with a sphere, torus and boxes",
                _build_stress),

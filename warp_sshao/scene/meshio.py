@@ -442,7 +442,8 @@ def _read_usd(p: Path, src: str) -> list[_Part]:
     try:
         from pxr import Usd, UsdGeom
     except ImportError:
-        raise InputError(f"{src}: reading USD files needs the usd-core package (pip install usd-core)") from None
+        raise InputError(f"{src}: reading USD files needs the 'usd' extra (usd-core): "
+                         f"pip install 'warp-sshao[usd]'") from None
     try:
         stage = Usd.Stage.Open(str(p))
     except Exception as e:
