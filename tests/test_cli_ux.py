@@ -406,3 +406,29 @@ def test_extras_split_the_dependencies():
         assert package not in core
     assert extras["test"][0] == "warp-sshao[inspect,usd,study,peers]"  # CI's '.[test]' gets everything
     assert set(extras) >= {"inspect", "usd", "study", "peers", "test"}
+
+
+@pytest.mark.parametrize("method,want_sh", [("sshao", True), ("sshao", False), ("ssao", False), ("ssdo", True)])
+def test_render_leaves_the_methods_result_as_sampled(monkeypatch, method, want_sh):
+    """The filter and shade passes put their buffers into a new OcclusionResult."""
+    import warp_sshao.render.pipeline as pipeline
+    from warp_sshao.scene.files import load_scene
+    from warp_sshao.settings import Settings
+
+    sampled = []
+    real = pipeline.METHODS[method]
+
+    def spy(*a, **kw):
+        occ = real(*a, **kw)
+        sampled.append((occ, dict(vars(occ))))
+        return occ
+
+    monkeypatch.setitem(pipeline.METHODS, method, spy)
+    scene = load_scene("corner")
+    res = pipeline.render(scene, Settings(method=method, samples=2), scene.camera.with_size(16, 12), "cpu",
+                          want_sh=want_sh)
+    occ, before = sampled[0]
+    assert vars(occ) == before  # not one field rebound
+    assert res.occlusion is not occ and res.occlusion.ao is not None
+    changed = [k for k in ("ao", "shV", "shT", "lit") if getattr(res.occlusion, k) is not before[k]]
+    assert changed  # the filtered buffers are new arrays

@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import warp as wp
@@ -192,7 +192,9 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     _sync(device)
     timings["sample"] = time.perf_counter() - t0
     done("sample")
-    result.occlusion = occ
+    # the filter and shade passes return new buffers; they go into a new OcclusionResult (the frame's
+    # result.occlusion), never into the method's own, which stays as it was sampled
+    occ = result.occlusion = replace(occ, timings=dict(occ.timings))
 
     t0 = time.perf_counter()
     # SSAO's and the fused SSSHO frame's second blur pass shades too (deinterleave_shade_ao,
