@@ -24,7 +24,7 @@ def add_arguments(p) -> None:
                    help="replace the section between <!-- bench:begin --> and <!-- bench:end --> with the table")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
     p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
-    p.add_argument("--quiet", action="store_true", help="no status lines (the table is still printed)")
+    p.add_argument("--quiet", action="store_true", help="no status lines or compilation note (the table is still printed)")
 
 
 def run(args) -> int:

@@ -22,7 +22,7 @@ def add_arguments(p) -> None:
     p.add_argument("--lobe-scale", type=float, default=1.0,
                    help="scale of the lobes (default 1: an open pixel's lobe is R long, at most 25%% of the "
                         "eye-target distance)")
-    p.add_argument("--quiet", action="store_true", help="no status lines")
+    p.add_argument("--quiet", action="store_true", help="no status lines or compilation note")
 
 
 def has_display() -> bool:
@@ -62,9 +62,6 @@ def run(args) -> int:
     if not (math.isfinite(args.lobe_scale) and args.lobe_scale > 0):
         raise InputError(f"--lobe-scale: expected a positive number, got {args.lobe_scale}")
     options.require("inspect", "warp-sshao inspect")
-    if not args.screenshot and not has_display():
-        raise InputError("inspect: no display to open a window on (DISPLAY is not set, or PYVISTA_OFF_SCREEN is); "
-                         "add --screenshot FILE.png to render the view off screen, or run with a display")
     status = options.Status("inspect", 3, args.quiet)
     scene, camera, settings = options.load_inputs(args)
     if args.method is None and settings.method == "gbuffer":  # a scene's own default; inspect needs occlusion
@@ -74,6 +71,9 @@ def run(args) -> int:
     label = "--pixel" if pixels else "the default pixel (image centre)"
     pixels = pixels or [(camera.width // 2, camera.height // 2)]
     check_pixels(pixels, camera, label=label)
+    if out is None and not has_display():
+        raise InputError("inspect: no display to open a window on (DISPLAY is not set, or PYVISTA_OFF_SCREEN is); "
+                         "add --screenshot FILE.png to render the view off screen, or run with a display")
     device = options.init_warp(args.device, args.threads, quiet=args.quiet)
     status(f"rendering {settings.method} and the ray-traced truth ({settings.gt_rays} rays per pixel), "
            f"{camera.width}x{camera.height}")

@@ -27,7 +27,7 @@ def add_arguments(p) -> None:
                    help="render FRAMES frames (2..3600) of the camera orbiting the scene's target, with animated "
                         "meshes moving, to a .gif")
     p.add_argument("--fps", type=float, default=24.0, help="frame rate of --orbit and of mesh animations (default 24)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, compilation note or summary")
 
 
 def default_output(scene_name: str, method: str, orbit: bool = False, compare: bool = False) -> Path:

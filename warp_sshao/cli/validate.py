@@ -28,7 +28,7 @@ def add_arguments(p) -> None:
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
     p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
     p.add_argument("--strict", action="store_true", help="exit with status 3 when a claim does not hold")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or compilation note")
 
 
 def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
