@@ -17,6 +17,38 @@ import numpy as np
 from .errors import InputError
 
 IMAGE_FORMATS = (".exr", ".png")
+# The EXR channels (docs/conventions.md, "Output files"), in file order: each buffer and its channels.
+# The SH buffers hold one channel per coefficient, "shV.0" .. "shV.<bands^2 - 1>" (``channel_names``).
+EXR_CHANNELS = {
+    "rgb": ("R", "G", "B"),                     # shaded linear radiance
+    "coverage": ("A",),                         # 1 where geometry covers the pixel, else 0
+    "depth": ("Z",),                            # camera-space depth -z, 0 on background
+    "position": ("position.X", "position.Y", "position.Z"),        # camera space
+    "sh_normal": ("sh_normal.X", "sh_normal.Y", "sh_normal.Z"),    # camera space
+    "geo_normal": ("geo_normal.X", "geo_normal.Y", "geo_normal.Z"),  # camera space
+    "albedo": ("albedo.R", "albedo.G", "albedo.B"),
+    "prim_index": ("prim_index",),              # the file's triangle index, -1 on background
+    "ao": ("ao",),
+    "shV": ("shV.{k}",),
+    "shT": ("shT.{k}",),
+    "bent_normal": ("bent_normal.X", "bent_normal.Y", "bent_normal.Z"),  # camera space
+}
+
+
+def channel_names(buffer: str, coefficients: int = 0) -> tuple[str, ...]:
+    """The EXR channel names of `buffer` (``EXR_CHANNELS``); an SH buffer has `coefficients` of them."""
+    names = EXR_CHANNELS[buffer]
+    if "{k}" in names[0]:
+        return tuple(names[0].format(k=k) for k in range(coefficients))
+    return names
+
+
+def split_channels(buffer: str, a: np.ndarray, coefficients: int = 0) -> dict[str, np.ndarray]:
+    """(H, W) or (H, W, C) array -> {channel name: (H, W) array} of `buffer`."""
+    names = channel_names(buffer, coefficients)
+    if a.ndim == 2:
+        return {names[0]: a}
+    return {name: a[..., k] for k, name in enumerate(names)}
 
 
 def check_output_path(path: str | Path, formats=IMAGE_FORMATS) -> Path:
@@ -58,13 +90,19 @@ def atomic_output(path: str | Path) -> Iterator[str]:
 
 
 def write_exr(path: str | Path, channels: dict[str, np.ndarray], header: dict | None = None) -> None:
-    """Write float32 channels (each (height, width)) and string header attributes."""
+    """Write float32 channels (each (height, width)) and header attributes: strings, ints, floats
+    and float32 arrays of shape (3,) (V3f) or (4, 4) (M44f) as those EXR types; booleans as ints,
+    anything else as a JSON string."""
     import OpenEXR
 
     chans = {name: np.ascontiguousarray(a, dtype=np.float32) for name, a in channels.items()}
     hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     for k, v in (header or {}).items():
-        hdr[k] = v if isinstance(v, str) else json.dumps(v)
+        if isinstance(v, bool):
+            v = int(v)
+        typed = isinstance(v, (str, int, float)) or (isinstance(v, np.ndarray) and v.dtype == np.float32
+                                                     and v.shape in ((3,), (4, 4)))
+        hdr[k] = v if typed else json.dumps(v)
     with atomic_output(path) as tmp:
         with OpenEXR.File(hdr, chans) as f:
             f.write(tmp)
@@ -80,11 +118,18 @@ def read_exr(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     return chans, header
 
 
-def tonemap(rgb: np.ndarray, exposure: float = 1.0) -> np.ndarray:
-    """Linear radiance -> display [0, 1]: extended Reinhard with white point 4 (keeps values
-    below ~0.5 nearly linear, rolls highlights off instead of clipping)."""
-    x = np.maximum(np.asarray(rgb, np.float32) * np.float32(exposure), np.float32(0.0))
-    return np.clip(x * (1.0 + x * np.float32(1.0 / 16.0)) / (1.0 + x), 0.0, 1.0)
+TONE_KNEE = 0.5  # the tone curve is the identity up to here: mid-grey 0.5 shows as sRGB 188 of 255
+
+
+def tonemap(rgb: np.ndarray, exposure: float = 0.0) -> np.ndarray:
+    """Linear radiance -> display [0, 1], after scaling by 2^`exposure` (stops). The identity up to
+    the knee k = TONE_KNEE (so 0.5 stays 0.5, and shading below it keeps its ratios), then an
+    exponential shoulder k + (1 - k)(1 - exp(-(x - k)/(1 - k))) with slope 1 at the knee that rolls
+    highlights off towards 1 instead of clipping them (x = 1 shows as 0.816, x = 2 as 0.975)."""
+    k = np.float32(TONE_KNEE)
+    x = np.maximum(np.asarray(rgb, np.float32) * np.float32(2.0 ** exposure), np.float32(0.0))
+    shoulder = k + (1 - k) * -np.expm1(-(np.maximum(x, k) - k) / (1 - k))
+    return np.where(x <= k, x, shoulder).astype(np.float32)
 
 
 def srgb_encode(x: np.ndarray) -> np.ndarray:
@@ -95,12 +140,16 @@ def srgb_encode(x: np.ndarray) -> np.ndarray:
     return out
 
 
-def to_display(img: np.ndarray, tone: bool = True) -> np.ndarray:
-    """(H, W[, 3]) linear -> (H, W, 3) uint8 sRGB."""
+def to_display(img: np.ndarray, tone: bool = True, exposure: float = 0.0) -> np.ndarray:
+    """(H, W[, 3]) linear -> (H, W, 3) uint8 sRGB: radiance tone-mapped (``tonemap``), values in [0, 1]
+    such as ao (`tone` False) only scaled by 2^`exposure` and clipped."""
     a = np.asarray(img, np.float32)
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=2)
-    a = tonemap(a) if tone else a
+    if tone:
+        a = tonemap(a, exposure)
+    elif exposure:
+        a = a * np.float32(2.0 ** exposure)
     return (srgb_encode(a) * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
 
 

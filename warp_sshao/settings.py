@@ -12,8 +12,24 @@ from .errors import InputError
 
 DISTANCES = ("volume", "sphere")
 VISIBILITIES = ("points", "horizon", "bitmask")
-METHODS = ("gbuffer", "ssao", "sshao", "ssdo", "gtao", "vbao", "gt", "reference")
+# The one list of method names (``--method``, scene files, validation), each with its one-line
+# description; ``render.occlusion.METHODS`` implements every name but "gbuffer" and checks that it does.
+METHODS = {
+    "gbuffer": "the G-buffer only (shading normals as colours)",
+    "ssao": "screen-space AO, shaded with the SH lighting",
+    "sshao": "screen-space SH occlusion (the paper)",
+    "ssdo": "screen-space directional occlusion",
+    "gtao": "horizon-based AO (GTAO), shaded like ssao",
+    "vbao": "visibility-bitmask AO, shaded like ssao",
+    "gt": "ray-traced SH truth",
+    "reference": "ray-traced, lighting not band-limited",
+}
+CHOICES = {"method": tuple(METHODS), "distances": DISTANCES, "visibility": VISIBILITIES}  # the string settings' allowed values
 MAX_RADIUS = 1e30  # finite radii stay far inside float32
+# The largest image width or height anywhere (cameras, --width/--height of every command): pixel
+# indices and per-pixel seeds stay far inside int32; whether an image fits in memory is the memory
+# guard's call (cli.options.check_memory), not this limit's.
+MAX_SIDE = 16384
 
 
 @dataclass(frozen=True)

@@ -3,11 +3,12 @@ any work, the memory guard and Warp's start-up."""
 from __future__ import annotations
 
 import argparse
+from dataclasses import fields
 import os
 import sys
 
 from ..errors import InputError
-from ..settings import METHODS, Settings
+from ..settings import DISTANCES, MAX_SIDE, METHODS, VISIBILITIES, Settings
 
 DEFAULT_SCENE = "figure1"
 # Per pixel the render keeps ~40 float32 buffers (G-buffer, SH vectors before and after filtering),
@@ -15,6 +16,20 @@ DEFAULT_SCENE = "figure1"
 # (sshao, 4 bands, EXR output, 1024x1024: 808 MB resident against 203 MB at 64x64), plus a margin.
 BYTES_PER_PIXEL = 750
 BYTES_PER_GIF_PIXEL = 4  # --orbit keeps every frame: RGB uint8 + its palette image
+
+
+# the optional extras of pyproject.toml: extra -> the modules it installs
+EXTRAS = {"inspect": ("pyvista",), "usd": ("pxr",), "study": ("matplotlib", "skimage", "flip_evaluator")}
+
+
+def require(extra: str, what: str) -> None:
+    """InputError (one line, exit 2) naming the extra to install when a module of `extra` is missing."""
+    import importlib.util
+
+    missing = [m for m in EXTRAS[extra] if importlib.util.find_spec(m) is None]
+    if missing:
+        raise InputError(f"{what} needs the '{extra}' extra ({', '.join(missing)} not installed): "
+                         f"pip install 'warp-sshao[{extra}]'")
 
 
 def float_or_inf(text: str) -> float:
@@ -41,8 +56,13 @@ def add_scene_args(p: argparse.ArgumentParser) -> None:
                    help=f"built-in scene name (see 'warp-sshao scenes'), scene .toml, or mesh file "
                         f"(PLY/OBJ/STL/GLB/OFF/USD) (default: {DEFAULT_SCENE})")
     p.add_argument("--camera", metavar="FILE.json", help="camera JSON overriding the scene's camera")
-    p.add_argument("--width", type=int, help="image width in pixels, 1..16384 (default: the camera's, 320)")
-    p.add_argument("--height", type=int, help="image height in pixels, 1..16384 (default: the camera's, 240)")
+    p.add_argument("--up", choices=("x", "y", "z"), default=None,
+                   help="mesh file only: its up axis, turned to +Y (default y; a USD file is first turned by its "
+                        "stage's upAxis)")
+    p.add_argument("--ground", action=argparse.BooleanOptionalAction, default=None,
+                   help="mesh file only: stand it on a ground plane for its contact shadows (default: on)")
+    p.add_argument("--width", type=int, help=f"image width in pixels, 1..{MAX_SIDE} (default: the camera's, 320)")
+    p.add_argument("--height", type=int, help=f"image height in pixels, 1..{MAX_SIDE} (default: the camera's, 240)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: CUDA where present, else CPU)")
     p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
 
@@ -51,16 +71,15 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
     d = Settings()
     if method_default is not None:
         p.add_argument("--method", choices=METHODS, default=None,
-                       help=f"gbuffer | ssao | sshao (the paper) | ssdo | gtao (horizon AO) | vbao (visibility-bitmask "
-                            f"AO) | gt (ray-traced SH truth) | reference "
-                            f"(ray-traced, not band-limited) (default: the scene's, else {method_default})")
+                       help="; ".join(f"{k}: {v}" for k, v in METHODS.items())
+                            + f" (default: the scene's, else {method_default})")
     p.add_argument("--samples", type=int, help=f"screen-space samples per pixel N, 1..4096 (default {d.samples}); cost ~N")
     p.add_argument("--bands", type=int, help=f"SH bands L, 1..4 (default {d.bands}); 1 = plain AO")
     p.add_argument("--radius", type=float_or_inf,
                    help="occlusion radius R in world units, > 0 or inf (default: the scene's, else 10%% of its "
                         "bounding-box diagonal)")
     p.add_argument("--seed", type=int, help=f"pattern and ray seed, >= 0 (default {d.seed})")
-    p.add_argument("--distances", choices=("volume", "sphere"),
+    p.add_argument("--distances", choices=DISTANCES,
                    help=f"sample points uniform in the hemisphere's volume (the paper) or on its sphere of "
                         f"radius R (default {d.distances})")
     p.add_argument("--no-range-check", dest="range_check", action="store_false", default=None,
@@ -73,7 +92,7 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
                    help=f"SH Gaussian low-pass std. dev. in degrees, 0..90, 0 = off (default {d.lowpass_sigma_deg})")
     p.add_argument("--gt-rays", dest="gt_rays", type=int,
                    help=f"rays per pixel of the ray-traced truth, 1..65536 (default {d.gt_rays})")
-    p.add_argument("--visibility", choices=("points", "horizon", "bitmask"),
+    p.add_argument("--visibility", choices=VISIBILITIES,
                    help=f"SSSHO's visibility: point samples (the paper), per-slice horizons or a 32-sector bitmask "
                         f"per slice (default {d.visibility})")
     p.add_argument("--slices", type=int, help=f"slices per pixel of gtao, vbao, horizon/bitmask sshao, 1..64 "
@@ -85,13 +104,15 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
                                                  f"(default {d.falloff})")
 
 
+def check_side(key: str, v: int | None) -> None:
+    """--width / --height: 1..MAX_SIDE pixels (None: not given)."""
+    if v is not None and not 1 <= v <= MAX_SIDE:
+        raise InputError(f"--{key}: expected 1..{MAX_SIDE} pixels, got {v}")
+
+
 def settings_from_args(args, base: Settings) -> Settings:
-    changes = {}
-    for name in ("method", "samples", "bands", "radius", "seed", "distances", "range_check", "interleave", "deinterleave",
-                 "lowpass_sigma_deg", "gt_rays", "visibility", "slices", "steps", "thickness", "falloff"):
-        v = getattr(args, name, None)
-        if v is not None:
-            changes[name] = v
+    """`base` with every setting given on the command line (each flag's dest is its field's name)."""
+    changes = {f.name: getattr(args, f.name) for f in fields(Settings) if getattr(args, f.name, None) is not None}
     return base.with_(**changes)
 
 
@@ -102,10 +123,8 @@ def load_inputs(args):
     from ..settings import settings_from_dict
 
     for key in ("width", "height"):
-        v = getattr(args, key, None)
-        if v is not None and not 1 <= v <= 16384:
-            raise InputError(f"--{key}: expected 1..16384 pixels, got {v}")
-    scene = load_scene(args.scene)
+        check_side(key, getattr(args, key, None))
+    scene = load_scene(args.scene, up=getattr(args, "up", None), ground=getattr(args, "ground", None))
     camera = load_camera(args.camera) if getattr(args, "camera", None) else scene.camera
     if args.width or args.height:
         camera = camera.with_size(args.width, args.height)
@@ -165,11 +184,48 @@ def _init_capturing_stderr(wp) -> str:
         return tmp.read().decode(errors="replace")
 
 
-def init_warp(device: str | None, threads: int | None):
+class Status:
+    """Progress of a long command as numbered lines on stderr ("warp-sshao bench [2/7] sampling
+    kernels"), each with the seconds the previous step took. Like the progress bars, only on a
+    terminal (a pipe or a log gets the results and the one-line errors alone) and not when `quiet`."""
+
+    def __init__(self, command: str, steps: int, quiet: bool = False):
+        import time
+
+        self.command, self.steps, self.step = command, steps, 0
+        self.quiet = quiet or not (hasattr(sys.stderr, "isatty") and sys.stderr.isatty())
+        self._clock = time.perf_counter
+        self._t = self._clock()
+
+    def __call__(self, what: str) -> None:
+        self.step += 1
+        if not self.quiet:
+            now = self._clock()
+            took = f" (previous step {now - self._t:.1f} s)" if self.step > 1 else ""
+            print(f"warp-sshao {self.command} [{self.step}/{self.steps}] {what}{took}", file=sys.stderr, flush=True)
+            self._t = now
+
+
+COMPILE_NOTE = "warp-sshao: compiling kernels, once per machine: ~20 s"
+
+
+def announce_compilation(quiet: bool = False) -> None:
+    """Say once on stderr, before the first kernel module that the cache lacks compiles, why this run
+    waits (a first run compiles each method's kernels for 10-25 s)."""
+    from ..runtime.parallel import on_first_compile
+
+    def note() -> None:
+        print(COMPILE_NOTE, file=sys.stderr, flush=True)
+
+    on_first_compile(None if quiet else note)
+
+
+def init_warp(device: str | None, threads: int | None, quiet: bool = False):
     if threads is not None and threads < 1:
         raise InputError(f"--threads: expected >= 1, got {threads}")
     import warp as wp
 
+    announce_compilation(quiet)
     captured = _init_capturing_stderr(wp)
     wants_cuda = device is not None and str(device).startswith("cuda")
     if threads is not None:
@@ -177,11 +233,14 @@ def init_warp(device: str | None, threads: int | None):
         set_threads(threads)
     if device is None:  # CPU fallback is the expected case: Warp's "no CUDA driver" line is noise
         return wp.get_device("cuda" if wp.is_cuda_available() else "cpu")
+    avail = ", ".join(str(d) for d in wp.get_devices())
+    why = " ".join(captured.replace("Warp CUDA warning:", "").split())
+    if wants_cuda and not wp.is_cuda_available():  # asking Warp for it would print its raw CUDA errors
+        raise InputError(f"--device '{device}': no CUDA device is usable on this machine"
+                         + (f" ({why})" if why else "") + f"; available: {avail}")
     try:
         dev = wp.get_device(device)
     except Exception:
-        avail = ", ".join(str(d) for d in wp.get_devices())
-        why = " ".join(captured.split())
         raise InputError(f"--device: unknown Warp device '{device}' (available: {avail})"
                          + (f"; Warp said: {why}" if wants_cuda and why else "")) from None
     if wants_cuda and captured:  # CUDA was asked for: pass on what Warp had to say about it

@@ -4,7 +4,9 @@ from __future__ import annotations
 from ..study.validate import README_BEGIN, README_END
 from . import options
 
+import sys
 from pathlib import Path
+
 
 def add_arguments(p) -> None:
     p.add_argument("scenes", nargs="*", default=["figure1", "corner"],
@@ -13,8 +15,8 @@ def add_arguments(p) -> None:
     p.add_argument("--full", action="store_true",
                    help="the complete sweep: 320x240, 1024 truth rays, "
                         "both sample distances, range check on/off")
-    p.add_argument("--width", type=int, help="image width (default 160, --full 320)")
-    p.add_argument("--height", type=int, help="image height (default 120, --full 240)")
+    p.add_argument("--width", type=int, help=f"image width, 1..{options.MAX_SIDE} (default 160, --full 320)")
+    p.add_argument("--height", type=int, help=f"image height, 1..{options.MAX_SIDE} (default 120, --full 240)")
     p.add_argument("--samples", default="4,8,16,32", help="comma-separated sample counts (default 4,8,16,32)")
     p.add_argument("--bands", default="1,2,3,4", help="comma-separated band counts (default 1,2,3,4)")
     p.add_argument("--methods", default="ssao,ssdo,sshao", help="comma-separated methods (default ssao,ssdo,sshao)")
@@ -25,7 +27,8 @@ def add_arguments(p) -> None:
     p.add_argument("--camera", metavar="FILE.json", help="camera JSON used for every scene")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
     p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--strict", action="store_true", help="exit with status 3 when a claim does not hold")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or compilation note")
 
 
 def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
@@ -50,6 +53,7 @@ def run(args) -> int:
     from ..scene.files import load_scene
     from ..settings import Settings
 
+    options.require("study", "warp-sshao validate")
     samples = _int_list(args.samples, "samples", 1, 4096)
     bands = _int_list(args.bands, "bands", 1, 4)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -61,8 +65,7 @@ def run(args) -> int:
     width = args.width or (320 if args.full else 160)
     height = args.height or (240 if args.full else 120)
     for key, v in (("width", width), ("height", height)):
-        if not 1 <= v <= 4096:
-            raise InputError(f"--{key}: expected 1..4096 pixels, got {v}")
+        options.check_side(key, v)
     gt_rays = args.gt_rays or (1024 if args.full else 256)
     Settings(gt_rays=gt_rays)  # validates
     scenes = [load_scene(s) for s in args.scenes]
@@ -74,7 +77,7 @@ def run(args) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
-    device = options.init_warp(args.device, args.threads)
+    device = options.init_warp(args.device, args.threads, quiet=args.quiet)
 
     filters = list(FILTERS)
     distances = ["sphere", "volume"] if args.full else [Settings().distances]
@@ -113,4 +116,8 @@ def run(args) -> int:
           f"{len(images)} image grids")
     for c in claims:
         print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
+    failed = [c for c in claims if not c["holds"]]
+    if failed and args.strict:
+        print(f"warp-sshao: {len(failed)} of {len(claims)} claims do not hold (--strict)", file=sys.stderr)
+        return 3
     return 0

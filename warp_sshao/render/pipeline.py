@@ -7,12 +7,13 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import warp as wp
 
-from .. import sh
+from .. import __version__, sh
+from ..io import EXR_CHANNELS, split_channels
 from ..scene.camera import Camera
 from .filtering import deinterleave, deinterleave_shade, deinterleave_shade_ao, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
@@ -36,46 +37,56 @@ class RenderResult:
     def channels(self) -> dict[str, np.ndarray]:
         """EXR channels named as in docs/conventions.md (camera space)."""
         g = self.gbuffer.numpy()
-        ch: dict[str, np.ndarray] = {}
-        if self.rgb is not None:
-            rgb = self.rgb.numpy()
-            ch.update({"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2]})
-        ch["A"] = g["coverage"]
-        ch["Z"] = g["depth"]
-        for name in ("position", "sh_normal", "geo_normal"):
-            for k, axis in enumerate("XYZ"):
-                ch[f"{name}.{axis}"] = g[name][..., k]
-        for k, c in enumerate("RGB"):
-            ch[f"albedo.{c}"] = g["albedo"][..., k]
         prim = g["prim_index"]
         if self.prim_map is not None:  # name the file's triangles, counting the skipped degenerate ones
             prim = np.where(prim >= 0, self.prim_map[np.maximum(prim, 0)], -1)
-        ch["prim_index"] = prim.astype(np.float32)
+        g["prim_index"] = prim.astype(np.float32)
         occ = self.occlusion
+        layers = {"rgb": self.rgb, **g, "ao": None, "shV": None, "shT": None, "bent_normal": self.bent_normal}
         if occ is not None:
-            ch["ao"] = occ.ao.numpy()
-            nb = occ.bands * occ.bands
-            for name, arr in (("shV", occ.shV), ("shT", occ.shT)):
-                if arr is not None:
-                    a = arr.numpy()
-                    for k in range(nb):
-                        ch[f"{name}.{k}"] = a[..., k]
-        if self.bent_normal is not None:
-            b = self.bent_normal.numpy()
-            for k, axis in enumerate("XYZ"):
-                ch[f"bent_normal.{axis}"] = b[..., k]
+            layers.update(ao=occ.ao, shV=occ.shV, shT=occ.shT)
+        nb = occ.bands * occ.bands if occ is not None else 0
+        ch: dict[str, np.ndarray] = {}
+        for name in EXR_CHANNELS:
+            a = layers[name]
+            if a is not None:
+                ch.update(split_channels(name, a if isinstance(a, np.ndarray) else a.numpy(), nb))
         return ch
 
-    def header(self) -> dict[str, str]:
+    def header(self) -> dict:
+        """EXR header attributes (docs/conventions.md, "Output files"): the string attributes (camera
+        JSON, method, samples, bands, radius, seed, gt_rays, software), and typed ones: worldToCamera
+        (M44f, Imath's row-vector convention p_cam = p_world M: the transpose of Camera.view_matrix),
+        cameraEye / cameraTarget / cameraUp (V3f), cameraFovY (degrees) / cameraNear / cameraFar
+        (float), every Settings field as "settings.<name>" (int, float, string; booleans 0/1; radius
+        the R used) and softwareVersion (the package version; OpenEXR drops an attribute named "version")."""
         s = self.settings
-        return {"camera": json.dumps(self.camera.to_json_dict()), "method": s.method, "samples": str(s.samples),
+        c = self.camera
+        typed = {"worldToCamera": np.ascontiguousarray(c.view_matrix().T, np.float32),
+                 "cameraEye": np.asarray(c.eye, np.float32), "cameraTarget": np.asarray(c.target, np.float32),
+                 "cameraUp": np.asarray(c.up, np.float32), "cameraFovY": float(c.fov_y_deg),
+                 "cameraNear": float(c.near), "cameraFar": float(c.far), "softwareVersion": __version__}
+        for f in fields(Settings):
+            v = float(self.radius) if f.name == "radius" else getattr(s, f.name)
+            typed[f"settings.{f.name}"] = int(v) if isinstance(v, bool) else v
+        return {"camera": json.dumps(c.to_json_dict()), "method": s.method, "samples": str(s.samples),
                 "bands": str(s.bands), "radius": repr(float(self.radius)), "seed": str(s.seed),
-                "gt_rays": str(s.gt_rays), "software": "warp_sshao"}
+                "gt_rays": str(s.gt_rays), "software": "warp_sshao", **typed}
 
-    def display_image(self) -> np.ndarray:
-        """(H, W, 3) linear image for PNG: shaded RGB, else ao, else shaded normals."""
+    def display_image(self, lighting=None) -> np.ndarray:
+        """(H, W, 3) linear image for PNG: shaded RGB, else ao, else shaded normals. With `lighting`
+        (the scene's) the shaded image shows its sky or environment where no geometry covers a pixel."""
         if self.rgb is not None:
-            return self.rgb.numpy()
+            rgb = self.rgb.numpy()
+            if lighting is None:
+                return rgb
+            empty = self.gbuffer.coverage.numpy() == 0
+            if empty.any():
+                rgb = rgb.copy()  # on the CPU .numpy() shares the render's buffer
+                rays = self.camera.pixel_rays()[empty]
+                world = (rays / np.linalg.norm(rays, axis=1, keepdims=True)) @ self.camera.view_rotation()
+                rgb[empty] = lighting.background(world)
+            return rgb
         if self.occlusion is not None:
             return np.repeat(self.occlusion.ao.numpy()[..., None], 3, axis=2)
         g = self.gbuffer.numpy()
@@ -116,6 +127,23 @@ def render_gbuffer(dscene: DeviceScene, camera: Camera, timings: dict | None = N
     timings["raster"] = t1 - t0
     timings["resolve"] = time.perf_counter() - t1
     return g
+
+
+WARM_UP_SIZE = 16  # pixels per side of warm_up's frame: every kernel runs, in a few milliseconds
+WARM_UP_RAYS = 16  # rays per pixel of its ray-traced frame (a runtime parameter of the same kernels)
+
+
+def warm_up(scene, settings: Settings, camera: Camera | None = None, device=None, t: float = 0.0,
+            dscene: DeviceScene | None = None, want_sh: bool = True) -> DeviceScene:
+    """Render a WARM_UP_SIZE-square frame with `settings` so that every Warp module the frame needs is
+    compiled and loaded (the first use compiles for seconds); a ``render`` after it times only its
+    own work. Returns the uploaded scene, for that render to reuse."""
+    camera = (camera or scene.camera).with_size(WARM_UP_SIZE, WARM_UP_SIZE)
+    if dscene is None:
+        dscene = upload_scene(*scene.flatten(t), device=device)
+    render(scene, settings.with_(gt_rays=min(settings.gt_rays, WARM_UP_RAYS)), camera, t=t, dscene=dscene,
+           want_sh=want_sh)
+    return dscene
 
 
 def render(scene, settings: Settings, camera: Camera | None = None, device=None, t: float = 0.0,
@@ -165,7 +193,9 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     _sync(device)
     timings["sample"] = time.perf_counter() - t0
     done("sample")
-    result.occlusion = occ
+    # the filter and shade passes return new buffers; they go into a new OcclusionResult (the frame's
+    # result.occlusion), never into the method's own, which stays as it was sampled
+    occ = result.occlusion = replace(occ, timings=dict(occ.timings))
 
     t0 = time.perf_counter()
     # SSAO's and the fused SSSHO frame's second blur pass shades too (deinterleave_shade_ao,
