@@ -13,6 +13,9 @@ from .errors import InputError
 DISTANCES = ("volume", "sphere")
 METHODS = ("gbuffer", "ssao", "sshao", "ssdo", "gt", "reference")
 MAX_RADIUS = 1e30  # finite radii stay far inside float32
+# Temporal accumulation (render --temporal, render.temporal): frames blended with weight 1/N.
+DEFAULT_HISTORY = 4
+MAX_HISTORY = 256
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from ..errors import InputError
+from ..settings import DEFAULT_HISTORY, MAX_HISTORY
 
 
 def add_arguments(p) -> None:
@@ -16,22 +17,42 @@ def add_arguments(p) -> None:
     options.add_settings_args(p)
     p.add_argument("--out", default="out/render.png",
                    help="output file: .exr (all channels, docs/conventions.md) or .png (tone-mapped sRGB); "
-                        ".gif with --orbit; .png with --compare. The folder must exist (out/ is created) "
-                        "(default out/render.png)")
+                        "with --orbit a .gif, or one file per frame from a printf-style pattern such as "
+                        "DIR/%%03d.exr or DIR/%%03d.png; .png with --compare. The folder must exist (out/ is "
+                        "created) (default out/render.png)")
     p.add_argument("--compare", metavar="M1,M2,...",
                    help="render these methods (e.g. ssao,sshao,gt) into one labelled side-by-side PNG with a close-up")
     p.add_argument("--orbit", type=int, metavar="FRAMES",
                    help="render FRAMES frames (2..3600) of the camera orbiting the scene's target, with animated "
                         "meshes moving, to a .gif")
     p.add_argument("--fps", type=float, default=24.0, help="frame rate of --orbit and of mesh animations (default 24)")
+    p.add_argument("--temporal", action="store_true",
+                   help="with --orbit: blend each frame's filtered occlusion with the reprojected history of the "
+                        "last frames (the pattern changes every frame; screen-space methods)")
+    p.add_argument("--history", type=int, default=None, metavar="FRAMES",
+                   help=f"--temporal's history length N: frames blended with weight 1/N, 1..{MAX_HISTORY} "
+                        f"(default {DEFAULT_HISTORY})")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
 
 
 def _output_path(args) -> Path:
     from ..io import check_output_path
 
-    formats = (".gif",) if args.orbit else (".png",) if args.compare else (".exr", ".png")
+    from ..viz.animate import frame_path, is_frame_pattern
+
     out = Path(args.out)
+    if is_frame_pattern(out):
+        if not args.orbit:
+            raise InputError(f"--out '{out}': a per-frame pattern ('%') needs --orbit")
+        try:
+            first, second = frame_path(out, 0), frame_path(out, 1)
+        except (TypeError, ValueError):
+            first = second = None
+        if first is None or first == second or "%" in str(out.parent):
+            raise InputError(f"--out '{out}': expected one integer field in the file name, such as DIR/%03d.exr")
+        check_output_path(first, (".exr", ".png"))
+        return out
+    formats = (".gif",) if args.orbit else (".png",) if args.compare else (".exr", ".png")
     if out.suffix.lower() not in formats:
         check_output_path(out, formats)  # raises with the format message
     if out.parent == Path("out") and not out.parent.exists():
@@ -70,9 +91,18 @@ def run(args) -> int:
         raise InputError(f"--orbit: expected 2..3600 frames, got {args.orbit}")
     if not (args.fps > 0 and math.isfinite(args.fps)):
         raise InputError(f"--fps: expected a positive frame rate, got {args.fps}")
+    if args.history is not None and not args.temporal:
+        raise InputError("--history: needs --temporal")
+    if args.temporal and not args.orbit:
+        raise InputError("--temporal: needs --orbit FRAMES (the history is carried from frame to frame)")
     methods = _compare_methods(args.compare) if args.compare else None
     scene, camera, settings = options.load_inputs(args)
-    if args.orbit:  # every frame stays in memory until the GIF is written
+    if args.temporal and settings.method in ("gbuffer", "gt", "reference"):
+        raise InputError(f"--temporal: applies to the screen-space methods, not --method {settings.method}")
+    history = (DEFAULT_HISTORY if args.history is None else args.history) if args.temporal else None
+    if history is not None and not 1 <= history <= MAX_HISTORY:
+        raise InputError(f"--history: expected 1..{MAX_HISTORY} frames, got {history}")
+    if args.orbit and Path(args.out).suffix.lower() == ".gif":  # every frame stays in memory until the GIF is written
         px = camera.width * camera.height
         options.check_memory(px, scene.n_triangles, f"{camera.width}x{camera.height} x {args.orbit} frames",
                          extra_bytes=px * args.orbit * options.BYTES_PER_GIF_PIXEL)
@@ -87,8 +117,10 @@ def run(args) -> int:
     elif args.orbit:
         from ..viz.animate import render_orbit
 
-        timings = render_orbit(scene, camera, settings, device, out, args.orbit, args.fps, progress=not args.quiet)
-        what = f"{args.orbit} frames of {settings.method}, median frame {timings['frame'] * 1e3:.1f} ms"
+        timings = render_orbit(scene, camera, settings, device, out, args.orbit, args.fps, progress=not args.quiet,
+                               history=history)
+        what = f"{args.orbit} frames of {settings.method}" + (f", temporal (history {history})" if history else "") \
+            + f", median frame {timings['frame'] * 1e3:.1f} ms"
     else:
         from tqdm import tqdm
 

@@ -1,6 +1,7 @@
 """``render()`` composes the stages and records per-stage times; it owns no algorithm itself.
 
-    upload_scene -> rasterize -> resolve_gbuffer -> METHODS[method] -> deinterleave -> sh_lowpass -> shade
+    upload_scene -> rasterize -> resolve_gbuffer -> METHODS[method] -> deinterleave -> sh_lowpass
+    [-> temporal.History.accumulate] -> shade
 """
 from __future__ import annotations
 
@@ -64,6 +65,9 @@ class RenderResult:
             b = self.bent_normal.numpy()
             for k, axis in enumerate("XYZ"):
                 ch[f"bent_normal.{axis}"] = b[..., k]
+        if self.gbuffer.motion is not None:
+            m = self.gbuffer.motion.numpy()
+            ch["motion.X"], ch["motion.Y"] = m[..., 0], m[..., 1]
         return ch
 
     def header(self) -> dict[str, str]:
@@ -120,7 +124,7 @@ def render_gbuffer(dscene: DeviceScene, camera: Camera, timings: dict | None = N
 
 def render(scene, settings: Settings, camera: Camera | None = None, device=None, t: float = 0.0,
            dscene: DeviceScene | None = None, progress: bool = False, want_sh: bool = True,
-           on_stage=None) -> RenderResult:
+           on_stage=None, history=None) -> RenderResult:
     """Render `scene` (a ``scene.Scene``) with `settings`; `camera` defaults to the scene's.
 
     `want_sh` False is for frames whose SH buffers nobody reads (PNG, animation, benchmark): shV and
@@ -130,7 +134,9 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     SH-buffer path's (tested); only the stored shT is missing. SSAO's second blur pass always shades
     (``deinterleave_shade_ao``), as an engine would run it.
     `on_stage(name)` is called after each stage ("gbuffer", "sample", "filter", "shade"), e.g. to
-    drive a progress bar."""
+    drive a progress bar. `history` (``temporal.History``, screen-space methods): this frame takes
+    the history's per-frame pattern, its filtered outputs are blended with the history (timed as
+    "temporal") and become the next frame's; the filters then never shade in their last pass."""
     done = on_stage or (lambda _name: None)
     camera = camera or scene.camera
     timings: dict[str, float] = {}
@@ -160,7 +166,7 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     frame = Frame(camera=camera, radius=radius, light_sh=light_sh, scene=dscene, lighting=scene.lighting,
                   world_to_camera=camera.view_rotation(), progress=progress, scene_extent=diag, want_shv=want_sh,
                   fused_light=fused)
-    occ = METHODS[settings.method](g, frame, settings)
+    occ = METHODS[settings.method](g, frame, history.frame_settings(settings) if history else settings)
     _sync(device)
     timings["sample"] = time.perf_counter() - t0
     done("sample")
@@ -169,14 +175,17 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     t0 = time.perf_counter()
     # SSAO's and the fused SSSHO frame's second blur pass shades too (deinterleave_shade_ao,
     # deinterleave_shade): their "shade" time is then 0
-    shaded = screen_space and settings.deinterleave and (occ.lit is not None or settings.method == "ssao")
+    shaded = screen_space and settings.deinterleave and (occ.lit is not None or settings.method == "ssao") \
+        and history is None
     if shaded and occ.lit is not None:
         result.rgb, occ.ao = deinterleave_shade(occ.lit, g, radius)
         occ.lit = None
     elif shaded:
         result.rgb, occ.ao = deinterleave_shade_ao(occ.ao, g, radius, irradiance_quadric(light_sh, settings.bands))
     elif screen_space and settings.deinterleave:
-        if occ.shT is not None:  # ao follows from the filtered shT (band 0) when shading
+        if occ.lit is not None:  # the fused SSSHO frame with a history: blended before shading
+            occ.lit = deinterleave(occ.lit, g, radius)
+        elif occ.shT is not None:  # ao follows from the filtered shT (band 0) when shading
             occ.shT = deinterleave(occ.shT, g, radius, g_l)
             if occ.shV is not None:
                 occ.shV = deinterleave(occ.shV, g, radius, g_l)
@@ -192,6 +201,11 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     _sync(device)
     timings["filter"] = time.perf_counter() - t0
     done("filter")
+    if history is not None:
+        t0 = time.perf_counter()
+        history.accumulate(occ, g, dscene, camera)
+        _sync(device)
+        timings["temporal"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     if shaded:

@@ -206,3 +206,15 @@ def frame_bounds(lo, hi, width: int = 320, height: int = 240, fov_y_deg: float =
     return Camera(eye=tuple(eye), target=tuple(c), up=(0.0, 1.0, 0.0), fov_y_deg=fov_y_deg,
                   width=width, height=height, near=max(dist - radius * 1.5, dist * 1e-3) * 0.5,
                   far=(dist + radius) * 4.0)
+
+
+def orbit_camera(camera: Camera, angle: float) -> Camera:
+    """`camera` rotated by `angle` radians about the axis through its target along its up vector."""
+    up = np.asarray(camera.up, float)
+    up /= np.linalg.norm(up)
+    target = np.asarray(camera.target, float)
+    v = np.asarray(camera.eye, float) - target
+    c, s = math.cos(angle), math.sin(angle)
+    v_rot = v * c + np.cross(up, v) * s + up * np.dot(up, v) * (1 - c)  # Rodrigues
+    return Camera(eye=tuple(target + v_rot), target=camera.target, up=camera.up, fov_y_deg=camera.fov_y_deg,
+                  width=camera.width, height=camera.height, near=camera.near, far=camera.far)

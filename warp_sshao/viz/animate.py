@@ -1,40 +1,69 @@
 """``render --orbit``: the camera circles the scene's target while animated meshes move. Nothing is
-precomputed between frames (the paper's point): every frame rasterizes, samples, filters and shades."""
+precomputed between frames (the paper's point): every frame rasterizes, samples, filters and shades;
+with a history (``render.temporal``) each frame's filtered occlusion is blended with the last ones.
+
+Frame k (of `frames`) sees the camera turned by 2 pi k / frames and the meshes at time k / fps. The
+output is one animated GIF, or one file per frame where `out` is a printf-style pattern
+(``DIR/%03d.exr``: all channels, motion vectors included; ``.png``)."""
 from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 
-from ..scene.camera import Camera
-from ..io import to_display, write_animation
+from ..scene.camera import orbit_camera  # noqa: F401  (re-exported: the orbit's camera)
+from ..io import to_display, write_animation, write_exr, write_png
 
 
-def orbit_camera(camera: Camera, angle: float) -> Camera:
-    """`camera` rotated by `angle` radians about the axis through its target along its up vector."""
-    up = np.asarray(camera.up, float)
-    up /= np.linalg.norm(up)
-    target = np.asarray(camera.target, float)
-    v = np.asarray(camera.eye, float) - target
-    c, s = math.cos(angle), math.sin(angle)
-    v_rot = v * c + np.cross(up, v) * s + up * np.dot(up, v) * (1 - c)  # Rodrigues
-    return Camera(eye=tuple(target + v_rot), target=camera.target, up=camera.up, fov_y_deg=camera.fov_y_deg,
-                  width=camera.width, height=camera.height, near=camera.near, far=camera.far)
+def is_frame_pattern(out) -> bool:
+    """True where `out` names one file per frame (a printf-style pattern such as ``%03d``)."""
+    return "%" in Path(out).name
 
 
-def render_orbit(scene, camera, settings, device, out, frames: int, fps: float, progress=True) -> dict:
+def frame_path(out, k: int) -> Path:
+    return Path(str(out) % k)
+
+
+def render_orbit(scene, camera, settings, device, out, frames: int, fps: float, progress=True,
+                 history: int | None = None) -> dict:
+    """Render the orbit to `out`; `history`: the temporal history length (``temporal.History``),
+    None for frames rendered alone. Returns {"frame": median seconds per frame, the first left out}."""
     from tqdm import tqdm
 
     from ..render.pipeline import render
+    from ..render.raster import reproject, upload_scene
+    from ..render.temporal import History
 
+    per_frame = is_frame_pattern(out)
+    exr = per_frame and Path(out).suffix.lower() == ".exr"
+    step = 2.0 * math.pi / frames
+    hist = History(history) if history else None
+    # the frame before the first: its poses give the first frame motion vectors too
+    prev = (upload_scene(*scene.flatten(-1.0 / fps), device=device), orbit_camera(camera, -step)) \
+        if hist or exr else None
+    if hist:
+        hist.prime(*prev)
     images, times = [], []
     for k in tqdm(range(frames), desc="frames", disable=not progress, leave=False):
-        cam = orbit_camera(camera, 2.0 * math.pi * k / frames)
+        cam = orbit_camera(camera, step * k)
         t0 = time.perf_counter()
-        res = render(scene, settings, cam, device=device, t=k / fps, want_sh=False)
-        images.append(to_display(res.display_image(), tone=res.rgb is not None))
+        ds = upload_scene(*scene.flatten(k / fps), device=device)
+        res = render(scene, settings, cam, device=device, t=k / fps, dscene=ds, want_sh=exr, history=hist)
+        if exr and res.gbuffer.motion is None:
+            reproject(res.gbuffer, *prev)
+        prev = (ds, cam)
         times.append(time.perf_counter() - t0)
-    write_animation(out, images, fps)
+        if exr:
+            header = res.header()
+            header.update(frame=str(k), time=repr(k / fps), temporal=str(history or 0))
+            write_exr(frame_path(out, k), res.channels(), header)
+        elif per_frame:
+            write_png(frame_path(out, k), to_display(res.display_image(), tone=res.rgb is not None))
+        else:
+            images.append(to_display(res.display_image(), tone=res.rgb is not None))
+    if not per_frame:
+        write_animation(out, images, fps)
     steady = times[1:] if len(times) > 2 else times  # the first frame compiles kernels
     return {"frame": float(np.median(steady))}
