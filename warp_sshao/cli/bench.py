@@ -102,7 +102,15 @@ def run(args) -> int:
         return lambda: render(scene, settings.with_(method=method), cam, device=device, dscene=ds, want_sh=False)
 
     frame_sshao = frame_of("sshao")
-    frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao}, rep, sync)
+    # the same frame with temporal accumulation, a still camera (reprojection, tests and blend cost
+    # the same for any motion): the warm-up run starts the history, every timed frame blends
+    from ..render.temporal import History
+    history = History()
+    history.prime(0.0, cam)
+    frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao,
+                                       "frame_sshao_temporal": lambda: render(scene, settings, cam, device=device,
+                                                                              dscene=ds, want_sh=False,
+                                                                              history=history)}, rep, sync)
     ms.update({k: v * 1e3 for k, v in frames.items()})
     threads = parallel.tile_count(device)
     speedup = ceiling = None
@@ -130,6 +138,7 @@ def run(args) -> int:
         "stages_ms": ms,
         "ratios": {"sshao_over_ssao": ms["sshao"] / ms["ssao"], "frame_sshao_over_frame_ssao": ms["frame_sshao"] / ms["frame_ssao"],
                    "ssdo_over_sshao": ms["ssdo"] / ms["sshao"],
+                   "frame_temporal_over_frame_sshao": ms["frame_sshao_temporal"] / ms["frame_sshao"],
                    "sshao_sh_buffers_over_ssao": ms["sshao_sh_buffers"] / ms["ssao"]},
         "raster_stress_ms": stress_ms, "stress_triangles": stress_tris,
         "raster_stress_mtris_per_s": stress_tris / (stress_ms * 1e-3) / 1e6,

@@ -203,7 +203,7 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     done("filter")
     if history is not None:
         t0 = time.perf_counter()
-        history.accumulate(occ, g, dscene, camera)
+        history.accumulate(occ, g, scene, t, camera)
         _sync(device)
         timings["temporal"] = time.perf_counter() - t0
 

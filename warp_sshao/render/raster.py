@@ -125,13 +125,13 @@ class GBuffer:
     face_albedo vec3    (F,) the scene's per-triangle albedo, which prim_index points into
     vertices, faces     the frame's camera-space vertices and the scene's faces
 
-    Set by ``reproject`` (the previous frame's camera and mesh poses), else None:
+    Set by ``reproject`` (the previous frame's camera and rigid mesh poses), else None:
     motion        vec2  this pixel's position in the previous frame minus its centre, in pixels
                         (+x right, +y down; docs/conventions.md's ``motion.X/.Y``); 0 if empty or if
                         the point was behind the previous camera
     prev_position vec3  the pixel's surface point in the previous frame's camera space (its mesh in
                         the previous pose); 0 if empty
-    prev_normal   vec3  its shading normal there, unit, turned as ``resolve_gbuffer`` turns it; 0 if empty
+    prev_normal   vec3  its shading normal there (carried by the same rigid motion); 0 if empty
 
     geo_normal, depth, albedo and coverage follow from the others; they are made on first use (a
     frame that only shades reads the albedo through prim_index and never writes them).
@@ -644,12 +644,12 @@ def derive_attributes(row0: int, gb_position: wp.array2d(dtype=wp.vec3), gb_prim
 
 @wp.kernel
 def reproject_pixels(row0: int, p: RasterParams, gb_position: wp.array2d(dtype=wp.vec3),
-                     gb_prim: wp.array2d(dtype=wp.int32), cam_vertices: wp.array(dtype=wp.vec3),
-                     faces: wp.array(dtype=wp.vec3i), prev_vertices: wp.array(dtype=wp.vec3),
-                     prev_normals: wp.array(dtype=wp.vec3), out_motion: wp.array2d(dtype=wp.vec2),
-                     out_prev_position: wp.array2d(dtype=wp.vec3), out_prev_normal: wp.array2d(dtype=wp.vec3)):
-    # p: the previous frame's camera. The point keeps its barycentrics on its triangle, whose
-    # previous pose (world) prev_vertices holds: the motion of a rigidly animated mesh and of the camera.
+                     gb_normal: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
+                     face_group: wp.array(dtype=wp.int32), to_prev: wp.array(dtype=wp.mat44),
+                     out_motion: wp.array2d(dtype=wp.vec2), out_prev_position: wp.array2d(dtype=wp.vec3),
+                     out_prev_normal: wp.array2d(dtype=wp.vec3)):
+    # p: the previous frame's camera; to_prev[face_group[tri]]: the rigid map from this frame's
+    # camera space to the previous one's for the triangle's mesh (its motion and the camera's)
     r, col = wp.tid()
     row = row0 + r
     tri = gb_prim[row, col]
@@ -658,48 +658,16 @@ def reproject_pixels(row0: int, p: RasterParams, gb_position: wp.array2d(dtype=w
         out_prev_position[row, col] = wp.vec3(0.0)
         out_prev_normal[row, col] = wp.vec3(0.0)
         return
-    f = faces[tri]
-    a = cam_vertices[f[0]]
-    e1 = cam_vertices[f[1]] - a
-    e2 = cam_vertices[f[2]] - a
-    d = gb_position[row, col] - a
-    d00 = wp.dot(e1, e1)
-    d01 = wp.dot(e1, e2)
-    d11 = wp.dot(e2, e2)
-    d20 = wp.dot(d, e1)
-    d21 = wp.dot(d, e2)
-    den = d00 * d11 - d01 * d01
-    u = float(0.0)
-    v = float(0.0)
-    if den != 0.0:
-        u = (d11 * d20 - d01 * d21) / den
-        v = (d00 * d21 - d01 * d20) / den
-    w = 1.0 - u - v
-    pa = to_camera(p.view, prev_vertices[f[0]])
-    pb = to_camera(p.view, prev_vertices[f[1]])
-    pc = to_camera(p.view, prev_vertices[f[2]])
-    x = pa * w + pb * u + pc * v
+    m = to_prev[face_group[tri]]
+    x = wp.transform_point(m, gb_position[row, col])
     motion = wp.vec2(0.0)
     if x[2] < 0.0:
         iz = -1.0 / x[2]
         motion = wp.vec2(0.5 * float(p.width) + x[0] * iz * float(p.sx) - (float(col) + 0.5),
                          0.5 * float(p.height) - x[1] * iz * float(p.sy) - (float(row) + 0.5))
-    raw = wp.cross(pb - pa, pc - pa)
-    ng = facing_normal(raw, x)
-    rot = wp.mat33(p.view[0, 0], p.view[0, 1], p.view[0, 2],
-                   p.view[1, 0], p.view[1, 1], p.view[1, 2],
-                   p.view[2, 0], p.view[2, 1], p.view[2, 2])
-    ns = rot * (prev_normals[3 * tri] * w + prev_normals[3 * tri + 1] * u + prev_normals[3 * tri + 2] * v)
-    if wp.dot(ng, raw) < 0.0:
-        ns = -ns
-    ln = wp.length(ns)
-    if ln > 1.0e-12:
-        ns = ns * (1.0 / ln)
-    else:
-        ns = ng
     out_motion[row, col] = motion
     out_prev_position[row, col] = x
-    out_prev_normal[row, col] = ns
+    out_prev_normal[row, col] = wp.transform_vector(m, gb_normal[row, col])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -775,10 +743,11 @@ def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
     return g
 
 
-def reproject(g: GBuffer, prev_scene: DeviceScene, prev_camera: Camera) -> GBuffer:
-    """Set `g`'s ``motion``, ``prev_position`` and ``prev_normal`` (GBuffer) for the previous frame:
-    `prev_scene`, the same flattened scene in the previous frame's poses (same triangles, as
-    ``Scene.flatten(t)`` gives at any t), seen by `prev_camera` (its image size must be `g`'s)."""
+def reproject(g: GBuffer, face_group: wp.array, to_prev: np.ndarray, prev_camera: Camera) -> GBuffer:
+    """Set `g`'s ``motion``, ``prev_position`` and ``prev_normal`` (GBuffer) for the previous frame
+    seen by `prev_camera` (its image size must be `g`'s). Motion is rigid per group of triangles:
+    `face_group` (F,) int32 the group of each flattened triangle, `to_prev` (G, 4, 4) the map from
+    this frame's camera space to the previous frame's for each group (``Scene.face_groups``, ``Scene.motion_to``)."""
     device = g.device
     if (prev_camera.height, prev_camera.width) != g.shape:
         raise ValueError(f"the previous camera's image is {prev_camera.width}x{prev_camera.height}, "
@@ -787,7 +756,7 @@ def reproject(g: GBuffer, prev_scene: DeviceScene, prev_camera: Camera) -> GBuff
     g.motion = buffers.empty(g.shape, wp.vec2, device)
     g.prev_position = buffers.empty(g.shape, wp.vec3, device)
     g.prev_normal = buffers.empty(g.shape, wp.vec3, device)
-    launch_rows(reproject_pixels, g.shape, [raster_params(prev_camera), g.position, g.prim_index, g.vertices, g.faces,
-                                            prev_scene.vertices, prev_scene.corner_normals, g.motion,
-                                            g.prev_position, g.prev_normal], device)
+    mats = wp.array(np.ascontiguousarray(to_prev, np.float32).reshape(-1, 4, 4), dtype=wp.mat44, device=device)
+    launch_rows(reproject_pixels, g.shape, [raster_params(prev_camera), g.position, g.sh_normal, g.prim_index,
+                                            face_group, mats, g.motion, g.prev_position, g.prev_normal], device)
     return g

@@ -39,7 +39,7 @@ from ..runtime.parallel import ensure_loaded, launch_rows
 from ..scene.camera import Camera
 from ..settings import DEFAULT_HISTORY, MAX_HISTORY
 from ..sh import vec16
-from .raster import DeviceScene, GBuffer, reproject
+from .raster import GBuffer, reproject
 
 wp.set_module_options({"enable_backward": False})
 
@@ -162,35 +162,49 @@ def _float_view(a: wp.array) -> wp.array:
 BLENDED = (("lit", False), ("shT", True), ("ao", False), ("radiance", False))
 
 
+_GROUPS: dict = {}
+
+
+def motion_vectors(g: GBuffer, scene, t: float, camera: Camera, t_prev: float, prev_camera: Camera) -> GBuffer:
+    """``raster.reproject`` of `g` (`scene` at time t seen by `camera`) to the frame at time t_prev
+    seen by `prev_camera`: sets g.motion, g.prev_position and g.prev_normal."""
+    key = (id(scene), scene.n_triangles, str(g.device))
+    if key not in _GROUPS or _GROUPS[key][0] is not scene:
+        _GROUPS[key] = (scene, wp.array(scene.face_groups(), dtype=wp.int32, device=g.device))
+    to_prev = scene.motion_to(t, t_prev, camera.view_matrix(), prev_camera.view_matrix())
+    return reproject(g, _GROUPS[key][1], to_prev, prev_camera)
+
+
 class History:
     """The state carried from frame to frame by ``pipeline.render(..., history=)``: the previous
-    frame's poses (for ``raster.reproject``), its G-buffer points and normals, its blended outputs
-    and their per-pixel frame counts. `length`: the history length N of the 1/N weight, 1..MAX_HISTORY
-    (1: every frame alone, but each with its own pattern)."""
+    frame's time and camera (for the motion vectors), its G-buffer points and normals, its blended
+    outputs and their per-pixel frame counts. `length`: the history length N of the 1/N weight,
+    1..MAX_HISTORY (1: every frame alone, but each with its own pattern)."""
 
     def __init__(self, length: int = DEFAULT_HISTORY):
         if isinstance(length, bool) or not isinstance(length, int) or not 1 <= length <= MAX_HISTORY:
             raise InputError(f"--history: expected a whole number of frames in [1, {MAX_HISTORY}], got {length!r}")
         self.length = length
         self.frame = 0  # frames accumulated so far
-        self._pose: tuple[DeviceScene, Camera] | None = None
+        self._pose: tuple[float, Camera] | None = None
         self._state: dict | None = None
 
-    def prime(self, scene: DeviceScene, camera: Camera) -> None:
-        """Set the previous frame's poses without any history (the frame before the first of an
-        orbit): the first frame then gets motion vectors too."""
-        self._pose = (scene, camera)
+    def prime(self, t: float, camera: Camera) -> None:
+        """Set the previous frame's time and camera without any history (the frame before the first
+        of an orbit): the first frame then gets motion vectors too."""
+        self._pose = (t, camera)
 
     def frame_settings(self, settings):
         """`settings` for this frame's occlusion: the pattern seed moved on by the frame index."""
         return settings.with_(seed=(settings.seed + self.frame % PATTERN_CYCLE) % (2 ** 31))
 
-    def accumulate(self, occ, g: GBuffer, scene: DeviceScene, camera: Camera) -> None:
+    def accumulate(self, occ, g: GBuffer, scene, t: float, camera: Camera) -> None:
         """Blend `occ`'s filtered outputs (``occlusion.OcclusionResult``, replaced in place) with the
-        history, set `g`'s motion vectors, and keep this frame as the next one's history."""
+        history, set `g`'s motion vectors (`scene` at time t seen by `camera`), and keep this frame
+        as the next one's history."""
         device = g.device
         if self._pose is not None and (self._pose[1].height, self._pose[1].width) == g.shape:
-            reproject(g, *self._pose)
+            motion_vectors(g, scene, t, camera, *self._pose)
         prev = self._state if g.motion is not None else None
         if prev is not None:
             rel = camera.view_rotation() @ np.asarray(prev["camera"].view_rotation()).T
@@ -228,5 +242,5 @@ class History:
             wp.copy(count, g.coverage)
         state["count"] = count
         self._state = state
-        self._pose = (scene, camera)
+        self._pose = (t, camera)
         self.frame += 1

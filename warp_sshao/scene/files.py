@@ -202,6 +202,22 @@ class Scene:
         albedo = np.concatenate([np.broadcast_to(m.albedo, (m.n_triangles, 3)) for m in meshes]).astype(np.float32)
         return vertices, faces, normals, albedo
 
+    def face_groups(self) -> np.ndarray:
+        """(F,) int32: for each flattened triangle (``flatten``) the index of its mesh."""
+        return np.repeat(np.arange(len(self.meshes), dtype=np.int32), [m.n_triangles for m in self.meshes])
+
+    def motion_to(self, t: float, t_prev: float, view: np.ndarray, view_prev: np.ndarray) -> np.ndarray:
+        """(meshes, 4, 4) float64: for each mesh the rigid map taking a point of camera space at time t
+        (world-to-camera matrix `view`) to where it was in camera space at time t_prev (`view_prev`):
+        view_prev A(t_prev) A(t)^-1 view^-1, A the mesh's animation (identity when it has none)."""
+        out = []
+        inv_view = np.linalg.inv(view)
+        for m in self.meshes:
+            a = np.eye(4) if m.animation is None else m.animation.matrix(float(t_prev)) @ np.linalg.inv(
+                m.animation.matrix(float(t)))
+            out.append(view_prev @ a @ inv_view)
+        return np.array(out).reshape(-1, 4, 4)
+
     def source_face_index(self) -> np.ndarray | None:
         """(F,) int32: for each flattened triangle its index among the scene files' triangles taken in
         mesh order (degenerate triangles, skipped on loading, keep their numbers); None when nothing

@@ -101,6 +101,9 @@ def _format_table(out: dict) -> str:
     r = out["ratios"]
     print(f"sshao/ssao (sampling kernels) {r['sshao_over_ssao']:.3f}   frame sshao/ssao {r['frame_sshao_over_frame_ssao']:.3f}"
           f"   ssdo/sshao {r['ssdo_over_sshao']:.3f}")
+    if "frame_temporal_over_frame_sshao" in r:
+        print(f"temporal accumulation (reprojection, tests, blend): frame sshao --temporal / frame sshao "
+              f"{r['frame_temporal_over_frame_sshao']:.3f}")
     print(f"raster stress: {out['raster_stress_ms']:.1f} ms for {out['stress_triangles']} triangles "
           f"({out['raster_stress_mtris_per_s']:.1f} M triangles/s)")
     if out["thread_speedup"] is not None:

@@ -33,16 +33,14 @@ def render_orbit(scene, camera, settings, device, out, frames: int, fps: float, 
     from tqdm import tqdm
 
     from ..render.pipeline import render
-    from ..render.raster import reproject, upload_scene
-    from ..render.temporal import History
+    from ..render.raster import upload_scene
+    from ..render.temporal import History, motion_vectors
 
     per_frame = is_frame_pattern(out)
     exr = per_frame and Path(out).suffix.lower() == ".exr"
     step = 2.0 * math.pi / frames
     hist = History(history) if history else None
-    # the frame before the first: its poses give the first frame motion vectors too
-    prev = (upload_scene(*scene.flatten(-1.0 / fps), device=device), orbit_camera(camera, -step)) \
-        if hist or exr else None
+    prev = (-1.0 / fps, orbit_camera(camera, -step))  # the frame before the first: its motion vectors
     if hist:
         hist.prime(*prev)
     images, times = [], []
@@ -52,8 +50,8 @@ def render_orbit(scene, camera, settings, device, out, frames: int, fps: float, 
         ds = upload_scene(*scene.flatten(k / fps), device=device)
         res = render(scene, settings, cam, device=device, t=k / fps, dscene=ds, want_sh=exr, history=hist)
         if exr and res.gbuffer.motion is None:
-            reproject(res.gbuffer, *prev)
-        prev = (ds, cam)
+            motion_vectors(res.gbuffer, scene, k / fps, cam, *prev)
+        prev = (k / fps, cam)
         times.append(time.perf_counter() - t0)
         if exr:
             header = res.header()
