@@ -26,6 +26,12 @@ def add_arguments(p) -> None:
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
     p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--temporal", action="store_true",
+                   help="the temporal study instead: an orbit of each scene (default: dynamic) with a ray-traced truth "
+                        "per frame, the first --samples count per frame with histories 1, 4, 16, 64 against single "
+                        "frames, the ghosting in the recently-moved mask, and a still camera's convergence; writes "
+                        "temporal.csv, temporal.md and a plot")
+    p.add_argument("--frames", type=int, default=24, help="--temporal: frames of the orbit, 2..3600 (default 24)")
 
 
 def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
@@ -51,6 +57,8 @@ def run(args) -> int:
     from ..settings import Settings
 
     samples = _int_list(args.samples, "samples", 1, 4096)
+    if args.temporal:
+        return _run_temporal(args, samples[0])
     bands = _int_list(args.bands, "bands", 1, 4)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in ("ssao", "ssdo", "sshao")]
@@ -113,4 +121,45 @@ def run(args) -> int:
           f"{len(images)} image grids")
     for c in claims:
         print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
+    return 0
+
+
+def _run_temporal(args, samples: int) -> int:
+    from ..errors import InputError
+    from ..scene.camera import load_camera
+    from ..scene.files import load_scene
+    from ..settings import DEFAULT_HISTORY, Settings
+    from ..study.temporal import evaluate_claims, make_plot, make_report, run_study, write_csv
+
+    if not 2 <= args.frames <= 3600:
+        raise InputError(f"--frames: expected 2..3600, got {args.frames}")
+    width, height = args.width or 160, args.height or 120
+    for key, v in (("width", width), ("height", height)):
+        if not 1 <= v <= 4096:
+            raise InputError(f"--{key}: expected 1..4096 pixels, got {v}")
+    gt_rays = args.gt_rays or 256
+    Settings(gt_rays=gt_rays)  # validates
+    names = args.scenes if args.scenes != ["figure1", "corner"] else ["dynamic"]
+    scenes = [load_scene(s) for s in names]
+    camera_override = load_camera(args.camera) if args.camera else None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out '{out}' exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
+    device = options.init_warp(args.device, args.threads)
+    for scene in scenes:
+        cam = (camera_override or scene.camera).with_size(width, height)
+        rows, info = run_study(scene, cam, samples, args.frames, 24.0, gt_rays, device, not args.quiet, DEFAULT_HISTORY)
+        claims = evaluate_claims(rows, info)
+        plot = make_plot(rows, out, scene.name)
+        write_csv(out / f"temporal_{scene.name}.csv", rows)
+        (out / f"temporal_{scene.name}.md").write_text(
+            make_report(scene.name, rows, claims, plot, info, width, height, gt_rays, args.frames, str(device)))
+        print(f"wrote {out / f'temporal_{scene.name}.csv'} ({len(rows)} rows), {out / f'temporal_{scene.name}.md'}, "
+              f"{out / plot}")
+        for c in claims:
+            print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
     return 0
