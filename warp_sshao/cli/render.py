@@ -52,6 +52,9 @@ def _output_path(args) -> Path:
             raise InputError(f"--out '{out}': expected one integer field in the file name, such as DIR/%03d.exr")
         check_output_path(first, (".exr", ".png"))
         return out
+    if args.orbit and out.suffix.lower() in (".exr", ".png"):
+        raise InputError(f"--out '{out}': with --orbit, expected a .gif or one file per frame from a pattern "
+                         f"such as DIR/%03d{out.suffix.lower()}")
     formats = (".gif",) if args.orbit else (".png",) if args.compare else (".exr", ".png")
     if out.suffix.lower() not in formats:
         check_output_path(out, formats)  # raises with the format message

@@ -642,6 +642,16 @@ def derive_attributes(row0: int, gb_position: wp.array2d(dtype=wp.vec3), gb_prim
     out_coverage[row, col] = wp.where(covered, 1.0, 0.0)
 
 
+@wp.func(inline=True)
+def motion_of(p: RasterParams, x: wp.vec3, row: int, col: int) -> wp.vec2:
+    """Pixel (row, col)'s motion vector (GBuffer.motion) when its point is x in the camera space of
+    the previous frame (p): x's projection there minus the pixel's centre; 0 behind that camera."""
+    iz = -1.0 / wp.where(x[2] < 0.0, x[2], -1.0)
+    m = wp.vec2(0.5 * float(p.width) + x[0] * iz * float(p.sx) - (float(col) + 0.5),
+                0.5 * float(p.height) - x[1] * iz * float(p.sy) - (float(row) + 0.5))
+    return wp.where(x[2] < 0.0, m, wp.vec2(0.0))
+
+
 @wp.kernel
 def reproject_pixels(row0: int, p: RasterParams, gb_position: wp.array2d(dtype=wp.vec3),
                      gb_normal: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
@@ -660,12 +670,7 @@ def reproject_pixels(row0: int, p: RasterParams, gb_position: wp.array2d(dtype=w
         return
     m = to_prev[face_group[tri]]
     x = wp.transform_point(m, gb_position[row, col])
-    motion = wp.vec2(0.0)
-    if x[2] < 0.0:
-        iz = -1.0 / x[2]
-        motion = wp.vec2(0.5 * float(p.width) + x[0] * iz * float(p.sx) - (float(col) + 0.5),
-                         0.5 * float(p.height) - x[1] * iz * float(p.sy) - (float(row) + 0.5))
-    out_motion[row, col] = motion
+    out_motion[row, col] = motion_of(p, x, row, col)
     out_prev_position[row, col] = x
     out_prev_normal[row, col] = wp.transform_vector(m, gb_normal[row, col])
 

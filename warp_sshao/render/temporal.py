@@ -27,7 +27,6 @@ So that history adds directions instead of repeating them, frame k draws its 4x4
 horizon methods their slices) from seed + (k mod PATTERN_CYCLE) (``History.frame_settings``): every
 frame's 16 sets are new, each stratified as the seeded one.
 """
-from __future__ import annotations
 
 import numpy as np
 import warp as wp
@@ -38,8 +37,7 @@ from ..runtime import buffers
 from ..runtime.parallel import ensure_loaded, launch_rows
 from ..scene.camera import Camera
 from ..settings import DEFAULT_HISTORY, MAX_HISTORY
-from ..sh import vec16
-from .raster import GBuffer, reproject
+from .raster import GBuffer, RasterParams, motion_of, raster_params, reproject
 
 wp.set_module_options({"enable_backward": False})
 
@@ -56,7 +54,6 @@ PATTERN_CYCLE = 64  # per-frame pattern seeds seed + (k mod this)
 class BlendParams:
     width: int
     height: int
-    channels: int  # channels blended; the buffer's others are written 0 (SH entries past bands^2)
     length: float  # the history length: the largest n of the 1/n weight
     plane_tol: float
     normal_cos: float
@@ -79,79 +76,96 @@ def accepted(hist_position: wp.array2d(dtype=wp.vec3), hist_normal: wp.array2d(d
     return 1.0
 
 
-@wp.kernel
-def blend_history(row0: int, p: BlendParams, cur: wp.array3d(dtype=float), hist: wp.array3d(dtype=float),
-                  hist_count: wp.array2d(dtype=float), hist_position: wp.array2d(dtype=wp.vec3),
-                  hist_normal: wp.array2d(dtype=wp.vec3), gb_position: wp.array2d(dtype=wp.vec3),
-                  motion: wp.array2d(dtype=wp.vec2), prev_position: wp.array2d(dtype=wp.vec3),
-                  prev_normal: wp.array2d(dtype=wp.vec3), rot: wp.array2d(dtype=float),
-                  out: wp.array3d(dtype=float), out_count: wp.array2d(dtype=float)):
-    r, col = wp.tid()
-    row = row0 + r
-    c = cur.shape[2]
-    nc = p.channels
-    if gb_position[row, col][2] >= 0.0:  # background
-        for k in range(c):
-            out[row, col, k] = cur[row, col, k]
-        out_count[row, col] = 0.0
-        return
-    # the current neighbourhood's range: the blur's 4x4 window, covered pixels only
-    lo = vec16()
-    hi = vec16()
-    for k in range(nc):
-        lo[k] = cur[row, col, k]
-        hi[k] = lo[k]
-    for dj in range(-2, 2):
-        for di in range(-2, 2):
-            j = row + dj
-            i = col + di
-            if j >= 0 and j < p.height and i >= 0 and i < p.width:
-                if gb_position[j, i][2] < 0.0:
-                    for k in range(nc):
+def _make_blend(channels: int, rotate: bool) -> wp.Kernel:
+    """The blend of a buffer whose first `channels` floats per pixel are blended (the rest are
+    written 0: SH entries past bands^2), rotated between the cameras' frames when `rotate` (SH). The
+    reprojection (``raster.reproject``'s) runs in the same kernel, which writes the motion vectors."""
+    Vec = wp.types.vector(length=channels, dtype=wp.float32)
+    Rot = wp.types.matrix(shape=(channels, channels), dtype=wp.float32)
+
+    def blend_history(row0: int, p: BlendParams, prev: RasterParams, cur: wp.array3d(dtype=float),
+                      hist: wp.array3d(dtype=float), hist_count: wp.array2d(dtype=float),
+                      hist_position: wp.array2d(dtype=wp.vec3), hist_normal: wp.array2d(dtype=wp.vec3),
+                      gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
+                      gb_prim: wp.array2d(dtype=wp.int32), face_group: wp.array(dtype=wp.int32),
+                      to_prev: wp.array(dtype=wp.mat44), rot: Rot, out: wp.array3d(dtype=float),
+                      out_count: wp.array2d(dtype=float), out_motion: wp.array2d(dtype=wp.vec2)):
+        r, col = wp.tid()
+        row = row0 + r
+        for k in range(wp.static(channels), cur.shape[2]):
+            out[row, col, k] = 0.0
+        tri = gb_prim[row, col]
+        if tri < 0:  # background
+            for k in range(wp.static(channels)):
+                out[row, col, k] = cur[row, col, k]
+            out_count[row, col] = 0.0
+            out_motion[row, col] = wp.vec2(0.0)
+            return
+        # the current neighbourhood's range: the blur's 4x4 window, covered pixels only
+        lo = Vec()
+        hi = Vec()
+        for k in range(wp.static(channels)):
+            lo[k] = cur[row, col, k]
+            hi[k] = lo[k]
+        for dj in range(wp.static(-2), wp.static(2)):
+            for di in range(wp.static(-2), wp.static(2)):
+                j = wp.clamp(row + dj, 0, p.height - 1)
+                i = wp.clamp(col + di, 0, p.width - 1)
+                if gb_prim[j, i] >= 0:
+                    for k in range(wp.static(channels)):
                         v = cur[j, i, k]
                         lo[k] = wp.min(lo[k], v)
                         hi[k] = wp.max(hi[k], v)
-    # bilinear fetch at the reprojected position, disoccluded taps left out
-    xe = prev_position[row, col]
-    ne = prev_normal[row, col]
-    m = motion[row, col]
-    qx = float(col) + m[0]  # tap i's centre is at i + 0.5: the taps around the point (col + 0.5 + m)
-    qy = float(row) + m[1]
-    x0 = int(wp.floor(qx))
-    y0 = int(wp.floor(qy))
-    fx = qx - float(x0)
-    fy = qy - float(y0)
-    h = vec16()
-    wsum = float(0.0)
-    csum = float(0.0)
-    if xe[2] < 0.0:
-        for t in range(4):
-            tx = x0 + t % 2
-            ty = y0 + t // 2
-            wt = wp.where(t % 2 == 1, fx, 1.0 - fx) * wp.where(t // 2 == 1, fy, 1.0 - fy)
-            wt = wt * accepted(hist_position, hist_normal, p, ty, tx, xe, ne)
-            if wt > 0.0:
-                for k in range(nc):
-                    h[k] = h[k] + wt * hist[ty, tx, k]
-                csum += wt * hist_count[ty, tx]
-                wsum += wt
-    n = float(1.0)
-    if wsum >= p.min_weight:
-        inv = 1.0 / wsum
-        n = wp.min(csum * inv + 1.0, p.length)
-        a = 1.0 / n
-        for k in range(nc):  # rotated into this frame (identity but for SH vectors), clamped, blended
-            v = float(0.0)
-            for j in range(nc):
-                v += rot[k, j] * h[j]
-            v = wp.clamp(v * inv, lo[k], hi[k])
-            out[row, col, k] = v + (cur[row, col, k] - v) * a
-    else:
-        for k in range(nc):
-            out[row, col, k] = cur[row, col, k]
-    for k in range(nc, c):
-        out[row, col, k] = 0.0
-    out_count[row, col] = n
+        # the point and its normal in the previous frame, and where it was seen there
+        m = to_prev[face_group[tri]]
+        xe = wp.transform_point(m, gb_position[row, col])
+        ne = wp.transform_vector(m, gb_normal[row, col])
+        motion = motion_of(prev, xe, row, col)
+        out_motion[row, col] = motion
+        # bilinear fetch at the reprojected position, disoccluded taps left out
+        qx = float(col) + motion[0]  # tap i's centre is at i + 0.5: the taps around col + 0.5 + motion
+        qy = float(row) + motion[1]
+        x0 = int(wp.floor(qx))
+        y0 = int(wp.floor(qy))
+        fx = qx - float(x0)
+        fy = qy - float(y0)
+        h = Vec()
+        wsum = float(0.0)
+        csum = float(0.0)
+        if xe[2] < 0.0:
+            for t in range(4):
+                tx = x0 + t % 2
+                ty = y0 + t // 2
+                wt = wp.where(t % 2 == 1, fx, 1.0 - fx) * wp.where(t // 2 == 1, fy, 1.0 - fy)
+                wt = wt * accepted(hist_position, hist_normal, p, ty, tx, xe, ne)
+                if wt > 0.0:
+                    for k in range(wp.static(channels)):
+                        h[k] = h[k] + wt * hist[ty, tx, k]
+                    csum += wt * hist_count[ty, tx]
+                    wsum += wt
+        n = float(1.0)
+        if wsum >= p.min_weight:
+            h = h * (1.0 / wsum)
+            if wp.static(rotate):
+                h = rot * h
+            n = wp.min(csum / wsum + 1.0, p.length)
+            a = 1.0 / n
+            for k in range(wp.static(channels)):
+                v = wp.clamp(h[k], lo[k], hi[k])
+                out[row, col, k] = v + (cur[row, col, k] - v) * a
+        else:
+            for k in range(wp.static(channels)):
+                out[row, col, k] = cur[row, col, k]
+        out_count[row, col] = n
+
+    return wp.Kernel(blend_history, key=f"blend_history_{channels}{'_sh' if rotate else ''}",
+                     module=wp.get_module(__name__))
+
+
+# every variant built at import, so that the module compiles once: ao (1), radiance (3), the fused
+# frame's (irradiance, ao) (4), and shT of 1..4 bands (1, 4, 9, 16; rotated past band 0)
+BLEND = {(c, rot): _make_blend(c, rot) for c, rot in ((1, False), (3, False), (4, False), (4, True), (9, True),
+                                                       (16, True))}
 
 
 def _float_view(a: wp.array) -> wp.array:
@@ -165,14 +179,24 @@ BLENDED = (("lit", False), ("shT", True), ("ao", False), ("radiance", False))
 _GROUPS: dict = {}
 
 
+def _face_groups(scene, device) -> wp.array:
+    """``Scene.face_groups`` on the device, kept for the last scene seen per device."""
+    key = str(wp.get_device(device))
+    if key not in _GROUPS or _GROUPS[key][0] is not scene:
+        _GROUPS[key] = (scene, wp.array(scene.face_groups(), dtype=wp.int32, device=device))
+    return _GROUPS[key][1]
+
+
+def _to_prev(scene, t: float, camera: Camera, t_prev: float, prev_camera: Camera, device) -> wp.array:
+    return wp.array(scene.motion_to(t, t_prev, camera.view_matrix(), prev_camera.view_matrix()).astype(np.float32),
+                    dtype=wp.mat44, device=device)
+
+
 def motion_vectors(g: GBuffer, scene, t: float, camera: Camera, t_prev: float, prev_camera: Camera) -> GBuffer:
     """``raster.reproject`` of `g` (`scene` at time t seen by `camera`) to the frame at time t_prev
     seen by `prev_camera`: sets g.motion, g.prev_position and g.prev_normal."""
-    key = (id(scene), scene.n_triangles, str(g.device))
-    if key not in _GROUPS or _GROUPS[key][0] is not scene:
-        _GROUPS[key] = (scene, wp.array(scene.face_groups(), dtype=wp.int32, device=g.device))
     to_prev = scene.motion_to(t, t_prev, camera.view_matrix(), prev_camera.view_matrix())
-    return reproject(g, _GROUPS[key][1], to_prev, prev_camera)
+    return reproject(g, _face_groups(scene, g.device), to_prev, prev_camera)
 
 
 class History:
@@ -187,7 +211,9 @@ class History:
         self.length = length
         self.frame = 0  # frames accumulated so far
         self._pose: tuple[float, Camera] | None = None
-        self._state: dict | None = None
+        # the previous frame: "camera", "position", "normal" (its G-buffer), "count" (frames per
+        # pixel) and each blended output by name; None before the first frame
+        self.state: dict | None = None
 
     def prime(self, t: float, camera: Camera) -> None:
         """Set the previous frame's time and camera without any history (the frame before the first
@@ -203,44 +229,47 @@ class History:
         history, set `g`'s motion vectors (`scene` at time t seen by `camera`), and keep this frame
         as the next one's history."""
         device = g.device
-        if self._pose is not None and (self._pose[1].height, self._pose[1].width) == g.shape:
-            motion_vectors(g, scene, t, camera, *self._pose)
-        prev = self._state if g.motion is not None else None
-        if prev is not None:
-            rel = camera.view_rotation() @ np.asarray(prev["camera"].view_rotation()).T
+        pose = self._pose if self._pose is not None and (self._pose[1].height, self._pose[1].width) == g.shape \
+            else None
+        prev = self.state if pose is not None else None
         names = [name for name, _ in BLENDED if getattr(occ, name) is not None
                  and not (name == "ao" and (occ.shT is not None or occ.lit is not None))]
+        names = [name for name in names if prev is not None and name in prev
+                 and prev[name].shape == getattr(occ, name).shape and prev[name].dtype == getattr(occ, name).dtype]
         state = {"camera": camera, "position": g.position, "normal": g.sh_normal}
+        state.update({name: getattr(occ, name) for name, _ in BLENDED if getattr(occ, name) is not None})
         count = None
+        if pose is not None and not names:  # nothing to blend: the motion vectors alone
+            motion_vectors(g, scene, t, camera, *pose)
+        elif names:
+            ensure_loaded(__name__, device)
+            g.motion = buffers.empty(g.shape, wp.vec2, device)
+            groups = _face_groups(scene, device)
+            to_prev = _to_prev(scene, t, camera, *pose, device)
+            rel = camera.view_rotation() @ np.asarray(prev["camera"].view_rotation()).T
+            p = BlendParams()
+            p.height, p.width = g.shape
+            p.length = float(self.length)
+            p.plane_tol, p.normal_cos, p.min_weight = PLANE_TOLERANCE, NORMAL_COS, MIN_WEIGHT
+            count = buffers.empty(g.shape, float, device)
         for name in names:
             cur = getattr(occ, name)
             is_sh = dict(BLENDED)[name]
-            if prev is None or name not in prev or prev[name].shape != cur.shape or prev[name].dtype != cur.dtype:
-                state[name] = cur
-                continue
             channels = occ.bands * occ.bands if is_sh else _float_view(cur).shape[2]
-            rot = np.eye(channels)
-            if is_sh:
-                rot = sh.rotation_matrix(rel, occ.bands)
-            p = BlendParams()
-            p.height, p.width = g.shape
-            p.channels = channels
-            p.length = float(self.length)
-            p.plane_tol, p.normal_cos, p.min_weight = PLANE_TOLERANCE, NORMAL_COS, MIN_WEIGHT
+            rotate = is_sh and occ.bands > 1
+            rot = sh.rotation_matrix(rel, occ.bands) if rotate else np.eye(channels)
             out = buffers.empty(cur.shape, cur.dtype, device)
-            count = buffers.empty(g.shape, float, device)
-            ensure_loaded(__name__, device)
-            launch_rows(blend_history, g.shape,
-                        [p, _float_view(cur), _float_view(prev[name]), prev["count"], prev["position"],
-                         prev["normal"], g.position, g.motion, g.prev_position, g.prev_normal,
-                         wp.array(np.ascontiguousarray(rot, np.float32), dtype=float, device=device),
-                         _float_view(out), count], device)
+            launch_rows(BLEND[channels, rotate], g.shape,
+                        [p, raster_params(pose[1]), _float_view(cur), _float_view(prev[name]), prev["count"],
+                         prev["position"], prev["normal"], g.position, g.sh_normal, g.prim_index, groups, to_prev,
+                         wp.types.matrix(shape=(channels, channels), dtype=wp.float32)(*np.asarray(rot, np.float32).ravel()),
+                         _float_view(out), count, g.motion], device)
             setattr(occ, name, out)
             state[name] = out
         if count is None:  # no history blended: every covered pixel starts its count
             count = buffers.empty(g.shape, float, device)
             wp.copy(count, g.coverage)
         state["count"] = count
-        self._state = state
+        self.state = state
         self._pose = (t, camera)
         self.frame += 1
