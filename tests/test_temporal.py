@@ -86,7 +86,7 @@ def test_reprojected_points_land_on_the_previous_surface(dynamic):
     assert np.median(d[same] / pix[same]) < 0.75
 
 
-@pytest.mark.parametrize("method,bands", [("sshao", 3), ("ssao", 1)])
+@pytest.mark.parametrize("method,bands", [("sshao", 3), ("sshao", 2), ("ssao", 1)])
 def test_blend_equals_twin(dynamic, method, bands):
     scene, cam = dynamic
     s = Settings(method=method, samples=4, bands=bands)
@@ -194,3 +194,16 @@ def test_bad_temporal_inputs(tmp_path, capsys, args, words):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and all(w in err[0] for w in words), err
     assert not list(tmp_path.iterdir())
+
+
+def test_fused_frame_shades_its_blend(dynamic):
+    from warp_sshao.render.shading import shade_fused
+
+    scene, cam = dynamic
+    h = History(4)
+    h.prime(-1 / 24, orbit_camera(cam, -0.2))
+    for k in range(2):
+        r = render(scene, Settings(samples=4), orbit_camera(cam, 0.2 * k), t=k / 24, history=h, want_sh=False)
+    rgb, ao = shade_fused(h.state["lit"], r.gbuffer)
+    assert r.occlusion.shT is None and (h.state["count"].numpy() == 2).any()
+    assert np.allclose(r.rgb.numpy(), rgb.numpy(), atol=1e-6) and np.allclose(r.occlusion.ao.numpy(), ao.numpy())

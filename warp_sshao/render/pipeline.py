@@ -203,7 +203,11 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     done("filter")
     if history is not None:
         t0 = time.perf_counter()
-        history.accumulate(occ, g, scene, t, camera)
+        lit_shaded = history.accumulate(occ, g, scene, t, camera)
+        if lit_shaded is not None:  # the fused frame's blend shaded too
+            result.rgb, occ.ao = lit_shaded
+            occ.lit = None
+            shaded = True
         _sync(device)
         timings["temporal"] = time.perf_counter() - t0
 

@@ -38,6 +38,7 @@ from ..runtime.parallel import ensure_loaded, launch_rows
 from ..scene.camera import Camera
 from ..settings import DEFAULT_HISTORY, MAX_HISTORY
 from .raster import GBuffer, RasterParams, motion_of, raster_params, reproject
+from .shading import shade_fused
 
 wp.set_module_options({"enable_backward": False})
 
@@ -145,10 +146,11 @@ def _make_blend(channels: int, rotate: bool) -> wp.Kernel:
                     wsum += wt
         n = float(1.0)
         if wsum >= p.min_weight:
-            h = h * (1.0 / wsum)
+            inv = 1.0 / wsum
+            h = h * inv
             if wp.static(rotate):
                 h = rot * h
-            n = wp.min(csum / wsum + 1.0, p.length)
+            n = wp.min(csum * inv + 1.0, p.length)
             a = 1.0 / n
             for k in range(wp.static(channels)):
                 v = wp.clamp(h[k], lo[k], hi[k])
@@ -187,11 +189,6 @@ def _face_groups(scene, device) -> wp.array:
     return _GROUPS[key][1]
 
 
-def _to_prev(scene, t: float, camera: Camera, t_prev: float, prev_camera: Camera, device) -> wp.array:
-    return wp.array(scene.motion_to(t, t_prev, camera.view_matrix(), prev_camera.view_matrix()).astype(np.float32),
-                    dtype=wp.mat44, device=device)
-
-
 def motion_vectors(g: GBuffer, scene, t: float, camera: Camera, t_prev: float, prev_camera: Camera) -> GBuffer:
     """``raster.reproject`` of `g` (`scene` at time t seen by `camera`) to the frame at time t_prev
     seen by `prev_camera`: sets g.motion, g.prev_position and g.prev_normal."""
@@ -224,10 +221,11 @@ class History:
         """`settings` for this frame's occlusion: the pattern seed moved on by the frame index."""
         return settings.with_(seed=(settings.seed + self.frame % PATTERN_CYCLE) % (2 ** 31))
 
-    def accumulate(self, occ, g: GBuffer, scene, t: float, camera: Camera) -> None:
+    def accumulate(self, occ, g: GBuffer, scene, t: float, camera: Camera):
         """Blend `occ`'s filtered outputs (``occlusion.OcclusionResult``, replaced in place) with the
         history, set `g`'s motion vectors (`scene` at time t seen by `camera`), and keep this frame
-        as the next one's history."""
+        as the next one's history. Returns the shaded (rgb, ao) of the fused SSSHO frame's ``lit``
+        (``shading.shade_fused`` of the blend), else None."""
         device = g.device
         pose = self._pose if self._pose is not None and (self._pose[1].height, self._pose[1].width) == g.shape \
             else None
@@ -238,14 +236,14 @@ class History:
                  and prev[name].shape == getattr(occ, name).shape and prev[name].dtype == getattr(occ, name).dtype]
         state = {"camera": camera, "position": g.position, "normal": g.sh_normal}
         state.update({name: getattr(occ, name) for name, _ in BLENDED if getattr(occ, name) is not None})
-        count = None
+        count = shaded = None
         if pose is not None and not names:  # nothing to blend: the motion vectors alone
             motion_vectors(g, scene, t, camera, *pose)
         elif names:
             ensure_loaded(__name__, device)
             g.motion = buffers.empty(g.shape, wp.vec2, device)
             groups = _face_groups(scene, device)
-            to_prev = _to_prev(scene, t, camera, *pose, device)
+            to_prev = scene.motion_to(t, pose[0], camera.view_matrix(), pose[1].view_matrix()).astype(np.float32)
             rel = camera.view_rotation() @ np.asarray(prev["camera"].view_rotation()).T
             p = BlendParams()
             p.height, p.width = g.shape
@@ -257,19 +255,25 @@ class History:
             is_sh = dict(BLENDED)[name]
             channels = occ.bands * occ.bands if is_sh else _float_view(cur).shape[2]
             rotate = is_sh and occ.bands > 1
-            rot = sh.rotation_matrix(rel, occ.bands) if rotate else np.eye(channels)
+            rot = wp.types.matrix(shape=(channels, channels), dtype=wp.float32)(*np.asarray(
+                sh.rotation_matrix(rel, occ.bands) if rotate else np.eye(channels), np.float32).ravel())
             out = buffers.empty(cur.shape, cur.dtype, device)
             launch_rows(BLEND[channels, rotate], g.shape,
                         [p, raster_params(pose[1]), _float_view(cur), _float_view(prev[name]), prev["count"],
-                         prev["position"], prev["normal"], g.position, g.sh_normal, g.prim_index, groups, to_prev,
-                         wp.types.matrix(shape=(channels, channels), dtype=wp.float32)(*np.asarray(rot, np.float32).ravel()),
-                         _float_view(out), count, g.motion], device)
+                         prev["position"], prev["normal"], g.position, g.sh_normal, g.prim_index, groups,
+                         wp.array(to_prev, dtype=wp.mat44, device=device), rot, _float_view(out), count, g.motion],
+                        device)
+            if name == "lit":
+                shaded = shade_fused(out, g)
             setattr(occ, name, out)
             state[name] = out
         if count is None:  # no history blended: every covered pixel starts its count
             count = buffers.empty(g.shape, float, device)
             wp.copy(count, g.coverage)
+            if occ.lit is not None:
+                shaded = shade_fused(occ.lit, g)
         state["count"] = count
         self.state = state
         self._pose = (t, camera)
         self.frame += 1
+        return shaded
