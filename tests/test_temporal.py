@@ -207,3 +207,20 @@ def test_fused_frame_shades_its_blend(dynamic):
     rgb, ao = shade_fused(h.state["lit"], r.gbuffer)
     assert r.occlusion.shT is None and (h.state["count"].numpy() == 2).any()
     assert np.allclose(r.rgb.numpy(), rgb.numpy(), atol=1e-6) and np.allclose(r.occlusion.ao.numpy(), ao.numpy())
+
+
+def test_validate_temporal_writes_the_study(tmp_path, capsys):
+    import csv
+
+    assert run("validate", "--temporal", "--width", "16", "--height", "12", "--frames", "4", "--gt-rays", "8",
+               "--out", str(tmp_path), "--quiet") == 0
+    rows = list(csv.DictReader(open(tmp_path / "temporal_dynamic.csv")))
+    runs = {r["run"] for r in rows if r["case"] == "orbit"}
+    assert runs == {"single 4", "single 16", "single 64", *(f"temporal H={h}" for h in (1, 4, 16, 64))}
+    assert all(len([r for r in rows if r["run"] == run and r["case"] == "orbit"]) == 4 for run in runs)
+    moved = [int(r["moved_pixels"]) for r in rows if r["case"] == "orbit" and r["run"] == "single 4"]
+    assert moved[0] > 0 and max(moved[1:]) > moved[0]  # the trail of the last frames joins the meshes
+    assert {int(r["accumulated"]) for r in rows if r["case"] == "still"} == {1, 2, 4, 8, 16, 32, 64}
+    assert (tmp_path / "temporal_dynamic.md").read_text().count("| orbit:") == 2
+    assert (tmp_path / "temporal_dynamic.png").stat().st_size > 0
+    assert capsys.readouterr().out.count("ghosting") == 1
