@@ -24,7 +24,7 @@ def add_arguments(p) -> None:
                    help="render these methods (e.g. ssao,sshao,gt) into one labelled side-by-side PNG with a close-up")
     p.add_argument("--orbit", type=int, metavar="FRAMES",
                    help="render FRAMES frames (2..3600) of the camera orbiting the scene's target, with animated "
-                        "meshes moving, to a .gif")
+                        "meshes moving, to a .gif or one file per frame (--out DIR/%%03d.exr)")
     p.add_argument("--fps", type=float, default=24.0, help="frame rate of --orbit and of mesh animations (default 24)")
     p.add_argument("--temporal", action="store_true",
                    help="with --orbit: blend each frame's filtered occlusion with the reprojected history of the "
