@@ -38,7 +38,7 @@ from ..runtime.parallel import ensure_loaded, launch_rows
 from ..scene.camera import Camera
 from ..settings import DEFAULT_HISTORY, MAX_HISTORY
 from .raster import GBuffer, RasterParams, motion_of, raster_params, reproject
-from .shading import shade_fused
+from .shading import exit_radiance, shade_fused
 
 wp.set_module_options({"enable_backward": False})
 
@@ -77,10 +77,12 @@ def accepted(hist_position: wp.array2d(dtype=wp.vec3), hist_normal: wp.array2d(d
     return 1.0
 
 
-def _make_blend(channels: int, rotate: bool) -> wp.Kernel:
+def _make_blend(channels: int, rotate: bool, shade: bool = False) -> wp.Kernel:
     """The blend of a buffer whose first `channels` floats per pixel are blended (the rest are
     written 0: SH entries past bands^2), rotated between the cameras' frames when `rotate` (SH). The
-    reprojection (``raster.reproject``'s) runs in the same kernel, which writes the motion vectors."""
+    reprojection (``raster.reproject``'s) runs in the same kernel, which writes the motion vectors.
+    `shade`: the buffer is the fused SSSHO frame's (irradiance, ao), also shaded as
+    ``shading.shade_fused`` does it (out_rgb, out_ao): one pass less."""
     Vec = wp.types.vector(length=channels, dtype=wp.float32)
     Rot = wp.types.matrix(shape=(channels, channels), dtype=wp.float32)
 
@@ -89,8 +91,10 @@ def _make_blend(channels: int, rotate: bool) -> wp.Kernel:
                       hist_position: wp.array2d(dtype=wp.vec3), hist_normal: wp.array2d(dtype=wp.vec3),
                       gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
                       gb_prim: wp.array2d(dtype=wp.int32), face_group: wp.array(dtype=wp.int32),
-                      to_prev: wp.array(dtype=wp.mat44), rot: Rot, out: wp.array3d(dtype=float),
-                      out_count: wp.array2d(dtype=float), out_motion: wp.array2d(dtype=wp.vec2)):
+                      to_prev: wp.array(dtype=wp.mat44), rot: Rot, face_albedo: wp.array(dtype=wp.vec3),
+                      out: wp.array3d(dtype=float), out_count: wp.array2d(dtype=float),
+                      out_motion: wp.array2d(dtype=wp.vec2), out_rgb: wp.array2d(dtype=wp.vec3),
+                      out_ao: wp.array2d(dtype=float)):
         r, col = wp.tid()
         row = row0 + r
         for k in range(wp.static(channels), cur.shape[2]):
@@ -101,6 +105,9 @@ def _make_blend(channels: int, rotate: bool) -> wp.Kernel:
                 out[row, col, k] = cur[row, col, k]
             out_count[row, col] = 0.0
             out_motion[row, col] = wp.vec2(0.0)
+            if wp.static(shade):
+                out_rgb[row, col] = wp.vec3(0.0)
+                out_ao[row, col] = 0.0
             return
         # the current neighbourhood's range: the blur's 4x4 window, covered pixels only
         lo = Vec()
@@ -154,20 +161,26 @@ def _make_blend(channels: int, rotate: bool) -> wp.Kernel:
             a = 1.0 / n
             for k in range(wp.static(channels)):
                 v = wp.clamp(h[k], lo[k], hi[k])
-                out[row, col, k] = v + (cur[row, col, k] - v) * a
+                h[k] = v + (cur[row, col, k] - v) * a
         else:
             for k in range(wp.static(channels)):
-                out[row, col, k] = cur[row, col, k]
+                h[k] = cur[row, col, k]
+        for k in range(wp.static(channels)):
+            out[row, col, k] = h[k]
         out_count[row, col] = n
+        if wp.static(shade):
+            out_rgb[row, col] = exit_radiance(tri, face_albedo, wp.vec3(h[0], h[1], h[2]))
+            out_ao[row, col] = wp.clamp(h[3], 0.0, 1.0)
 
-    return wp.Kernel(blend_history, key=f"blend_history_{channels}{'_sh' if rotate else ''}",
+    return wp.Kernel(blend_history, key=f"blend_history_{channels}{'_sh' if rotate else ''}{'_lit' if shade else ''}",
                      module=wp.get_module(__name__))
 
 
 # every variant built at import, so that the module compiles once: ao (1), radiance (3), the fused
-# frame's (irradiance, ao) (4), and shT of 1..4 bands (1, 4, 9, 16; rotated past band 0)
-BLEND = {(c, rot): _make_blend(c, rot) for c, rot in ((1, False), (3, False), (4, False), (4, True), (9, True),
-                                                       (16, True))}
+# frame's (irradiance, ao) (4, shaded), and shT of 1..4 bands (1, 4, 9, 16; rotated past band 0)
+BLEND = {(c, rot, lit): _make_blend(c, rot, lit) for c, rot, lit in ((1, False, False), (3, False, False),
+                                                                     (4, False, True), (4, True, False),
+                                                                     (9, True, False), (16, True, False))}
 
 
 def _float_view(a: wp.array) -> wp.array:
@@ -225,7 +238,7 @@ class History:
         """Blend `occ`'s filtered outputs (``occlusion.OcclusionResult``, replaced in place) with the
         history, set `g`'s motion vectors (`scene` at time t seen by `camera`), and keep this frame
         as the next one's history. Returns the shaded (rgb, ao) of the fused SSSHO frame's ``lit``
-        (``shading.shade_fused`` of the blend), else None."""
+        (``shading.shade_fused`` of the blend, in the same kernel), else None."""
         device = g.device
         pose = self._pose if self._pose is not None and (self._pose[1].height, self._pose[1].width) == g.shape \
             else None
@@ -258,13 +271,16 @@ class History:
             rot = wp.types.matrix(shape=(channels, channels), dtype=wp.float32)(*np.asarray(
                 sh.rotation_matrix(rel, occ.bands) if rotate else np.eye(channels), np.float32).ravel())
             out = buffers.empty(cur.shape, cur.dtype, device)
-            launch_rows(BLEND[channels, rotate], g.shape,
+            lit = name == "lit"
+            rgb = buffers.empty(g.shape if lit else (1, 1), wp.vec3, device)
+            ao = buffers.empty(g.shape if lit else (1, 1), float, device)
+            launch_rows(BLEND[channels, rotate, lit], g.shape,
                         [p, raster_params(pose[1]), _float_view(cur), _float_view(prev[name]), prev["count"],
                          prev["position"], prev["normal"], g.position, g.sh_normal, g.prim_index, groups,
-                         wp.array(to_prev, dtype=wp.mat44, device=device), rot, _float_view(out), count, g.motion],
-                        device)
-            if name == "lit":
-                shaded = shade_fused(out, g)
+                         wp.array(to_prev, dtype=wp.mat44, device=device), rot, g.face_albedo, _float_view(out),
+                         count, g.motion, rgb, ao], device)
+            if lit:
+                shaded = (rgb, ao)
             setattr(occ, name, out)
             state[name] = out
         if count is None:  # no history blended: every covered pixel starts its count
