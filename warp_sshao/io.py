@@ -32,6 +32,7 @@ EXR_CHANNELS = {
     "shV": ("shV.{k}",),
     "shT": ("shT.{k}",),
     "bent_normal": ("bent_normal.X", "bent_normal.Y", "bent_normal.Z"),  # camera space
+    "motion": ("motion.X", "motion.Y"),         # previous position minus this one, pixels (+x right, +y down)
 }
 
 

@@ -30,6 +30,9 @@ MAX_RADIUS = 1e30  # finite radii stay far inside float32
 # indices and per-pixel seeds stay far inside int32; whether an image fits in memory is the memory
 # guard's call (cli.options.check_memory), not this limit's.
 MAX_SIDE = 16384
+# Temporal accumulation (render --temporal, render.temporal): frames blended with weight 1/N.
+DEFAULT_HISTORY = 4
+MAX_HISTORY = 256
 
 
 @dataclass(frozen=True)

@@ -112,8 +112,15 @@ def run(args) -> int:
         return engine_frame(scene, settings.with_(method=method), cam, device, ds)
 
     frame_sshao = frame_of("sshao")
-    status("whole frames: ssao, sshao")
-    frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao}, rep, sync)
+    # the same frame with temporal accumulation, a still camera (reprojection, tests and blend cost
+    # the same for any motion): the warm-up run starts the history, every timed frame blends
+    from ..render.temporal import History
+    history = History()
+    history.prime(0.0, cam)
+    status("whole frames: ssao, sshao, sshao with temporal accumulation")
+    frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao,
+                                       "frame_sshao_temporal": engine_frame(scene, settings, cam, device, ds,
+                                                                            history)}, rep, sync)
     ms.update({k: v * 1e3 for k, v in frames.items()})
     threads = parallel.tile_count(device)
     speedup = ceiling = None
@@ -146,6 +153,7 @@ def run(args) -> int:
         "ratios": {"sshao_over_ssao": ms["sshao"] / ms["ssao"], "frame_sshao_over_frame_ssao": ms["frame_sshao"] / ms["frame_ssao"],
                    "ssdo_over_sshao": ms["ssdo"] / ms["sshao"],
                    "sshao_sh_buffers_over_ssao": ms["sshao_sh_buffers"] / ms["ssao"],
+                   "frame_temporal_over_frame_sshao": ms["frame_sshao_temporal"] / ms["frame_sshao"],
                    "sshao_bitmask_over_ssao": ms["sshao_bitmask"] / ms["ssao"],
                    "sshao_horizon_over_ssao": ms["sshao_horizon"] / ms["ssao"],
                    "gtao_over_ssao": ms["gtao"] / ms["ssao"], "vbao_over_ssao": ms["vbao"] / ms["ssao"]},

@@ -12,12 +12,13 @@ from pathlib import Path
 COST_RATIO_TARGET = 1.15
 
 
-def engine_frame(scene, settings, camera, device, dscene):
+def engine_frame(scene, settings, camera, device, dscene, history=None):
     """The frame that bench and validate time: ``pipeline.render`` with want_sh=False, as an engine
-    runs it (SSSHO shades in its sampling kernel; no SH buffers are stored)."""
+    runs it (SSSHO shades in its sampling kernel; no SH buffers are stored); `history` (a
+    ``render.temporal.History``) adds temporal accumulation."""
     from ..render.pipeline import render
 
-    return lambda: render(scene, settings, camera, device=device, dscene=dscene, want_sh=False)
+    return lambda: render(scene, settings, camera, device=device, dscene=dscene, want_sh=False, history=history)
 
 
 def frame_stage_medians(scene, settings, camera, device, dscene, repeat: int) -> dict:
@@ -129,6 +130,9 @@ def _format_table(out: dict) -> str:
           f" (target <= {COST_RATIO_TARGET})   ssdo/sshao {r['ssdo_over_sshao']:.3f}")
     print(f"sshao bitmask/ssao {r['sshao_bitmask_over_ssao']:.3f}   sshao horizon/ssao {r['sshao_horizon_over_ssao']:.3f}"
           f"   gtao/ssao {r['gtao_over_ssao']:.3f}   vbao/ssao {r['vbao_over_ssao']:.3f}")
+    if "frame_temporal_over_frame_sshao" in r:
+        print(f"temporal accumulation (reprojection, tests, blend): frame sshao --temporal / frame sshao "
+              f"{r['frame_temporal_over_frame_sshao']:.3f}")
     print(f"raster stress: {out['raster_stress_ms']:.1f} ms for {out['stress_triangles']} triangles "
           f"({out['raster_stress_mtris_per_s']:.1f} M triangles/s)")
     if out["thread_speedup"] is not None:
