@@ -143,7 +143,7 @@ CASES = [
     ("scene-bad-render-value", lambda t: [_write(t, "s.toml", _scene('[render]\nbands = 9\n[[mesh]]\nshape = "box"'))],
      ["s.toml", "bands", "[1, 4]"]),
     ("scene-transform-overflow", lambda t: [_write(t, "s.toml", _scene('[[mesh]]\nshape = "box"\ntranslate = [1e39, 0, 0]'))],
-     ["scene file 's.toml'", "'mesh[0]'", "translate", "beyond the supported"]),
+     ["scene file 's.toml'", "'mesh[0].translate'", "[-1e+08, 1e+08]", "1e+39"]),
     ("scene-scale-huge", lambda t: [_write(t, "s.toml", _scene('[[mesh]]\nshape = "box"\nscale = 1e30'))],
      ["scene file 's.toml'", "'mesh[0]'", "5e+29"]),  # used to segfault
     ("scene-scale-tiny", lambda t: [_write(t, "s.toml", _scene('[[mesh]]\nshape = "box"\nscale = 1e-30'))],

@@ -1,13 +1,17 @@
 """Output files (docs/conventions.md, "Output files"): multi-channel float32 EXR, tone-mapped sRGB PNG.
 
 Every writer goes through ``atomic_output``: the data goes to a temporary file beside the target
-and is renamed into place, so a failed or interrupted run leaves no partial file.
+and is renamed into place, so a failed or interrupted run leaves no partial file. ``check_output_path``
+validates a target before any work, down to creating and removing a probe file in its folder.
+``require_file`` does the same for an input file.
 """
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import stat
 import tempfile
 from pathlib import Path
 from typing import Iterator
@@ -19,20 +23,118 @@ from .errors import InputError
 IMAGE_FORMATS = (".exr", ".png")
 
 
-def check_output_path(path: str | Path, formats=IMAGE_FORMATS) -> Path:
-    """Validate an output path up front: known format, existing writable directory."""
+# errno values that mean the user's disk, quota or file-size limit, not a failure of this program
+DISK_ERRNOS = frozenset(getattr(errno, n) for n in ("ENOSPC", "EDQUOT", "EFBIG", "EROFS") if hasattr(errno, n))
+_DISK_TEXTS = ("No space left on device", "Disk quota exceeded", "File too large", "Read-only file system")
+_live_temps: set[str] = set()  # temporary outputs being written, for remove_temp_files
+
+
+def _stat(p: Path, what: str) -> os.stat_result | None:
+    """os.stat, None when `p` does not exist; other failures as an InputError naming `what`."""
+    try:
+        return p.stat()
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except OSError as e:
+        why = {errno.ENAMETOOLONG: "the name is too long", errno.ELOOP: "a symbolic link loop",
+               errno.EACCES: "permission denied"}.get(e.errno, e.strerror)
+        raise InputError(f"{what}: cannot be looked up ({why})") from None
+
+
+def require_file(path: str | Path, what: str) -> Path:
+    """`path` as a readable regular file, else an InputError: "<what> does not exist / is a directory /
+    is not a regular file / cannot be read"."""
+    p = Path(path)
+    st = _stat(p, what)
+    if st is None:
+        dangling = p.is_symlink()
+        raise InputError(f"{what} {'is a symbolic link to a missing file' if dangling else 'does not exist'}")
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(f"{what} is a directory; expected a file")
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{what} is not a regular file (a device, FIFO or socket); expected a file")
+    if not os.access(p, os.R_OK):
+        raise InputError(f"{what} cannot be read (permission denied)")
+    return p
+
+
+def _temp_prefix(p: Path) -> str:
+    # at most 64 bytes of the name: the temporary name must fit where the target's name just fits
+    stem = p.stem.encode()[:64].decode(errors="ignore")
+    return f".{stem}."
+
+
+def _name_max(folder: Path) -> int:
+    try:
+        return os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        return 255
+
+
+def check_output_path(path: str | Path, formats=IMAGE_FORMATS, create_folder: bool = False) -> Path:
+    """Validate an output path before any work: a known format, a name the file system takes, an
+    existing folder (or, with `create_folder`, one that can be made in an existing folder) where a
+    probe file can be created, and no directory or special file in the target's place."""
     p = Path(path)
     if p.suffix.lower() not in formats:
         raise InputError(f"output '{p}': cannot write '{p.suffix or '(no extension)'}' files; "
                          f"expected one of {', '.join(formats)}")
     parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"output '{p}': directory '{parent}' does not exist")
+    what = f"output '{p}'"
+    pst = _stat(parent, what)
+    if pst is None and create_folder:
+        if parent.is_symlink():
+            raise InputError(f"{what}: folder '{parent}' is a symbolic link to a missing directory")
+        _probe(parent.parent if str(parent.parent) else Path("."), what, f"create the folder '{parent}' in")
+        return p
+    if pst is None:
+        how = "is a symbolic link to a missing directory" if parent.is_symlink() else "does not exist"
+        raise InputError(f"{what}: directory '{parent}' {how}")
+    if not stat.S_ISDIR(pst.st_mode):
+        raise InputError(f"{what}: '{parent}' is not a directory")
+    if len(p.name.encode()) > _name_max(parent):
+        raise InputError(f"{what}: the file name is {len(p.name.encode())} bytes; expected at most "
+                         f"{_name_max(parent)}")
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"output '{p}': no permission to write in '{parent}'")
-    if p.is_dir():
+        raise InputError(f"{what}: no permission to write in '{parent}'")
+    st = _stat(p, what)
+    if st is not None and stat.S_ISDIR(st.st_mode):
         raise InputError(f"output '{p}' is a directory; expected a file name")
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{what} exists and is not a regular file (a device, FIFO or socket); expected a file name")
+    _probe(parent, what, "write in", _temp_prefix(p), p.suffix + ".tmp")
     return p
+
+
+def _probe(folder: Path, what: str, doing: str, prefix: str = ".warp-sshao-probe.", suffix: str = ".tmp") -> None:
+    """Create and remove a file in `folder` as a write will (/proc, /sys, read-only mounts and full
+    disks pass the permission bits but fail here)."""
+    if not folder.is_dir():
+        raise InputError(f"{what}: directory '{folder}' does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=folder)
+    except OSError as e:
+        raise InputError(f"{what}: cannot {doing} '{folder}' ({e.strerror})") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
+
+
+def disk_error_text(e: BaseException) -> str | None:
+    """The reason when `e` is the disk's (full, over quota, file size limit, read-only), else None.
+    Writers in C++ (OpenEXR) report it as a RuntimeError carrying the system's message."""
+    if isinstance(e, OSError) and e.errno in DISK_ERRNOS:
+        return e.strerror or os.strerror(e.errno)
+    text = str(e)
+    return next((t for t in _DISK_TEXTS if t in text), None)
+
+
+def remove_temp_files() -> None:
+    """Remove the temporary outputs being written (the signal handler's clean-up)."""
+    for tmp in list(_live_temps):
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        _live_temps.discard(tmp)
 
 
 def _umask() -> int:
@@ -45,16 +147,23 @@ def _umask() -> int:
 def atomic_output(path: str | Path) -> Iterator[str]:
     """Yield a temporary path beside `path`; rename it to `path` only if the block succeeds."""
     p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix + ".tmp", dir=p.parent if str(p.parent) else ".")
+    fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(p), suffix=p.suffix + ".tmp", dir=p.parent if str(p.parent) else ".")
+    _live_temps.add(tmp)
     os.close(fd)
     try:
         yield tmp
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; an output gets the usual permissions
         os.replace(tmp, p)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        why = disk_error_text(e) if isinstance(e, Exception) else None
+        if why:
+            kept = " (the existing file is unchanged)" if p.exists() else ""
+            raise InputError(f"output '{p}': {why} while writing; nothing was written{kept}") from None
         raise
+    finally:
+        _live_temps.discard(tmp)
 
 
 def write_exr(path: str | Path, channels: dict[str, np.ndarray], header: dict | None = None) -> None:

@@ -23,7 +23,7 @@ def add_arguments(p) -> None:
     p.add_argument("--readme", metavar="README.md",
                    help="replace the section between <!-- bench:begin --> and <!-- bench:end --> with the table")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
-    p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=None, help=options.THREADS_HELP)
 
 
 def run(args) -> int:

@@ -1,16 +1,19 @@
 """Command line: ``warp-sshao render|validate|inspect|bench|scenes``. Thin: parsing, validation at the
 boundary, progress and summaries; the work is in the library. Heavy imports stay inside commands.
 
-Exit codes: 0 success, 2 bad input (one line on stderr), 1 internal failure, 130 interrupted.
+Exit codes: 0 success, 2 bad input (one line on stderr; also a full disk and memory the machine does
+not have), 1 internal failure, 128 + the signal when interrupted (130 Ctrl-C, 143 SIGTERM, 129 SIGHUP).
 """
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 
 from ..errors import InputError
 from . import bench, inspect, render, scenes, validate
+from .options import one_line
 
 # subcommand -> module with add_arguments(parser) and run(args) -> int; those modules import only
 # the standard library at top level so that building the parser stays fast.
@@ -27,8 +30,45 @@ class _Parser(argparse.ArgumentParser):
     """argparse with the CLI's error contract: exit 2 and ONE line on stderr (no usage block)."""
 
     def error(self, message: str):
-        message = " ".join(str(message).split())
-        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+        message = _shorten(" ".join(str(message).split()))
+        self.exit(2, f"{self.prog}: error: {one_line(message)} (see '{self.prog} --help')\n")
+
+
+def _shorten(text: str, limit: int = 400) -> str:
+    return text if len(text) <= limit else f"{text[:limit // 2]}...({len(text) - limit} characters)...{text[-limit // 2:]}"
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT, SIGTERM or SIGHUP, raised in the main thread so that every ``atomic_output`` and
+    thread pool unwinds as for Ctrl-C."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+def _on_signal(signum, _frame):
+    from ..io import remove_temp_files
+
+    remove_temp_files()  # first: a second signal during the unwinding must not leave one behind
+    raise Interrupted(signum)
+
+
+def _install_signal_handlers() -> dict:
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    saved = {}
+    for sig in _SIGNALS:
+        try:
+            saved[sig] = signal.signal(sig, _on_signal)
+        except (OSError, ValueError):  # pragma: no cover
+            pass
+    return saved
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -45,13 +85,21 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     as_program = argv is None
+    saved = _install_signal_handlers()
     try:
         return _main(sys.argv[1:] if argv is None else argv)
-    except KeyboardInterrupt:  # also during the imports and parsing before a command runs
-        print("warp-sshao: interrupted; no output written", file=sys.stderr)
+    except KeyboardInterrupt as e:  # also during the imports and parsing before a command runs
+        signum = getattr(e, "signum", signal.SIGINT)
+        if signum == signal.SIGINT:
+            print("warp-sshao: interrupted; no output written", file=sys.stderr)
+        else:
+            print(f"warp-sshao: stopped by {signal.Signals(signum).name}; no output written", file=sys.stderr)
         if as_program:
-            _exit_now_if_busy(130)
-        return 130
+            _exit_now_if_busy(128 + signum)
+        return 128 + signum
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
 
 
 def _exit_now_if_busy(code: int) -> None:
@@ -70,9 +118,8 @@ def _exit_now_if_busy(code: int) -> None:
 
 
 def _main(argv: list[str]) -> int:
-    from ..runtime.parallel import quiet_warp
+    import warnings
 
-    quiet_warp()  # the CLI owns the terminal
     parser = _build_parser()
     rest = [a for a in argv if a != "--debug"]
     if not rest or (rest[0] not in COMMANDS and rest[0] not in ("-h", "--help")):
@@ -80,17 +127,36 @@ def _main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     debug = getattr(args, "debug", False)
     try:
-        return COMMANDS[args.command][0].run(args)
+        with warnings.catch_warnings():
+            if not debug:  # the inputs are validated; a library's RuntimeWarning is not the user's to read
+                warnings.simplefilter("ignore")
+            from ..runtime.parallel import quiet_warp
+
+            quiet_warp()  # the CLI owns the terminal
+            return COMMANDS[args.command][0].run(args)
     except InputError as e:
         if debug:
             raise
-        print(f"warp-sshao: error: {e}", file=sys.stderr)
+        print(f"warp-sshao: error: {one_line(e)}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # pragma: no cover
         return 1
-    except Exception as e:  # internal failure: one line, no traceback unless --debug
+    except MemoryError:
         if debug:
             raise
-        print(f"warp-sshao: internal error: {e.__class__.__name__}: {e} (rerun with --debug for a traceback)",
+        print("warp-sshao: error: out of memory: this machine (or its memory limit) cannot hold the render; "
+              "use a smaller --width/--height or fewer triangles", file=sys.stderr)
+        return 2
+    except Exception as e:  # internal failure: one line, no traceback unless --debug
+        from ..io import disk_error_text
+
+        if debug:
+            raise
+        why = disk_error_text(e)
+        if why:  # the user's disk (a write outside atomic_output: validate's report, a bench JSON)
+            name = getattr(e, "filename", None)
+            print(f"warp-sshao: error: {why}" + (f" writing '{one_line(name)}'" if name else ""), file=sys.stderr)
+            return 2
+        print(f"warp-sshao: internal error: {e.__class__.__name__}: {one_line(e)} (rerun with --debug for a traceback)",
               file=sys.stderr)
         return 1

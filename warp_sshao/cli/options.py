@@ -15,6 +15,25 @@ DEFAULT_SCENE = "figure1"
 # (sshao, 4 bands, EXR output, 1024x1024: 808 MB resident against 203 MB at 64x64), plus a margin.
 BYTES_PER_PIXEL = 750
 BYTES_PER_GIF_PIXEL = 4  # --orbit keeps every frame: RGB uint8 + its palette image
+# Geometry, from peak RSS of `render SCENE --width 64 --height 48` on CPU (tools/memory_check.py):
+# loading a mesh file (the loader's arrays, welding, crease normals) peaks at ~700-800 B per triangle
+# and ~250 B per vertex; building a shape at ~200-220 B per triangle, ~330 with a transform. A
+# mesh keeps ~60 B per triangle once built, and the render (flattened copies, device arrays, BVH)
+# needs ~RENDER_BYTES_PER_TRIANGLE more.
+FILE_BYTES_PER_TRIANGLE = 600
+FILE_BYTES_PER_VERTEX = 400
+SHAPE_BYTES_PER_TRIANGLE = 240
+MOVED_SHAPE_BYTES_PER_TRIANGLE = 360
+KEPT_BYTES_PER_TRIANGLE = 60
+RENDER_BYTES_PER_TRIANGLE = 200
+# what the process holds before any geometry or image: Python, numpy, Warp and its loaded kernels
+BASE_BYTES = 230 << 20
+
+
+def one_line(text) -> str:
+    """`text` with control characters (a newline in a file name) written as escapes, so that a
+    message stays one line."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
 
 
 def float_or_inf(text: str) -> float:
@@ -36,6 +55,10 @@ def pixels(text: str) -> list[tuple[int, int]]:
     return out
 
 
+THREADS_HELP = ("CPU worker threads, 1..1024 (default: the environment variable WARP_SSHAO_THREADS if set, "
+                "else all cores this process may use)")
+
+
 def add_scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scene", nargs="?", default=DEFAULT_SCENE,
                    help=f"built-in scene name (see 'warp-sshao scenes'), scene .toml, or mesh file "
@@ -44,7 +67,7 @@ def add_scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--width", type=int, help="image width in pixels, 1..16384 (default: the camera's, 320)")
     p.add_argument("--height", type=int, help="image height in pixels, 1..16384 (default: the camera's, 240)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: CUDA where present, else CPU)")
-    p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=None, help=THREADS_HELP)
 
 
 def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "sshao") -> None:
@@ -84,8 +107,10 @@ def settings_from_args(args, base: Settings) -> Settings:
     return base.with_(**changes)
 
 
-def load_inputs(args):
-    """Scene, camera and settings from the command line, all validated before any work starts."""
+def load_inputs(args, frames: int = 1):
+    """Scene, camera and settings from the command line, all validated before any work starts; the
+    memory the scene's declared sizes need is checked before its meshes are built. `frames`: images
+    kept in memory at once (--orbit)."""
     from ..scene.camera import load_camera
     from ..scene.files import load_scene
     from ..settings import settings_from_dict
@@ -94,19 +119,81 @@ def load_inputs(args):
         v = getattr(args, key, None)
         if v is not None and not 1 <= v <= 16384:
             raise InputError(f"--{key}: expected 1..16384 pixels, got {v}")
+    camera = load_camera(args.camera) if getattr(args, "camera", None) else None
+    settings_from_args(args, Settings())  # the command line's own settings, before the scene loads
+    size = (args.width or (camera.width if camera else None), args.height or (camera.height if camera else None))
+    check_scene_memory(args.scene, size, frames)
     scene = load_scene(args.scene)
-    camera = load_camera(args.camera) if getattr(args, "camera", None) else scene.camera
+    camera = camera or scene.camera
     if args.width or args.height:
         camera = camera.with_size(args.width, args.height)
     base = settings_from_dict(scene.settings, f"scene '{scene.source}'") if scene.settings else Settings()
     settings = settings_from_args(args, base)
-    check_memory(camera.width * camera.height, scene.n_triangles, f"{camera.width}x{camera.height}")
+    px = camera.width * camera.height
+    what = f"{camera.width}x{camera.height}" + (f" x {frames} frames" if frames > 1 else "")
+    check_memory(px, scene.n_triangles, what, extra_bytes=px * frames * BYTES_PER_GIF_PIXEL if frames > 1 else 0)
     return scene, camera, settings
 
 
-def _available_memory() -> int | None:
-    """Bytes the process can still allocate: Linux's MemAvailable (free plus reclaimable page cache),
-    else the free physical pages (which ignore the cache and would refuse renders that fit)."""
+def estimate_peak_bytes(declared, pixels: int, frames: int = 1) -> int:
+    """Peak resident bytes of a render from the scene's declared meshes (``files.declared_meshes``):
+    the meshes built one after another (each keeps ~KEPT_BYTES_PER_TRIANGLE, the one being built
+    needs its loader's peak), or the render of all of them, whichever is larger; plus the image."""
+    kept = sum(m.triangles for m in declared) * KEPT_BYTES_PER_TRIANGLE
+    build = max((_build_bytes(m) - m.triangles * KEPT_BYTES_PER_TRIANGLE for m in declared), default=0)
+    render = sum(m.triangles for m in declared) * (KEPT_BYTES_PER_TRIANGLE + RENDER_BYTES_PER_TRIANGLE)
+    image = pixels * BYTES_PER_PIXEL + (pixels * frames * BYTES_PER_GIF_PIXEL if frames > 1 else 0)
+    return BASE_BYTES + max(kept + build, render) + image
+
+
+def _build_bytes(m) -> int:
+    if m.kind == "file":
+        return m.triangles * FILE_BYTES_PER_TRIANGLE + m.vertices * FILE_BYTES_PER_VERTEX
+    return m.triangles * (MOVED_SHAPE_BYTES_PER_TRIANGLE if m.moved else SHAPE_BYTES_PER_TRIANGLE)
+
+
+def check_scene_memory(spec, size: tuple[int | None, int | None], frames: int = 1) -> None:
+    """Refuse a scene whose declared meshes (shape parameters, mesh file headers) and image need more
+    than 80% of the memory this process can still get, before anything is built."""
+    from ..scene.files import DEFAULT_HEIGHT, DEFAULT_WIDTH, declared_meshes
+
+    declared = declared_meshes(spec)
+    if declared is None:
+        return
+    width, height = size[0] or DEFAULT_WIDTH, size[1] or DEFAULT_HEIGHT
+    need = estimate_peak_bytes(declared, width * height, frames) - _resident_bytes()
+    avail = available_memory()
+    if avail is not None and need > 0.8 * avail:
+        tris = sum(m.triangles for m in declared)
+        frames_text = f" x {frames} frames" if frames > 1 else ""
+        raise InputError(f"scene '{spec}': image size {width}x{height}{frames_text} with {tris} triangles (as "
+                         f"declared) needs about {need / 2**30:.1f} GiB, more than 80% of the {avail / 2**30:.1f} GiB "
+                         f"available; use fewer or smaller meshes (shape segments, subdivisions) or a smaller "
+                         f"--width/--height")
+
+
+def _resident_bytes() -> int:
+    """This process's resident memory now (already counted out of MemAvailable)."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def available_memory() -> int | None:
+    """Bytes the process can still allocate: the least of Linux's MemAvailable (free plus reclaimable
+    page cache; else the free physical pages, which ignore the cache and would refuse renders that
+    fit), the address space left under `ulimit -v` and the room left under a cgroup memory limit."""
+    limits = [_meminfo_available(), _address_space_left(), _cgroup_left()]
+    limits = [v for v in limits if v is not None]
+    return min(limits) if limits else None
+
+
+_available_memory = available_memory
+
+
+def _meminfo_available() -> int | None:
     try:
         with open("/proc/meminfo") as fh:
             for line in fh:
@@ -120,9 +207,36 @@ def _available_memory() -> int | None:
         return None
 
 
+def _address_space_left() -> int | None:
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+        if soft == resource.RLIM_INFINITY:
+            return None
+        with open("/proc/self/statm") as fh:
+            used = int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+        return max(0, soft - used)
+    except (ImportError, OSError, ValueError, IndexError):
+        return None
+
+
+def _cgroup_left() -> int | None:
+    try:
+        with open("/sys/fs/cgroup/memory.max") as fh:
+            limit = fh.read().strip()
+        if limit == "max":
+            return None
+        with open("/sys/fs/cgroup/memory.current") as fh:
+            return max(0, int(limit) - int(fh.read().strip()))
+    except (OSError, ValueError):
+        return None
+
+
 def check_memory(pixels: int, triangles: int, what: str, extra_bytes: int = 0) -> None:
-    need = pixels * BYTES_PER_PIXEL + triangles * 200 + extra_bytes
-    avail = _available_memory()
+    """The render's own memory once the scene is built (its meshes are resident already)."""
+    need = pixels * BYTES_PER_PIXEL + triangles * RENDER_BYTES_PER_TRIANGLE + extra_bytes
+    avail = available_memory()
     if avail is None:  # pragma: no cover
         return
     if need > 0.8 * avail:
@@ -131,32 +245,22 @@ def check_memory(pixels: int, triangles: int, what: str, extra_bytes: int = 0) -
 
 
 def _init_capturing_stderr(wp) -> str:
-    """``wp.init()`` with file descriptor 2 redirected to a temporary file; returns what was written
-    there (Warp's native "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver" line, which
-    would otherwise break the one-line-error contract on machines without CUDA)."""
-    import tempfile
+    """``wp.init()`` with its native stderr captured; returns it (Warp's "Warp CUDA warning: Could
+    not find or load the NVIDIA CUDA driver" line, which would otherwise break the one-line-error
+    contract on machines without CUDA)."""
+    from ..errors import capture_native_stderr
 
-    sys.stderr.flush()
-    try:
-        saved = os.dup(2)
-    except OSError:  # pragma: no cover - no usable fd 2
+    with capture_native_stderr() as said:
         wp.init()
-        return ""
-    with tempfile.TemporaryFile() as tmp:
-        try:
-            os.dup2(tmp.fileno(), 2)
-            wp.init()
-        finally:
-            sys.stderr.flush()
-            os.dup2(saved, 2)
-            os.close(saved)
-        tmp.seek(0)
-        return tmp.read().decode(errors="replace")
+    return said.text
 
 
 def init_warp(device: str | None, threads: int | None):
-    if threads is not None and threads < 1:
-        raise InputError(f"--threads: expected >= 1, got {threads}")
+    from ..runtime.parallel import MAX_THREADS, threads_from_env
+
+    if threads is not None and not 1 <= threads <= MAX_THREADS:
+        raise InputError(f"--threads: expected a whole number >= 1 (at most {MAX_THREADS}), got {threads}")
+    threads_from_env()  # a bad WARP_SSHAO_THREADS is refused before any work, --threads or not
     import warp as wp
 
     captured = _init_capturing_stderr(wp)

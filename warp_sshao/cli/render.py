@@ -3,12 +3,14 @@ from __future__ import annotations
 
 from . import options
 
-import math
+import contextlib
 import sys
 import time
 from pathlib import Path
 
 from ..errors import InputError
+
+MIN_FPS, MAX_FPS = 0.01, 100.0  # GIF frame delays of 100 s .. 1/100 s
 
 
 def add_arguments(p) -> None:
@@ -23,20 +25,33 @@ def add_arguments(p) -> None:
     p.add_argument("--orbit", type=int, metavar="FRAMES",
                    help="render FRAMES frames (2..3600) of the camera orbiting the scene's target, with animated "
                         "meshes moving, to a .gif")
-    p.add_argument("--fps", type=float, default=24.0, help="frame rate of --orbit and of mesh animations (default 24)")
+    p.add_argument("--fps", type=float, default=24.0,
+                   help=f"frame rate of --orbit's GIF and time step of mesh animations, {MIN_FPS:g}..{MAX_FPS:g} "
+                        f"(GIF frame delays are whole hundredths of a second) (default 24)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
 
 
 def _output_path(args) -> Path:
+    """The validated output path; its folder may be missing only when it is out/, which the render
+    creates once every input has been accepted."""
     from ..io import check_output_path
 
     formats = (".gif",) if args.orbit else (".png",) if args.compare else (".exr", ".png")
     out = Path(args.out)
-    if out.suffix.lower() not in formats:
-        check_output_path(out, formats)  # raises with the format message
-    if out.parent == Path("out") and not out.parent.exists():
-        out.parent.mkdir()  # the default output folder; any other folder must exist
-    return check_output_path(out, formats)
+    return check_output_path(out, formats, create_folder=out.parent == Path("out"))
+
+
+def _check_animation_reach(scene, frames: int, fps: float) -> None:
+    """Every animated mesh stays within the supported coordinates over the whole orbit."""
+    from ..scene.meshio import MAX_COORD
+
+    t_end = (frames - 1) / fps
+    for m in scene.meshes:
+        if m.animation is not None and m.n_triangles:
+            reach = m.animation.reach(m.vertices, t_end)
+            if not reach <= MAX_COORD:
+                raise InputError(f"mesh '{m.name}': its animation moves vertices to {reach:.3g} by t = {t_end:g} s "
+                                 f"(--orbit {frames} at --fps {fps:g}), beyond the supported +-{MAX_COORD:g}")
 
 
 def _compare_methods(text: str) -> list[str]:
@@ -52,7 +67,7 @@ def _compare_methods(text: str) -> list[str]:
 
 def _summary(out: Path, what: str, timings: dict, elapsed: float) -> str:
     stages = " ".join(f"{k} {v * 1e3:.1f} ms" for k, v in timings.items() if k != "upload")
-    return f"wrote {out} ({what}) in {elapsed:.2f} s | {stages}"
+    return f"wrote {options.one_line(out)} ({what}) in {elapsed:.2f} s | {stages}"
 
 
 def write_result(result, out: Path) -> None:
@@ -66,18 +81,32 @@ def write_result(result, out: Path) -> None:
 
 def run(args) -> int:
 
+    # Everything is validated before anything is created: arguments, the output path (with a probe
+    # file), the device and threads, the scene with its memory estimate.
     if args.orbit is not None and not 2 <= args.orbit <= 3600:
         raise InputError(f"--orbit: expected 2..3600 frames, got {args.orbit}")
-    if not (args.fps > 0 and math.isfinite(args.fps)):
-        raise InputError(f"--fps: expected a positive frame rate, got {args.fps}")
+    if not MIN_FPS <= args.fps <= MAX_FPS:
+        raise InputError(f"--fps: expected a frame rate in [{MIN_FPS:g}, {MAX_FPS:g}] (GIF frame delays are "
+                         f"whole hundredths of a second, up to 655 s), got {args.fps:g}")
     methods = _compare_methods(args.compare) if args.compare else None
-    scene, camera, settings = options.load_inputs(args)
-    if args.orbit:  # every frame stays in memory until the GIF is written
-        px = camera.width * camera.height
-        options.check_memory(px, scene.n_triangles, f"{camera.width}x{camera.height} x {args.orbit} frames",
-                         extra_bytes=px * args.orbit * options.BYTES_PER_GIF_PIXEL)
     out = _output_path(args)
     device = options.init_warp(args.device, args.threads)
+    scene, camera, settings = options.load_inputs(args, frames=args.orbit or 1)  # GIF frames stay in memory
+    if args.orbit:
+        _check_animation_reach(scene, args.orbit, args.fps)
+    made_folder = not out.parent.exists()
+    if made_folder:
+        out.parent.mkdir()
+    try:
+        return _render(args, scene, camera, settings, device, methods, out)
+    except BaseException:
+        if made_folder:
+            with contextlib.suppress(OSError):
+                out.parent.rmdir()  # only if still empty
+        raise
+
+
+def _render(args, scene, camera, settings, device, methods, out: Path) -> int:
     t0 = time.perf_counter()
     if methods:
         from ..viz.compare import render_comparison

@@ -24,7 +24,7 @@ def add_arguments(p) -> None:
                    help=f"replace the section between {README_BEGIN} and {README_END} in this file with the summary")
     p.add_argument("--camera", metavar="FILE.json", help="camera JSON used for every scene")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
-    p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=None, help=options.THREADS_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 

@@ -13,6 +13,8 @@ from typing import Callable
 
 import warp as wp
 
+from ..errors import InputError
+
 _CPU_FLAGS = getattr(wp.config, "cpu_compiler_flags", None) or "-march=native"  # Warp's own default
 
 # Module options of the kernels with sample loops, which run across pixel lanes (CPU_LANES): 16 lanes
@@ -46,13 +48,34 @@ def quiet_warp() -> None:
     wp.config.quiet = True
 
 
+MAX_THREADS = 1024
+THREADS_ENV = "WARP_SSHAO_THREADS"
+
+
+def threads_from_env() -> int | None:
+    """WARP_SSHAO_THREADS as a worker count (None when unset or empty); InputError when it is not a
+    whole number in 1..MAX_THREADS."""
+    env = os.environ.get(THREADS_ENV, "").strip()
+    if not env:
+        return None
+    try:
+        n = int(env)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= MAX_THREADS:
+        shown = env if len(env) <= 40 else env[:40] + "..."
+        raise InputError(f"environment variable {THREADS_ENV}: expected a whole number of threads in "
+                         f"1..{MAX_THREADS}, got {shown!r}")
+    return n
+
+
 def cpu_threads() -> int:
-    """Worker count: WARP_SSHAO_THREADS if set, else the cores this process may use."""
+    """Worker count: set_threads, else WARP_SSHAO_THREADS if set, else the cores this process may use."""
     if _THREADS is not None:
         return _THREADS
-    env = os.environ.get("WARP_SSHAO_THREADS")
-    if env:
-        return max(1, int(env))
+    env = threads_from_env()
+    if env is not None:
+        return env
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - non-Linux

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..io import require_file
 from .meshio import MAX_COORD
 
 MAX_CAMERA_COORD = 10 * MAX_COORD  # eye/target (see meshio.MAX_COORD): distances^2 stay inside float32
@@ -23,6 +24,10 @@ MIN_FRAMED_SIZE = 1e-9  # smallest scene (bounding-box diagonal) frame_bounds fr
 CAMERA_KEYS = ("eye", "target", "up", "fov_y_deg", "width", "height", "near", "far")
 REQUIRED_KEYS = ("eye", "target", "up", "fov_y_deg", "width", "height")
 MAX_SIDE = 16384
+# A pixel must span at least this angle: float32 positions carry ~1e-7 of their distance, so narrower
+# pixels all see the same point (fov_y_deg = 1e-8 rendered nothing).
+MIN_PIXEL_RADIANS = 1e-6
+MAX_CAMERA_FILE_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -145,6 +150,10 @@ def validate_camera(cam: Camera, source: str) -> None:
         object.__setattr__(cam, key, float(v))
     if not 0.0 < cam.fov_y_deg < 180.0:
         raise InputError(f"{source}: 'fov_y_deg' must be in (0, 180) degrees, got {cam.fov_y_deg}")
+    if math.radians(cam.fov_y_deg) / cam.height < MIN_PIXEL_RADIANS:
+        lowest = math.degrees(MIN_PIXEL_RADIANS * cam.height)
+        raise InputError(f"{source}: 'fov_y_deg' {cam.fov_y_deg:g} over {cam.height} pixels is below float32 "
+                         f"precision ({MIN_PIXEL_RADIANS:g} rad per pixel); expected at least {lowest:.3g} degrees")
     if not 0.0 < cam.near < cam.far:
         raise InputError(f"{source}: need 0 < near < far, got near={cam.near}, far={cam.far}")
     f = np.subtract(cam.target, cam.eye)
@@ -172,13 +181,18 @@ def camera_from_dict(d: dict, source: str) -> Camera:
 
 def load_camera(path: str | Path) -> Camera:
     """Read a camera JSON file (docs/conventions.md) with the same strictness as scene files."""
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"camera file '{p}' does not exist")
+    p = require_file(path, f"camera file '{path}'")
+    if p.stat().st_size > MAX_CAMERA_FILE_BYTES:
+        raise InputError(f"camera file '{p}': {p.stat().st_size} bytes; expected a camera JSON object "
+                         f"(at most {MAX_CAMERA_FILE_BYTES >> 10} kB)")
     try:
         d = json.loads(p.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise InputError(f"camera file '{p}': not valid JSON ({e.__class__.__name__}: {e})") from None
+    except RecursionError:
+        raise InputError(f"camera file '{p}': not valid JSON (arrays or objects nested too deeply)") from None
+    except ValueError as e:  # an integer of more digits than Python converts
+        raise InputError(f"camera file '{p}': not valid JSON ({str(e)[:200]})") from None
     try:
         return camera_from_dict(d, f"camera file '{p}'")
     except TypeError as e:  # pragma: no cover - dataclass arg errors

@@ -58,7 +58,8 @@ import numpy as np
 from . import meshio
 from .camera import CAMERA_KEYS, Camera, camera_from_dict, frame_bounds
 from ..errors import InputError
-from .lights import DistantLight, Environment, Lighting
+from ..io import require_file
+from .lights import MAX_RADIANCE, MIN_ANGULAR_RADIUS_DEG, DistantLight, Environment, Lighting
 
 
 def _scenes_dir() -> Path:
@@ -77,6 +78,7 @@ DEFAULT_LIGHTING = Lighting(
 RENDER_KEYS = ("method", "samples", "bands", "radius", "seed", "range_check", "interleave",
                "deinterleave", "lowpass_sigma_deg", "gt_rays")
 WARP_PREFIX = "warp:"
+MAX_DEGREES = 1e6  # rotate_deg and degrees_per_second: float64 sin/cos stay exact to ~1e-10 there
 
 
 # --------------------------------------------------------------------------------------------
@@ -106,14 +108,24 @@ class Animation:
             raise InputError(f"animation kind must be 'rotate' or 'translate', got {self.kind!r}")
         for key in ("axis", "pivot", "velocity"):
             v = np.asarray(getattr(self, key), np.float64).reshape(-1)
-            if v.shape != (3,) or not np.isfinite(v).all():
-                raise InputError(f"animation {key} must be 3 finite numbers, got {getattr(self, key)!r}")
+            if v.shape != (3,) or not (np.abs(v) <= meshio.MAX_COORD).all():
+                raise InputError(f"animation {key} must be 3 numbers in [-{meshio.MAX_COORD:g}, {meshio.MAX_COORD:g}], "
+                                 f"got {getattr(self, key)!r}")
             object.__setattr__(self, key, tuple(float(x) for x in v))
-        if not math.isfinite(float(self.degrees_per_second)):
-            raise InputError(f"animation degrees_per_second must be finite, got {self.degrees_per_second!r}")
+        if not abs(float(self.degrees_per_second)) <= MAX_DEGREES:
+            raise InputError(f"animation degrees_per_second must be in [-{MAX_DEGREES:g}, {MAX_DEGREES:g}], "
+                             f"got {self.degrees_per_second!r}")
         object.__setattr__(self, "degrees_per_second", float(self.degrees_per_second))
         if self.kind == "rotate" and np.linalg.norm(self.axis) < 1e-12:
             raise InputError("animation axis must be a non-zero vector")
+
+    def reach(self, vertices: np.ndarray, t_end: float) -> float:
+        """A bound on |coordinate| of `vertices` moved by this animation at any time in [0, t_end]."""
+        v = np.asarray(vertices, np.float64)
+        if self.kind == "rotate":
+            p = np.asarray(self.pivot)
+            return float(np.abs(p).max() + np.sqrt(((v - p) ** 2).sum(axis=1)).max())
+        return float(np.abs(v).max() + np.abs(np.asarray(self.velocity)).max() * abs(t_end))
 
     def matrix(self, t: float) -> np.ndarray:
         """4x4 (column-vector) world transform at time t seconds."""
@@ -286,9 +298,14 @@ def load_scene(spec, width: int | None = None, height: int | None = None) -> Sce
     else:
         p = Path(spec_s).expanduser()
         names = ", ".join(BUILTIN_SCENES)
-        if not p.exists():
+        try:
+            exists, is_dir = p.exists(), p.is_dir()
+        except OSError as e:  # a name too long for the file system, say
+            raise InputError(f"scene '{spec_s}' is neither a built-in scene ({names}) nor a usable file name "
+                             f"({e.strerror})") from None
+        if not exists:
             raise InputError(f"scene '{spec_s}' is neither a built-in scene ({names}) nor an existing file")
-        if p.is_dir():
+        if is_dir:
             raise InputError(f"scene '{spec_s}' is a directory (expected a built-in scene name ({names}), "
                              f"a .toml scene file or a mesh file)")
         ext = p.suffix.lower()
@@ -303,6 +320,80 @@ def load_scene(spec, width: int | None = None, height: int | None = None) -> Sce
     if width is not None or height is not None:
         scene.camera = scene.camera.with_size(width, height)
     return scene
+
+
+@dataclass(frozen=True)
+class DeclaredMesh:
+    """A mesh's size as its scene declares it, before it is built: ``kind`` "file" or "shape",
+    ``moved`` when a transform applies (shapes then need a transformed copy)."""
+    kind: str
+    triangles: int
+    vertices: int
+    moved: bool = False
+
+
+def declared_meshes(spec) -> list[DeclaredMesh] | None:
+    """The meshes a scene spec will build, sized from shape parameters and mesh file headers without
+    building them (for the memory check before loading); None where a size is not known up front.
+    Values the loader will refuse count as their defaults: the loader then names them."""
+    spec_s = str(spec)
+    if spec_s in BUILTIN_SCENES:
+        src = BUILTIN_SCENES[spec_s][1]
+        if callable(src):
+            return None
+        p = Path(src)
+    else:
+        p = Path(spec_s).expanduser()
+        try:
+            if not p.is_file():
+                return None
+        except OSError:
+            return None
+    if p.suffix.lower() != ".toml":
+        d = meshio.declared_size(p) if p.suffix.lower() in meshio.SUPPORTED_EXTENSIONS else None
+        return None if d is None else [DeclaredMesh("file", d.triangles, d.vertices)]
+    r, doc = _read_toml(p)
+    meshes = doc.get("mesh", [])
+    if not isinstance(meshes, list):
+        return []
+    out = []
+    for m in meshes:
+        if not isinstance(m, dict):
+            continue
+        moved = any(k in m for k in ("translate", "rotate_deg", "scale"))
+        if "file" in m and isinstance(m["file"], str):
+            try:
+                f = r.file(m, "file", "file")
+            except InputError:
+                continue
+            d = meshio.declared_size(f)
+            if d is not None:
+                out.append(DeclaredMesh("file", d.triangles, d.vertices, moved))
+        elif m.get("shape") in SHAPE_PARAMS:
+            t, v = shape_size(m["shape"], m)
+            out.append(DeclaredMesh("shape", t, v, moved))
+    return out
+
+
+def shape_size(shape: str, params: dict) -> tuple[int, int]:
+    """(triangles, vertices) of a shape with these parameters (as ``_make_shape`` builds it)."""
+    def whole(k, default, lo, hi):
+        v = params.get(k, default)
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        return int(min(max(v, lo), hi)) if ok else default
+
+    if shape == "box":
+        return 12, 24
+    if shape == "plane":
+        n = whole("subdivisions", 1, 1, 4096)
+        return 2 * n * n, (n + 1) ** 2
+    s = whole("segments", 32, 3, 4096)
+    if shape == "sphere":  # n_lat = s, n_lon = 2 s; single-vertex poles
+        return 4 * s * (s - 1), 2 + (s - 1) * 2 * s
+    if shape == "cylinder":
+        return 4 * s, 4 * s + 2
+    b = max(8, s // 2)
+    return 2 * s * b, s * b
 
 
 def _frame(lo, hi, src: str) -> Camera:
@@ -420,8 +511,10 @@ class _Reader:
             p = Path(s).expanduser()
             if not p.is_absolute():
                 p = self.path.parent / p
-        if not p.is_file():
-            raise self.err(key, f"refers to '{p}', which does not exist")
+        try:
+            require_file(p, f"'{p}'")
+        except InputError as e:
+            raise self.err(key, f"refers to {e}") from None
         return p
 
 
@@ -430,17 +523,31 @@ def _tname(v) -> str:
             float: "a float"}.get(type(v), type(v).__name__)
 
 
-def _load_toml(path: Path) -> Scene:
+MAX_TOML_BYTES = 64 << 20  # a scene file describes meshes, it does not hold them
+
+
+def _read_toml(path: Path) -> tuple[_Reader, dict]:
     r = _Reader(path)
-    if not path.is_file():
-        raise InputError(f"{r.src} does not exist")
+    require_file(path, r.src)
+    if path.stat().st_size > MAX_TOML_BYTES:
+        raise InputError(f"{r.src}: {path.stat().st_size} bytes; expected a scene file of at most "
+                         f"{MAX_TOML_BYTES >> 20} MB (meshes belong in mesh files)")
     try:
         with open(path, "rb") as fh:
             doc = tomllib.load(fh)
     except tomllib.TOMLDecodeError as e:
         raise InputError(f"{r.src}: not valid TOML ({e})") from None
+    except RecursionError:
+        raise InputError(f"{r.src}: not valid TOML (arrays or tables nested too deeply)") from None
+    except ValueError as e:  # e.g. an integer of more digits than Python converts
+        raise InputError(f"{r.src}: not valid TOML ({str(e)[:200]})") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"{r.src}: unreadable ({e.__class__.__name__}: {e})") from None
+    return r, doc
+
+
+def _load_toml(path: Path) -> Scene:
+    r, doc = _read_toml(path)
     r.keys(doc, TOP_KEYS, "")
     name = r.string(doc, "name", "name", path.stem)
     description = r.string(doc, "description", "description", "")
@@ -491,8 +598,9 @@ def _read_mesh(r: _Reader, m: dict, i: int) -> Mesh:
     if has_file == has_shape:
         raise InputError(f"{r.src}: 'mesh[{i}]' needs exactly one of 'file' or 'shape' "
                          f"(shapes: {', '.join(SHAPE_PARAMS)})")
-    translate = r.vec(m, "translate", pre + "translate", default=(0.0, 0.0, 0.0))
-    rotate = r.vec(m, "rotate_deg", pre + "rotate_deg", default=(0.0, 0.0, 0.0))
+    translate = r.vec(m, "translate", pre + "translate", default=(0.0, 0.0, 0.0), lo=-meshio.MAX_COORD,
+                      hi=meshio.MAX_COORD)
+    rotate = r.vec(m, "rotate_deg", pre + "rotate_deg", default=(0.0, 0.0, 0.0), lo=-MAX_DEGREES, hi=MAX_DEGREES)
     scale = r.num_or_vec(m, "scale", pre + "scale", 3, (1.0, 1.0, 1.0), positive=False, nonzero=True)
     albedo = r.vec(m, "albedo", pre + "albedo", default=DEFAULT_ALBEDO, lo=0.0, hi=1.0)
 
@@ -516,21 +624,22 @@ def _read_mesh(r: _Reader, m: dict, i: int) -> Mesh:
         for k in _ALL_SHAPE_PARAMS:
             if k in m and k not in SHAPE_PARAMS[shape]:
                 raise r.err(pre + k, f"does not apply to shape '{shape}' (its parameters: {', '.join(SHAPE_PARAMS[shape])})")
-        data = _make_shape(r, m, shape, pre)
+        with np.errstate(over="ignore", invalid="ignore"):  # beyond float32: refused just below
+            data = _make_shape(r, m, shape, pre)
         default_name = shape
     name = r.string(m, "name", pre + "name", f"{default_name}{i}")
 
     mat = _trs_matrix(translate, rotate, scale)
-    if not np.allclose(mat, np.eye(4)):
+    moved = not np.allclose(mat, np.eye(4))
+    where = f"{r.src}: 'mesh[{i}]' ({'translate, rotate_deg, scale' if moved else 'its shape parameters'})"
+    if moved:
         with np.errstate(over="ignore", invalid="ignore"):
             try:
                 data = data.transformed(mat)
             except InputError as e:
-                raise InputError(f"{r.src}: 'mesh[{i}]' (translate, rotate_deg, scale): {e}") from None
-        reach = float(np.abs(data.vertices).max()) if np.isfinite(data.vertices).all() else math.inf
-        if reach > meshio.MAX_COORD:
-            raise InputError(f"{r.src}: 'mesh[{i}]' (translate, rotate_deg, scale) puts vertices at {reach:.3g}, "
-                             f"beyond the supported +-{meshio.MAX_COORD:g}")
+                raise InputError(f"{where}: {e}") from None
+    if moved or has_shape:  # a file's own vertices were checked as it loaded
+        data = meshio.checked_placement(data, where)
 
     anim = None
     if "animation" in m:
@@ -548,10 +657,13 @@ def _read_mesh(r: _Reader, m: dict, i: int) -> Mesh:
             if np.linalg.norm(axis) < 1e-12:
                 raise r.err(apre + "rotate_axis", "must be a non-zero vector")
             anim = Animation("rotate", axis=axis,
-                             degrees_per_second=r.number(a, "degrees_per_second", apre + "degrees_per_second"),
-                             pivot=r.vec(a, "pivot", apre + "pivot", default=translate))
+                             degrees_per_second=r.number(a, "degrees_per_second", apre + "degrees_per_second",
+                                                         lo=-MAX_DEGREES, hi=MAX_DEGREES),
+                             pivot=r.vec(a, "pivot", apre + "pivot", default=translate, lo=-meshio.MAX_COORD,
+                                         hi=meshio.MAX_COORD))
         elif "velocity" in a:
-            anim = Animation("translate", velocity=r.vec(a, "velocity", apre + "velocity"))
+            anim = Animation("translate", velocity=r.vec(a, "velocity", apre + "velocity", lo=-meshio.MAX_COORD,
+                                                         hi=meshio.MAX_COORD))
         else:
             raise InputError(f"{r.src}: '{pre}animation' is empty (expected {', '.join(ANIMATION_KEYS)})")
     return Mesh.from_data(name, data, albedo, anim)
@@ -607,8 +719,8 @@ def _read_lighting(r: _Reader, doc: dict) -> Lighting:
         d = r.vec(l, "direction", pre + "direction")
         if np.linalg.norm(d) < 1e-12:
             raise r.err(pre + "direction", "must be a non-zero vector")
-        c = r.vec(l, "color", pre + "color", default=(1.0, 1.0, 1.0), lo=0.0)
-        a = r.number(l, "angular_radius_deg", pre + "angular_radius_deg", 5.0, 0.0, 90.0, lo_open=True)
+        c = r.vec(l, "color", pre + "color", default=(1.0, 1.0, 1.0), lo=0.0, hi=MAX_RADIANCE)
+        a = r.number(l, "angular_radius_deg", pre + "angular_radius_deg", 5.0, MIN_ANGULAR_RADIUS_DEG, 90.0)
         try:
             lights.append(DistantLight(d, c, a))
         except InputError as e:
@@ -617,7 +729,7 @@ def _read_lighting(r: _Reader, doc: dict) -> Lighting:
     if "sky" in doc:
         s = r.table(doc["sky"], "sky")
         r.keys(s, ("color",), "sky.")
-        sky = r.vec(s, "color", "sky.color", default=(0.0, 0.0, 0.0), lo=0.0)
+        sky = r.vec(s, "color", "sky.color", default=(0.0, 0.0, 0.0), lo=0.0, hi=MAX_RADIANCE)
     env = None
     if "environment" in doc:
         e = r.table(doc["environment"], "environment")
@@ -625,7 +737,7 @@ def _read_lighting(r: _Reader, doc: dict) -> Lighting:
         if "file" not in e:
             raise InputError(f"{r.src}: 'environment.file' is required")
         p = r.file(e, "file", "environment.file")
-        scale = r.number(e, "scale", "environment.scale", 1.0, lo=0.0)
+        scale = r.number(e, "scale", "environment.scale", 1.0, lo=0.0, hi=MAX_RADIANCE)
         try:
             env = Environment(str(p), scale)
         except InputError as ex:

@@ -22,6 +22,12 @@ from ..errors import InputError
 from ..sh import cap_zonal, sh_basis_np, zonal_rotate_np, _check_bands
 
 SQRT_4PI = math.sqrt(4.0 * math.pi)
+# Linear RGB colours (a light's irradiance, sky radiance, an environment's scale and scaled texels):
+# sunlight is ~1e5 lux, and 1e6 keeps every float32 product of shading finite.
+MAX_RADIANCE = 1e6
+# Smallest cap: 1 - cos(alpha) keeps 8 digits in float64 (a 1e-200 degree cap made 0, a black light);
+# the sun is 0.27 degrees.
+MIN_ANGULAR_RADIUS_DEG = 0.01
 
 
 def _vec3(value, what: str) -> tuple[float, float, float]:
@@ -49,14 +55,15 @@ class DistantLight:
         if not norm > 1e-12:
             raise InputError(f"light direction: expected a non-zero vector, got {self.direction!r}")
         c = _vec3(self.color, "light color")
-        if min(c) < 0:
-            raise InputError(f"light color: expected values >= 0, got {self.color!r}")
+        if not (min(c) >= 0 and max(c) <= MAX_RADIANCE):
+            raise InputError(f"light color: expected values in [0, {MAX_RADIANCE:g}], got {self.color!r}")
         try:
             r = float(self.angular_radius_deg)
         except (TypeError, ValueError):
             raise InputError(f"light angular_radius_deg: expected a number, got {self.angular_radius_deg!r}") from None
-        if not (0.0 < r <= 90.0):
-            raise InputError(f"light angular_radius_deg: expected a value in (0, 90], got {self.angular_radius_deg!r}")
+        if not (MIN_ANGULAR_RADIUS_DEG <= r <= 90.0):
+            raise InputError(f"light angular_radius_deg: expected a value in [{MIN_ANGULAR_RADIUS_DEG:g}, 90], "
+                             f"got {self.angular_radius_deg!r}")
         object.__setattr__(self, "direction", tuple(float(x) for x in d / norm))
         object.__setattr__(self, "color", c)
         object.__setattr__(self, "angular_radius_deg", r)
@@ -144,11 +151,16 @@ class Environment:
             s = float(self.scale)
         except (TypeError, ValueError):
             s = float("nan")
-        if not (math.isfinite(s) and s >= 0):
-            raise InputError(f"environment scale: expected a finite number >= 0, got {self.scale!r}")
+        if not (0 <= s <= MAX_RADIANCE):
+            raise InputError(f"environment scale: expected a number in [0, {MAX_RADIANCE:g}], got {self.scale!r}")
         object.__setattr__(self, "scale", s)
         object.__setattr__(self, "path", str(self.path))
-        object.__setattr__(self, "_rgb", _read_rgb_exr(self.path) * s)
+        rgb = _read_rgb_exr(self.path)
+        peak = float(rgb.max()) * s
+        if peak > MAX_RADIANCE:
+            raise InputError(f"environment map {self.path}: radiance reaches {peak:.3g} after scale {s:g}; expected "
+                             f"at most {MAX_RADIANCE:g} (lower the scale)")
+        object.__setattr__(self, "_rgb", rgb * s)
 
     @property
     def rgb(self) -> np.ndarray:
@@ -226,8 +238,8 @@ class Lighting:
             if not isinstance(l, DistantLight):
                 raise InputError(f"lighting: expected DistantLight entries, got {type(l).__name__}")
         sky = _vec3(self.sky, "sky radiance")
-        if min(sky) < 0:
-            raise InputError(f"sky radiance: expected values >= 0, got {self.sky!r}")
+        if not (min(sky) >= 0 and max(sky) <= MAX_RADIANCE):
+            raise InputError(f"sky radiance: expected values in [0, {MAX_RADIANCE:g}], got {self.sky!r}")
         if self.environment is not None and not isinstance(self.environment, Environment):
             raise InputError(f"lighting: expected an Environment, got {type(self.environment).__name__}")
         object.__setattr__(self, "lights", lights)

@@ -29,12 +29,13 @@ hard edges.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, capture_native_stderr
 
 TRIMESH_EXTENSIONS = (".ply", ".obj", ".stl", ".glb", ".gltf", ".off")
 USD_EXTENSIONS = (".usd", ".usda", ".usdc", ".usdz")
@@ -142,6 +143,7 @@ def corner_angles(vertices, faces, area2=None) -> np.ndarray:
 
 _PAIR_CHUNK = 1 << 22  # pairs processed per step (bounds memory)
 _BIG_DEGREE = 2048     # vertices with more incident corners take the dense (BLAS) path
+_FACE_CHUNK = 1 << 20  # triangles per step of the float32 degeneracy test (~75 MB of temporaries)
 
 
 def crease_normals(vertices, faces, crease_deg: float = DEFAULT_CREASE_DEG) -> np.ndarray:
@@ -243,6 +245,43 @@ def weld_positions(vertices) -> tuple[np.ndarray, np.ndarray]:
     return v[first], inverse.ravel()
 
 
+def degenerate_faces(vertices32, faces) -> np.ndarray:
+    """(F,) bool: triangles with repeated indices or (numerically) zero area at the float32 precision
+    the kernels see. In chunks, so that a transform's check of a large shape stays small."""
+    f = np.asarray(faces)
+    out = np.empty(len(f), bool)
+    for a in range(0, len(f), _FACE_CHUNK):
+        fc = f[a:a + _FACE_CHUNK]
+        e = np.asarray(vertices32, np.float32)[fc].astype(np.float64)  # (m, 3, 3)
+        c = _cross(e[:, 1] - e[:, 0], e[:, 2] - e[:, 0])
+        area2 = np.sqrt(np.einsum("ij,ij->i", c, c))
+        longest2 = np.max(np.sum((e - np.roll(e, 1, axis=1)) ** 2, axis=-1), axis=1)
+        repeated = (fc[:, 0] == fc[:, 1]) | (fc[:, 1] == fc[:, 2]) | (fc[:, 0] == fc[:, 2])
+        out[a:a + len(fc)] = repeated | ~(area2 > 1e-12 * longest2) | (longest2 == 0)
+    return out
+
+
+def checked_placement(data: "MeshData", src: str) -> "MeshData":
+    """`data` after a transform or a procedural build: finite, within +-MAX_COORD, and with its
+    triangles that collapsed at float32 precision dropped (counted, as a file's are); an InputError
+    naming `src` when nothing is left."""
+    v = data.vertices
+    reach = float(np.abs(v).max()) if len(v) and np.isfinite(v).all() else (0.0 if not len(v) else math.inf)
+    if reach > MAX_COORD:
+        raise InputError(f"{src} puts vertices at {reach:.3g}, beyond the supported +-{MAX_COORD:g}")
+    deg = degenerate_faces(v, data.faces)
+    n_deg = int(deg.sum())
+    if n_deg == 0:
+        return data
+    if n_deg == len(deg):
+        raise InputError(f"{src}: all {n_deg} triangles collapse to zero area at float32 precision (vertices "
+                         f"reach {reach:.3g}); expected geometry larger than float32's spacing there")
+    keep = ~deg
+    src_faces = data.source_face_index()[keep]
+    return MeshData(data.vertices, np.ascontiguousarray(data.faces[keep]), np.ascontiguousarray(data.corner_normals[keep]),
+                    data.n_degenerate_skipped + n_deg, src_faces.astype(np.int32))
+
+
 # --------------------------------------------------------------------------------------------
 # assembling and validating parts
 # --------------------------------------------------------------------------------------------
@@ -287,19 +326,15 @@ def _finish(parts: list[_Part], src: str, crease_deg: float | None) -> MeshData:
         raise InputError(f"{src}: too many vertices/faces for int32 indices")
     v32 = v.astype(np.float32)
 
-    # degenerate triangles: repeated indices or (numerically) zero area
-    welded_v, inverse = weld_positions(v32)
-    wf = inverse[f]
-    _, area2 = face_normals(welded_v, wf)
-    e = welded_v[wf].astype(np.float64)
-    longest2 = np.max(np.sum((e - np.roll(e, 1, axis=1)) ** 2, axis=-1), axis=1)
-    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
-    degenerate = repeated | ~(area2 > 1e-12 * longest2) | (longest2 == 0)
+    degenerate = degenerate_faces(v32, f)
     n_deg = int(degenerate.sum())
     if n_deg == len(f):
-        raise InputError(f"{src}: all {len(f)} triangles are degenerate (zero area); expected at least one real triangle")
+        raise InputError(f"{src}: all {len(f)} triangles are degenerate (zero area at float32 precision); "
+                         f"expected at least one real triangle")
     keep = ~degenerate
-    f, wf, n = f[keep], wf[keep], n[keep]
+    welded_v, inverse = weld_positions(v32)
+    f, n = f[keep], n[keep]
+    wf = inverse[f]
 
     if any_file_normals and crease_deg is None:
         n, ok = _unit_rows(np.where(np.isfinite(n), n, 0.0))
@@ -324,6 +359,177 @@ def from_arrays(vertices, faces, corner_normals=None, source: str = "mesh", crea
 # --------------------------------------------------------------------------------------------
 # file readers
 # --------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------
+# declared sizes: what a file says it holds, read without parsing its geometry
+# --------------------------------------------------------------------------------------------
+_HEADER_LIMIT = 1 << 16  # bytes of a PLY/OFF header or a GLB JSON chunk looked at
+_SCAN_BLOCK = 1 << 24
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+@dataclass(frozen=True)
+class DeclaredSize:
+    """What a mesh file declares: triangles (a lower bound where polygons are counted as one), vertices,
+    and for binary PLY the fewest bytes its data can take."""
+    triangles: int
+    vertices: int
+    faces: int | None = None
+    min_bytes: int | None = None
+
+
+def declared_size(path) -> DeclaredSize | None:
+    """The size a mesh file declares in its header (PLY, OFF, binary STL, GLB/GLTF, USD face counts)
+    or by its records (OBJ, ASCII STL), for the memory estimate before loading; None when the file
+    gives no usable count (a corrupt header: the loader then reports it)."""
+    p = Path(path)
+    ext = p.suffix.lower()
+    try:
+        if ext == ".ply":
+            return _ply_size(p)
+        if ext == ".off":
+            return _off_size(p)
+        if ext == ".stl":
+            return _stl_size(p)
+        if ext == ".obj":
+            return _obj_size(p)
+        if ext in (".glb", ".gltf"):
+            return _gltf_size(p, ext)
+        if ext in USD_EXTENSIONS:
+            return _usd_size(p)
+    except (OSError, ValueError, KeyError, TypeError, IndexError, UnicodeDecodeError, RecursionError):
+        return None
+    return None
+
+
+def _ply_size(p: Path) -> DeclaredSize | None:
+    with open(p, "rb") as fh:
+        head = fh.read(_HEADER_LIMIT)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        return None
+    lines = head[:end].decode("ascii", "replace").splitlines()
+    binary = any(l.startswith("format binary") for l in lines)
+    counts, sizes, cur = {}, {}, None
+    for line in lines:
+        t = line.split()
+        if len(t) >= 3 and t[0] == "element":
+            cur = t[1]
+            counts[cur], sizes[cur] = int(t[2]), 0
+        elif len(t) >= 3 and t[0] == "property" and cur is not None:
+            if t[1] == "list" and len(t) >= 5:  # at least one count and three indices per face
+                sizes[cur] += _PLY_SIZES.get(t[2], 1) + 3 * _PLY_SIZES.get(t[3], 1)
+            else:
+                sizes[cur] += _PLY_SIZES.get(t[1], 1)
+    nv, nf = counts.get("vertex", 0), counts.get("face", 0)
+    data_start = end + len(b"end_header") + 1
+    min_bytes = data_start + sum(counts[k] * sizes[k] for k in counts) if binary else None
+    return DeclaredSize(nf, nv, nf, min_bytes)
+
+
+def _off_size(p: Path) -> DeclaredSize | None:
+    with open(p, "rb") as fh:
+        head = fh.read(_HEADER_LIMIT).decode("ascii", "replace")
+    tokens = []
+    for line in head.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            tokens += line.split()
+        if len(tokens) >= 3:
+            break
+    if not tokens or not tokens[0].endswith("OFF"):
+        return None
+    nums = tokens[1:] if tokens[0] != "OFF" or len(tokens) > 1 else []
+    if len(nums) < 2:
+        return None
+    nv, nf = int(nums[0]), int(nums[1])
+    return DeclaredSize(nf, nv, nf)
+
+
+def _stl_size(p: Path) -> DeclaredSize:
+    size = p.stat().st_size
+    with open(p, "rb") as fh:
+        head = fh.read(84)
+    if len(head) == 84:
+        n = int.from_bytes(head[80:84], "little")
+        if 84 + 50 * n == size:
+            return DeclaredSize(n, 3 * n)
+    n = _count_records(p, (b"facet normal",))[0]
+    return DeclaredSize(n, 3 * n)
+
+
+def _obj_size(p: Path) -> DeclaredSize:
+    nf, nv = _count_records(p, (b"\nf ", b"\nv "))
+    return DeclaredSize(nf, nv)
+
+
+def _count_records(p: Path, needles: tuple[bytes, ...]) -> list[int]:
+    """Occurrences of each needle in the file, read in blocks (the first line counts as following a
+    newline)."""
+    counts = [0] * len(needles)
+    keep = max(len(n) for n in needles) - 1
+    prev = b"\n"
+    with open(p, "rb") as fh:
+        while block := fh.read(_SCAN_BLOCK):
+            buf = prev + block
+            for i, n in enumerate(needles):  # those wholly inside `prev` were counted with the last block
+                counts[i] += buf.count(n) - prev.count(n)
+            prev = buf[-keep:]
+    return counts
+
+
+def _gltf_size(p: Path, ext: str) -> DeclaredSize | None:
+    import json
+
+    with open(p, "rb") as fh:
+        if ext == ".glb":
+            head = fh.read(20)
+            if len(head) < 20 or head[:4] != b"glTF":
+                return None
+            n = int.from_bytes(head[12:16], "little")
+            if n > 64 * _HEADER_LIMIT:
+                return None
+            doc = json.loads(fh.read(n))
+        else:
+            if p.stat().st_size > 64 * _HEADER_LIMIT:
+                return None
+            doc = json.loads(fh.read())
+    acc = doc.get("accessors", [])
+    per_mesh = []
+    for m in doc.get("meshes", []):
+        tris = verts = 0
+        for prim in m.get("primitives", []):
+            mode = prim.get("mode", 4)
+            nv = int(acc[prim["attributes"]["POSITION"]]["count"])
+            ni = int(acc[prim["indices"]]["count"]) if "indices" in prim else nv
+            tris += ni // 3 if mode == 4 else max(ni - 2, 0) if mode in (5, 6) else 0
+            verts += nv
+        per_mesh.append((tris, verts))
+    uses = [n["mesh"] for n in doc.get("nodes", []) if "mesh" in n] or range(len(per_mesh))
+    return DeclaredSize(sum(per_mesh[u][0] for u in uses), sum(per_mesh[u][1] for u in uses))
+
+
+def _usd_size(p: Path) -> DeclaredSize | None:
+    try:
+        from pxr import Usd, UsdGeom
+    except ImportError:
+        return None
+    with capture_native_stderr():
+        stage = Usd.Stage.Open(str(p))
+        if stage is None:
+            return None
+        tris = verts = 0
+        for prim in stage.Traverse(Usd.TraverseInstanceProxies()):
+            if prim.IsA(UsdGeom.Mesh):
+                mesh = UsdGeom.Mesh(prim)
+                counts = mesh.GetFaceVertexCountsAttr().Get()
+                pts = mesh.GetPointsAttr().Get()
+                if counts is not None:
+                    tris += int(np.maximum(np.asarray(counts, np.int64) - 2, 0).sum())
+                verts += 0 if pts is None else len(pts)
+    return DeclaredSize(tris, verts)
+
+
 def load_mesh(path, crease_deg: float | None = None) -> MeshData:
     """Load a triangle mesh file (see the module docstring for formats and normals).
 
@@ -342,13 +548,47 @@ def load_mesh(path, crease_deg: float | None = None) -> MeshData:
     if crease_deg is not None:
         if isinstance(crease_deg, bool) or not isinstance(crease_deg, (int, float)) or not 0.0 <= crease_deg <= 180.0:
             raise InputError(f"{src}: crease_deg must be a number in [0, 180], got {crease_deg!r}")
-    if p.stat().st_size == 0:
+    size = p.stat().st_size
+    if size == 0:
         raise InputError(f"{src}: file is empty (expected {ext[1:].upper()} mesh data)")
+    declared = declared_size(p) if ext in (".ply", ".off") else None
+    if declared is not None and declared.min_bytes is not None and size < declared.min_bytes:
+        raise InputError(f"{src}: truncated: the header declares {declared.vertices} vertices and {declared.faces} "
+                         f"faces, at least {declared.min_bytes} bytes, but the file has {size}")
+    if ext == ".obj":
+        _check_obj_indices(p, src)
     if ext in USD_EXTENSIONS:
         parts = _read_usd(p, src)
     else:
         parts = _read_trimesh(p, ext, src)
+    if declared is not None:
+        nv, nf = sum(len(q.vertices) for q in parts), sum(len(q.faces) for q in parts)
+        if nv < declared.vertices or nf < declared.faces:  # every face gives at least one triangle
+            raise InputError(f"{src}: truncated: the header declares {declared.vertices} vertices and "
+                             f"{declared.faces} faces, found {nv} vertices and {nf} triangles")
     return _finish(parts, src, crease_deg)
+
+
+_OBJ_ZERO = re.compile(rb"(?m)^[ \t]*f(?:[ \t]+[^ \t\r\n]+)*?[ \t]+-?0+(?=[/ \t\r\n]|$)")
+
+
+def _check_obj_indices(p: Path, src: str) -> None:
+    """OBJ indices count from 1 (negative: relative to the end); trimesh reads 0 as the last vertex."""
+    prev, line_no = b"", 0
+    with open(p, "rb") as fh:
+        while block := fh.read(_SCAN_BLOCK):
+            buf = prev + block
+            cut = buf.rfind(b"\n") + 1 or len(buf)
+            m = _OBJ_ZERO.search(buf, 0, cut)
+            if m:
+                line = line_no + buf.count(b"\n", 0, m.start()) + 1
+                text = buf[m.start():buf.find(b"\n", m.start()) if b"\n" in buf[m.start():] else len(buf)]
+                raise InputError(f"{src}: line {line}: face index 0 in {text.decode(errors='replace').strip()[:80]!r} "
+                                 f"(OBJ indices count from 1, or from -1 backwards)")
+            line_no += buf.count(b"\n", 0, cut)
+            prev = buf[cut:]
+    if prev and _OBJ_ZERO.search(prev):
+        raise InputError(f"{src}: line {line_no + 1}: face index 0 (OBJ indices count from 1, or from -1 backwards)")
 
 
 def _read_trimesh(p: Path, ext: str, src: str) -> list[_Part]:
@@ -444,12 +684,17 @@ def _read_usd(p: Path, src: str) -> list[_Part]:
     except ImportError:
         raise InputError(f"{src}: reading USD files needs the usd-core package (pip install usd-core)") from None
     try:
-        stage = Usd.Stage.Open(str(p))
+        with capture_native_stderr() as said:
+            stage = Usd.Stage.Open(str(p))
     except Exception as e:
         msg = str(e).replace("\n", " ").strip()
         raise InputError(f"{src}: unreadable or corrupt USD file ({msg[:200]})") from None
     if stage is None:
-        raise InputError(f"{src}: unreadable or corrupt USD file")
+        raise InputError(f"{src}: unreadable or corrupt USD file" + (f" (USD said: {said.first_line[:200]})"
+                                                                     if said.first_line else ""))
+    if said.first_line:  # a missing sublayer or reference: the stage would render without it
+        why = said.first_line.split(" -- ", 1)[-1]  # drop "Warning: in _ReportErrors at line N of FILE"
+        raise InputError(f"{src}: USD could not compose the stage ({why[:200]})")
     time = Usd.TimeCode.EarliestTime()
     # the project's scenes are +Y up (docs/conventions.md): a Z-up stage is turned by -90 degrees about X
     z_up = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], np.float64)
