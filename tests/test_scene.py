@@ -306,7 +306,7 @@ def test_toml_unknown_keys(tmp_path, text, key):
     ('[camera]\neye = "here"\ntarget = [0, 0, 0]\nfov_y_deg = 40\n' + BOX, "eye", "3 numbers"),
     ('[camera]\ntarget = [0, 0, 0]\nfov_y_deg = 40\n' + BOX, "eye", "missing"),
     (BOX + '[[light]]\ncolor = [1, 1, 1]\n', "light[0].direction", "required"),
-    (BOX + '[[light]]\ndirection = [0, 1, 0]\nangular_radius_deg = 0\n', "light[0].angular_radius_deg", "(0, 90]"),
+    (BOX + '[[light]]\ndirection = [0, 1, 0]\nangular_radius_deg = 0\n', "light[0].angular_radius_deg", "[0.01, 90]"),
     (BOX + '[mesh.animation]\ndegrees_per_second = 10\nvelocity = [1, 0, 0]\n', "mesh[0].animation", "give one"),
     (BOX + '[mesh.animation]\nrotate_axis = [0, 1, 0]\n', "mesh[0].animation.degrees_per_second", "required"),
     ('', "mesh", "no [[mesh]]"),

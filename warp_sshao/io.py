@@ -106,6 +106,26 @@ def check_output_path(path: str | Path, formats=IMAGE_FORMATS, create_folder: bo
     return p
 
 
+def check_output_folder(path: str | Path, what: str) -> Path:
+    """Validate an output folder that will be created with its parents: no file in its place or in
+    a parent's, and a probe file can be made in the nearest folder that exists."""
+    p = Path(path)
+    probe = p
+    while True:
+        st = _stat(probe, f"{what} '{p}'")
+        if st is not None:
+            break
+        if probe.is_symlink():
+            raise InputError(f"{what} '{p}': '{probe}' is a symbolic link to a missing directory")
+        if probe.parent == probe:
+            break
+        probe = probe.parent if str(probe.parent) else Path(".")
+    if st is not None and not stat.S_ISDIR(st.st_mode):
+        raise InputError(f"{what} '{p}': '{probe}' exists and is not a directory")
+    _probe(probe, f"{what} '{p}'", "write in")
+    return p
+
+
 def _probe(folder: Path, what: str, doing: str, prefix: str = ".warp-sshao-probe.", suffix: str = ".tmp") -> None:
     """Create and remove a file in `folder` as a write will (/proc, /sys, read-only mounts and full
     disks pass the permission bits but fail here)."""

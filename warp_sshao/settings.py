@@ -6,6 +6,7 @@ they get the derived ``OcclusionParams`` struct from ``occlusion.common.derive_p
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, fields, replace
 
 from .errors import InputError
@@ -132,3 +133,24 @@ def resolve_radius(settings: Settings, scene_diag: float, scene_radius: float | 
     if scene_radius is not None:
         return float(settings.with_(radius=scene_radius).radius)
     return 0.1 * max(scene_diag, 1e-6)
+
+
+MAX_THREADS = 1024
+THREADS_ENV = "WARP_SSHAO_THREADS"
+
+
+def threads_from_env() -> int | None:
+    """WARP_SSHAO_THREADS as a worker count (None when unset or empty); InputError when it is not a
+    whole number in 1..MAX_THREADS."""
+    env = os.environ.get(THREADS_ENV, "").strip()
+    if not env:
+        return None
+    try:
+        n = int(env)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= MAX_THREADS:
+        shown = env if len(env) <= 40 else env[:40] + "..."
+        raise InputError(f"environment variable {THREADS_ENV}: expected a whole number of threads in "
+                         f"1..{MAX_THREADS}, got {shown!r}")
+    return n

@@ -50,6 +50,11 @@ def run(args) -> int:
     if args.json:
         from ..io import check_output_path
         check_output_path(args.json, (".json",))
+    if args.readme:
+        from ..study.validate import check_readme
+        check_readme(args.readme, "<!-- bench:begin -->", "<!-- bench:end -->")
+    options.check_threads(args.threads)
+    options.check_scene_memory(args.scene, (args.width, args.height))
     device = options.init_warp(args.device, args.threads)
     sync = lambda: wp.synchronize_device(device)  # noqa: E731
     rep = args.repeat

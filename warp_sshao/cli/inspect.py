@@ -49,10 +49,11 @@ def run(args) -> int:
 
     if not (math.isfinite(args.lobe_scale) and args.lobe_scale > 0):
         raise InputError(f"--lobe-scale: expected a positive number, got {args.lobe_scale}")
+    out = check_output_path(Path(args.screenshot), (".png",)) if args.screenshot else None
+    options.check_threads(args.threads)
     scene, camera, settings = options.load_inputs(args)
     if args.method is None and settings.method == "gbuffer":  # a scene's own default; inspect needs occlusion
         settings = settings.with_(method="sshao")
-    out = check_output_path(Path(args.screenshot), (".png",)) if args.screenshot else None
     pixels = [px for group in (args.pixel or []) for px in group]
     label = "--pixel" if pixels else "the default pixel (image centre)"
     pixels = pixels or [(camera.width // 2, camera.height // 2)]

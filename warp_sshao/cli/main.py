@@ -130,9 +130,6 @@ def _main(argv: list[str]) -> int:
         with warnings.catch_warnings():
             if not debug:  # the inputs are validated; a library's RuntimeWarning is not the user's to read
                 warnings.simplefilter("ignore")
-            from ..runtime.parallel import quiet_warp
-
-            quiet_warp()  # the CLI owns the terminal
             return COMMANDS[args.command][0].run(args)
     except InputError as e:
         if debug:

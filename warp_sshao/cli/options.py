@@ -129,10 +129,37 @@ def load_inputs(args, frames: int = 1):
         camera = camera.with_size(args.width, args.height)
     base = settings_from_dict(scene.settings, f"scene '{scene.source}'") if scene.settings else Settings()
     settings = settings_from_args(args, base)
+    check_radius_precision(scene, camera, settings)
     px = camera.width * camera.height
     what = f"{camera.width}x{camera.height}" + (f" x {frames} frames" if frames > 1 else "")
     check_memory(px, scene.n_triangles, what, extra_bytes=px * frames * BYTES_PER_GIF_PIXEL if frames > 1 else 0)
     return scene, camera, settings
+
+
+RADIUS_STEPS = 128  # least radius, in float32 steps at the scene's coordinates
+
+
+def check_radius_precision(scene, camera, settings) -> None:
+    """Refuse an occlusion radius below what float32 resolves where the scene lies. Measured (64x48,
+    16 samples, ao on covered pixels, where the truth is 1): at 2e-5 of figure1's coordinates (21
+    float32 steps) ao min 0.9896 = that of R = 0.01; at 1e-6 (2 steps) ao min 0.888. Sub-pixel radii
+    themselves are exact (corner, R from 1e-4 to 1e-2, 0.0014 to 0.14 pixels: ao = 1.0000)."""
+    import math
+
+    import numpy as np
+
+    from ..settings import resolve_radius
+
+    lo, hi = scene.bounds()
+    radius = resolve_radius(settings, float(np.linalg.norm(hi - lo)), (scene.settings or {}).get("radius"))
+    if not math.isfinite(radius) or not scene.n_triangles:
+        return
+    reach = float(max(np.abs(lo).max(), np.abs(hi).max(), np.abs(np.asarray(camera.eye)).max()))
+    step = float(np.spacing(np.float32(reach)))
+    if radius < RADIUS_STEPS * step:
+        raise InputError(f"setting 'radius': {radius:.3g} is below what float32 resolves at this scene's coordinates "
+                         f"(up to {reach:.3g}: steps of {step:.3g}); expected at least {RADIUS_STEPS * step:.3g} "
+                         f"({RADIUS_STEPS} steps)")
 
 
 def estimate_peak_bytes(declared, pixels: int, frames: int = 1) -> int:
@@ -255,13 +282,23 @@ def _init_capturing_stderr(wp) -> str:
     return said.text
 
 
-def init_warp(device: str | None, threads: int | None):
-    from ..runtime.parallel import MAX_THREADS, threads_from_env
+def check_threads(threads: int | None) -> None:
+    """--threads and WARP_SSHAO_THREADS (refused when bad even with --threads given), without
+    importing Warp."""
+    from ..settings import MAX_THREADS, threads_from_env
 
     if threads is not None and not 1 <= threads <= MAX_THREADS:
         raise InputError(f"--threads: expected a whole number >= 1 (at most {MAX_THREADS}), got {threads}")
-    threads_from_env()  # a bad WARP_SSHAO_THREADS is refused before any work, --threads or not
+    threads_from_env()
+
+
+def init_warp(device: str | None, threads: int | None):
+    check_threads(threads)
     import warp as wp
+
+    from ..runtime.parallel import quiet_warp
+
+    quiet_warp()  # the CLI owns the terminal
 
     captured = _init_capturing_stderr(wp)
     wants_cuda = device is not None and str(device).startswith("cuda")

@@ -90,10 +90,11 @@ def run(args) -> int:
                          f"whole hundredths of a second, up to 655 s), got {args.fps:g}")
     methods = _compare_methods(args.compare) if args.compare else None
     out = _output_path(args)
-    device = options.init_warp(args.device, args.threads)
+    options.check_threads(args.threads)
     scene, camera, settings = options.load_inputs(args, frames=args.orbit or 1)  # GIF frames stay in memory
     if args.orbit:
         _check_animation_reach(scene, args.orbit, args.fps)
+    device = options.init_warp(args.device, args.threads)
     made_folder = not out.parent.exists()
     if made_folder:
         out.parent.mkdir()

@@ -41,7 +41,8 @@ def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
 
 
 def run(args) -> int:
-    from ..study.validate import (FILTERS, band_limit_row, evaluate_claims, evaluate_row, make_plots, make_report,
+    from ..io import check_output_folder
+    from ..study.validate import (FILTERS, band_limit_row, check_readme, evaluate_claims, evaluate_row, make_plots, make_report,
                                   summary_markdown, trace_truth, update_readme, write_csv, write_grid)
     from tqdm import tqdm
 
@@ -65,16 +66,21 @@ def run(args) -> int:
             raise InputError(f"--{key}: expected 1..4096 pixels, got {v}")
     gt_rays = args.gt_rays or (1024 if args.full else 256)
     Settings(gt_rays=gt_rays)  # validates
-    scenes = [load_scene(s) for s in args.scenes]
-    camera_override = load_camera(args.camera) if args.camera else None
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out '{out}' exists and is not a directory")
+    check_output_folder(out, "--out")
+    if args.readme:
+        check_readme(args.readme)
+    options.check_threads(args.threads)
+    camera_override = load_camera(args.camera) if args.camera else None
+    scenes = []
+    for s in args.scenes:
+        options.check_scene_memory(s, (width, height))
+        scenes.append(load_scene(s))
+    device = options.init_warp(args.device, args.threads)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
-    device = options.init_warp(args.device, args.threads)
 
     filters = list(FILTERS)
     distances = ["sphere", "volume"] if args.full else [Settings().distances]

@@ -13,7 +13,7 @@ from typing import Callable
 
 import warp as wp
 
-from ..errors import InputError
+from ..settings import threads_from_env
 
 _CPU_FLAGS = getattr(wp.config, "cpu_compiler_flags", None) or "-march=native"  # Warp's own default
 
@@ -46,27 +46,6 @@ def quiet_warp() -> None:
     if hasattr(wp.config, "log_level") and hasattr(wp, "LOG_WARNING"):
         wp.config.log_level = wp.LOG_WARNING
     wp.config.quiet = True
-
-
-MAX_THREADS = 1024
-THREADS_ENV = "WARP_SSHAO_THREADS"
-
-
-def threads_from_env() -> int | None:
-    """WARP_SSHAO_THREADS as a worker count (None when unset or empty); InputError when it is not a
-    whole number in 1..MAX_THREADS."""
-    env = os.environ.get(THREADS_ENV, "").strip()
-    if not env:
-        return None
-    try:
-        n = int(env)
-    except ValueError:
-        n = 0
-    if not 1 <= n <= MAX_THREADS:
-        shown = env if len(env) <= 40 else env[:40] + "..."
-        raise InputError(f"environment variable {THREADS_ENV}: expected a whole number of threads in "
-                         f"1..{MAX_THREADS}, got {shown!r}")
-    return n
 
 
 def cpu_threads() -> int:

@@ -261,6 +261,25 @@ def degenerate_faces(vertices32, faces) -> np.ndarray:
     return out
 
 
+MIN_SPAN_STEPS = 16  # a mesh spans at least this many float32 steps at its coordinates
+
+
+def check_resolvable(vertices32, src: str) -> None:
+    """Refuse geometry that float32 cannot resolve where it lies: a box 1 unit wide at x = 9e7, where
+    float32 steps are 8 units, collapses (the kernels then see nothing)."""
+    v = np.asarray(vertices32, np.float32)
+    if not len(v):
+        return
+    lo, hi = v.min(axis=0).astype(np.float64), v.max(axis=0).astype(np.float64)
+    reach = float(max(np.abs(lo).max(), np.abs(hi).max()))
+    span = float(np.linalg.norm(hi - lo))
+    step = float(np.spacing(np.float32(reach)))
+    if span < MIN_SPAN_STEPS * step:
+        raise InputError(f"{src}: the geometry spans {span:.3g} at coordinates up to {reach:.3g}, where float32 "
+                         f"resolves steps of {step:.3g}; expected a span of at least {MIN_SPAN_STEPS * step:.3g} "
+                         f"(move it nearer the origin or scale it up)")
+
+
 def checked_placement(data: "MeshData", src: str) -> "MeshData":
     """`data` after a transform or a procedural build: finite, within +-MAX_COORD, and with its
     triangles that collapsed at float32 precision dropped (counted, as a file's are); an InputError
@@ -269,6 +288,7 @@ def checked_placement(data: "MeshData", src: str) -> "MeshData":
     reach = float(np.abs(v).max()) if len(v) and np.isfinite(v).all() else (0.0 if not len(v) else math.inf)
     if reach > MAX_COORD:
         raise InputError(f"{src} puts vertices at {reach:.3g}, beyond the supported +-{MAX_COORD:g}")
+    check_resolvable(v, src)
     deg = degenerate_faces(v, data.faces)
     n_deg = int(deg.sum())
     if n_deg == 0:
@@ -325,6 +345,7 @@ def _finish(parts: list[_Part], src: str, crease_deg: float | None) -> MeshData:
     if len(f) > np.iinfo(np.int32).max // 3 or len(v) > np.iinfo(np.int32).max:
         raise InputError(f"{src}: too many vertices/faces for int32 indices")
     v32 = v.astype(np.float32)
+    check_resolvable(v32[np.unique(f)] if len(v32) > 3 * len(f) else v32, src)
 
     degenerate = degenerate_faces(v32, f)
     n_deg = int(degenerate.sum())

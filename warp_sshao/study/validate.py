@@ -263,6 +263,22 @@ def summary_markdown(rows, claims, width, height, gt_rays, out: Path) -> str:
         _table(claims, ["claim", "measured", "holds"]), "", _table(summary_rows(rows), cols)])
 
 
+def check_readme(path, begin: str = README_BEGIN, end: str = README_END) -> Path:
+    """Validate a --readme target before any work: a readable file with both markers, in a folder
+    where it can be rewritten."""
+    from ..errors import InputError
+    from ..io import check_output_path, require_file
+
+    p = require_file(path, f"--readme '{path}'")
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"--readme '{p}': unreadable ({e.__class__.__name__}: {e})") from None
+    if begin not in text or end not in text:
+        raise InputError(f"--readme '{p}': markers {begin} ... {end} not found")
+    return check_output_path(p, (p.suffix.lower(),))
+
+
 def update_readme(path: Path, body: str, begin: str = README_BEGIN, end: str = README_END) -> None:
     """Replace the text between the `begin` and `end` markers of `path` with `body`."""
     from ..errors import InputError
