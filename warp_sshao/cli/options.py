@@ -15,19 +15,23 @@ DEFAULT_SCENE = "figure1"
 # (sshao, 4 bands, EXR output, 1024x1024: 808 MB resident against 203 MB at 64x64), plus a margin.
 BYTES_PER_PIXEL = 750
 BYTES_PER_GIF_PIXEL = 4  # --orbit keeps every frame: RGB uint8 + its palette image
-# Geometry, from peak RSS of `render SCENE --width 64 --height 48` on CPU (tools/memory_check.py):
-# loading a mesh file (the loader's arrays, welding, crease normals) peaks at ~700-800 B per triangle
-# and ~250 B per vertex; building a shape at ~200-220 B per triangle, ~330 with a transform. A
-# mesh keeps ~60 B per triangle once built, and the render (flattened copies, device arrays, BVH)
-# needs ~RENDER_BYTES_PER_TRIANGLE more.
-FILE_BYTES_PER_TRIANGLE = 600
-FILE_BYTES_PER_VERTEX = 400
+# Geometry, from peak RSS of `render INPUT --width 64 --height 48` on CPU (tools/memory_check.py):
+# loading a mesh file (the loader's arrays, welding, crease normals) peaked at 465-600 B per triangle
+# (binary PLY grids of 0.1M, 1M, 5M triangles: 276, 781, 3372 MiB; the same 0.3M mesh as PLY, OBJ,
+# OFF, GLB 342-347 MiB, as STL with 3 vertices per triangle 404 MiB: ~76 B per vertex); building a
+# shape 195-220 B per triangle (2M-4M triangles), 320 with a transform. A built mesh keeps ~60 B per
+# triangle, and the render (flattened copies, device arrays) needs ~RENDER_BYTES_PER_TRIANGLE more.
+FILE_BYTES_PER_TRIANGLE = 700
+FILE_BYTES_PER_VERTEX = 100
 SHAPE_BYTES_PER_TRIANGLE = 240
 MOVED_SHAPE_BYTES_PER_TRIANGLE = 360
 KEPT_BYTES_PER_TRIANGLE = 60
 RENDER_BYTES_PER_TRIANGLE = 200
 # what the process holds before any geometry or image: Python, numpy, Warp and its loaded kernels
+# (196-203 MiB measured for corner, figure1, spheres), and the USD library once loaded (bunny, 12k
+# triangles from a .usd: 281 MiB)
 BASE_BYTES = 230 << 20
+USD_LIBRARY_BYTES = 100 << 20
 
 
 def one_line(text) -> str:
@@ -119,7 +123,7 @@ def load_inputs(args, frames: int = 1):
         v = getattr(args, key, None)
         if v is not None and not 1 <= v <= 16384:
             raise InputError(f"--{key}: expected 1..16384 pixels, got {v}")
-    camera = load_camera(args.camera) if getattr(args, "camera", None) else None
+    camera = load_camera(args.camera) if getattr(args, "camera", None) is not None else None
     settings_from_args(args, Settings())  # the command line's own settings, before the scene loads
     size = (args.width or (camera.width if camera else None), args.height or (camera.height if camera else None))
     check_scene_memory(args.scene, size, frames)
@@ -170,12 +174,14 @@ def estimate_peak_bytes(declared, pixels: int, frames: int = 1) -> int:
     build = max((_build_bytes(m) - m.triangles * KEPT_BYTES_PER_TRIANGLE for m in declared), default=0)
     render = sum(m.triangles for m in declared) * (KEPT_BYTES_PER_TRIANGLE + RENDER_BYTES_PER_TRIANGLE)
     image = pixels * BYTES_PER_PIXEL + (pixels * frames * BYTES_PER_GIF_PIXEL if frames > 1 else 0)
-    return BASE_BYTES + max(kept + build, render) + image
+    usd = USD_LIBRARY_BYTES if any(m.suffix in (".usd", ".usda", ".usdc", ".usdz") for m in declared) else 0
+    return BASE_BYTES + usd + max(kept + build, render) + image
 
 
 def _build_bytes(m) -> int:
-    if m.kind == "file":
-        return m.triangles * FILE_BYTES_PER_TRIANGLE + m.vertices * FILE_BYTES_PER_VERTEX
+    if m.kind == "file":  # a transform adds the shapes' difference: float64 copies of the arrays
+        moved = m.triangles * (MOVED_SHAPE_BYTES_PER_TRIANGLE - SHAPE_BYTES_PER_TRIANGLE) if m.moved else 0
+        return m.triangles * FILE_BYTES_PER_TRIANGLE + m.vertices * FILE_BYTES_PER_VERTEX + moved
     return m.triangles * (MOVED_SHAPE_BYTES_PER_TRIANGLE if m.moved else SHAPE_BYTES_PER_TRIANGLE)
 
 

@@ -88,7 +88,7 @@ def run(args) -> int:
     if not MIN_FPS <= args.fps <= MAX_FPS:
         raise InputError(f"--fps: expected a frame rate in [{MIN_FPS:g}, {MAX_FPS:g}] (GIF frame delays are "
                          f"whole hundredths of a second, up to 655 s), got {args.fps:g}")
-    methods = _compare_methods(args.compare) if args.compare else None
+    methods = _compare_methods(args.compare) if args.compare is not None else None
     out = _output_path(args)
     options.check_threads(args.threads)
     scene, camera, settings = options.load_inputs(args, frames=args.orbit or 1)  # GIF frames stay in memory

@@ -32,16 +32,18 @@ TOML scene files (strict: an unknown key anywhere, a wrong type or a missing ref
     degrees_per_second = 45           #   pivot (default: the mesh's translate); or translation:
                                       #   velocity [3] in units per second
     [[light]]                         # distant light: direction (towards the light), color
-    direction = [-1, 1, 0.5]          #   (irradiance on a facing surface, linear RGB, default
-    color = [1, 1, 1]                 #   [1, 1, 1]), angular_radius_deg (default 5)
+    direction = [-1, 1, 0.5]          #   (irradiance on a facing surface, linear RGB in [0, 1e6],
+    color = [1, 1, 1]                 #   default [1, 1, 1]), angular_radius_deg (0.01..90, default 5)
     [sky]
-    color = [0.05, 0.05, 0.05]        # constant sky radiance
+    color = [0.05, 0.05, 0.05]        # constant sky radiance, [0, 1e6]
     [environment]
     file = "studio.exr"               # lat-long EXR (lights.Environment), relative to this file
-    scale = 1.0
+    scale = 1.0                       # [0, 1e6], and the scaled radiance at most 1e6
 
 The mesh transform is: scale, then rotate_deg (XYZ Euler: about X, then Y, then Z; all about the
-origin), then translate. A scene file without any of [[light]], [sky], [environment] gets
+origin), then translate. Ranges: translate, pivot and velocity within +-1e8 (meshio.MAX_COORD),
+rotate_deg and degrees_per_second within +-1e6; every mesh, placed, must lie within +-1e8 and span
+at least 16 float32 steps where it lies (``meshio.check_resolvable``). A scene file without any of [[light]], [sky], [environment] gets
 ``DEFAULT_LIGHTING``; otherwise exactly the lighting it lists.
 """
 from __future__ import annotations
@@ -325,11 +327,13 @@ def load_scene(spec, width: int | None = None, height: int | None = None) -> Sce
 @dataclass(frozen=True)
 class DeclaredMesh:
     """A mesh's size as its scene declares it, before it is built: ``kind`` "file" or "shape",
-    ``moved`` when a transform applies (shapes then need a transformed copy)."""
+    ``moved`` when a transform applies (shapes then need a transformed copy), ``suffix`` a file's
+    extension."""
     kind: str
     triangles: int
     vertices: int
     moved: bool = False
+    suffix: str = ""
 
 
 def declared_meshes(spec) -> list[DeclaredMesh] | None:
@@ -351,7 +355,7 @@ def declared_meshes(spec) -> list[DeclaredMesh] | None:
             return None
     if p.suffix.lower() != ".toml":
         d = meshio.declared_size(p) if p.suffix.lower() in meshio.SUPPORTED_EXTENSIONS else None
-        return None if d is None else [DeclaredMesh("file", d.triangles, d.vertices)]
+        return None if d is None else [DeclaredMesh("file", d.triangles, d.vertices, False, p.suffix.lower())]
     r, doc = _read_toml(p)
     meshes = doc.get("mesh", [])
     if not isinstance(meshes, list):
@@ -368,7 +372,7 @@ def declared_meshes(spec) -> list[DeclaredMesh] | None:
                 continue
             d = meshio.declared_size(f)
             if d is not None:
-                out.append(DeclaredMesh("file", d.triangles, d.vertices, moved))
+                out.append(DeclaredMesh("file", d.triangles, d.vertices, moved, f.suffix.lower()))
         elif m.get("shape") in SHAPE_PARAMS:
             t, v = shape_size(m["shape"], m)
             out.append(DeclaredMesh("shape", t, v, moved))
@@ -512,7 +516,7 @@ class _Reader:
             if not p.is_absolute():
                 p = self.path.parent / p
         try:
-            require_file(p, f"'{p}'")
+            require_file(p, f"'{p}', which")
         except InputError as e:
             raise self.err(key, f"refers to {e}") from None
         return p

@@ -262,6 +262,7 @@ def degenerate_faces(vertices32, faces) -> np.ndarray:
 
 
 MIN_SPAN_STEPS = 16  # a mesh spans at least this many float32 steps at its coordinates
+MIN_SPAN = 1e-9  # and this much: the float32 kernels form ~length^4 (cross products squared)
 
 
 def check_resolvable(vertices32, src: str) -> None:
@@ -274,6 +275,9 @@ def check_resolvable(vertices32, src: str) -> None:
     reach = float(max(np.abs(lo).max(), np.abs(hi).max()))
     span = float(np.linalg.norm(hi - lo))
     step = float(np.spacing(np.float32(reach)))
+    if 0.0 < span < MIN_SPAN:
+        raise InputError(f"{src}: the geometry spans {span:.3g}; expected at least {MIN_SPAN:g} (the float32 "
+                         f"kernels square and cube lengths): scale it up")
     if span < MIN_SPAN_STEPS * step:
         raise InputError(f"{src}: the geometry spans {span:.3g} at coordinates up to {reach:.3g}, where float32 "
                          f"resolves steps of {step:.3g}; expected a span of at least {MIN_SPAN_STEPS * step:.3g} "
