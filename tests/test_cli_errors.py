@@ -82,7 +82,7 @@ def _huge_render(pixels: int, args):
     """Args of a render whose memory estimate (about `pixels` render pixels) exceeds this machine."""
     from warp_sshao.cli import options as cli
 
-    avail = cli._available_memory()
+    avail = cli.available_memory()
     if avail is not None and pixels * cli.BYTES_PER_PIXEL < 0.8 * avail:
         pytest.skip(f"this machine has {avail / 2**30:.0f} GiB available: the render would fit")
     return args

@@ -135,9 +135,13 @@ def _probe(folder: Path, what: str, doing: str, prefix: str = ".warp-sshao-probe
         fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=folder)
     except OSError as e:
         raise InputError(f"{what}: cannot {doing} '{folder}' ({e.strerror})") from None
-    os.close(fd)
-    with contextlib.suppress(OSError):
-        os.unlink(tmp)
+    _live_temps.add(tmp)
+    try:
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+    finally:
+        _live_temps.discard(tmp)
 
 
 def disk_error_text(e: BaseException) -> str | None:

@@ -223,8 +223,6 @@ def available_memory() -> int | None:
     return min(limits) if limits else None
 
 
-_available_memory = available_memory
-
 
 def _meminfo_available() -> int | None:
     try:

@@ -4,6 +4,7 @@ from __future__ import annotations
 from ..study.validate import README_BEGIN, README_END
 from . import options
 
+import contextlib
 from pathlib import Path
 
 def add_arguments(p) -> None:
@@ -77,46 +78,53 @@ def run(args) -> int:
         options.check_scene_memory(s, (width, height))
         scenes.append(load_scene(s))
     device = options.init_warp(args.device, args.threads)
+    made = [f for f in (out, *out.parents) if not f.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
 
-    filters = list(FILTERS)
-    distances = ["sphere", "volume"] if args.full else [Settings().distances]
-    ranges = [True, False] if args.full else [True]
-    rows, grids = [], {}
-    for scene in scenes:
-        cam = (camera_override or scene.camera).with_size(width, height)
-        truth = trace_truth(scene, cam, gt_rays, device, progress=not args.quiet)
-        grid = {"reference": truth["ref_rgb"], "gt (3 bands)": truth["gt_rgb"][3]}
-        # blur == on and lowpass == off for the methods without SH vectors: those rows would repeat
-        combos = [(m, n, b, f, d, r) for m in methods for n in samples for b in bands for f in filters
-                  for d in distances for r in ranges if m == "sshao" or f in ("on", "off")]
-        for m, n, b, f, d, r in tqdm(combos, desc=f"validate {scene.name}", disable=args.quiet, leave=False):
-            settings = Settings(method=m, samples=n, bands=b, distances=d, range_check=r, seed=0,
-                                **{k: v for k, v in FILTERS[f].items() if v is not None})
-            row, res = evaluate_row(scene, cam, settings, truth, device, args.repeat)
-            row.update(scene=scene.name, method=m, samples=n, bands=b, filter=f, distances=d, range_check=r)
-            rows.append(row)
-            if n == 16 and b == 3 and f == "on" and r and d == Settings().distances:
-                grid[m] = res.rgb.numpy()
-        grids[scene.name] = (grid, truth)
-        for b in bands:  # the band-limiting error itself: gt shaded with b bands vs the reference
-            e = band_limit_row(truth, b)
-            e.update(scene=scene.name, method=f"gt{b}", samples=gt_rays, bands=b, filter="-",
-                     distances="-", range_check="-")
-            rows.append(e)
-    write_csv(out / "results.csv", rows)
-    claims = evaluate_claims(rows)
-    plots = make_plots(rows, out)
-    images = {name: write_grid(out / f"grid_{name}.png", grid, truth) for name, (grid, truth) in grids.items()}
-    report = make_report(rows, claims, plots, images, width, height, gt_rays, str(device))
-    (out / "report.md").write_text(report)
-    if args.readme:
-        update_readme(Path(args.readme), summary_markdown(rows, claims, width, height, gt_rays, out))
-    print(f"wrote {out / 'results.csv'} ({len(rows)} rows), {out / 'report.md'}, {len(plots)} plots, "
-          f"{len(images)} image grids")
-    for c in claims:
-        print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
-    return 0
+    try:
+        filters = list(FILTERS)
+        distances = ["sphere", "volume"] if args.full else [Settings().distances]
+        ranges = [True, False] if args.full else [True]
+        rows, grids = [], {}
+        for scene in scenes:
+            cam = (camera_override or scene.camera).with_size(width, height)
+            truth = trace_truth(scene, cam, gt_rays, device, progress=not args.quiet)
+            grid = {"reference": truth["ref_rgb"], "gt (3 bands)": truth["gt_rgb"][3]}
+            # blur == on and lowpass == off for the methods without SH vectors: those rows would repeat
+            combos = [(m, n, b, f, d, r) for m in methods for n in samples for b in bands for f in filters
+                      for d in distances for r in ranges if m == "sshao" or f in ("on", "off")]
+            for m, n, b, f, d, r in tqdm(combos, desc=f"validate {scene.name}", disable=args.quiet, leave=False):
+                settings = Settings(method=m, samples=n, bands=b, distances=d, range_check=r, seed=0,
+                                    **{k: v for k, v in FILTERS[f].items() if v is not None})
+                row, res = evaluate_row(scene, cam, settings, truth, device, args.repeat)
+                row.update(scene=scene.name, method=m, samples=n, bands=b, filter=f, distances=d, range_check=r)
+                rows.append(row)
+                if n == 16 and b == 3 and f == "on" and r and d == Settings().distances:
+                    grid[m] = res.rgb.numpy()
+            grids[scene.name] = (grid, truth)
+            for b in bands:  # the band-limiting error itself: gt shaded with b bands vs the reference
+                e = band_limit_row(truth, b)
+                e.update(scene=scene.name, method=f"gt{b}", samples=gt_rays, bands=b, filter="-",
+                         distances="-", range_check="-")
+                rows.append(e)
+        write_csv(out / "results.csv", rows)
+        claims = evaluate_claims(rows)
+        plots = make_plots(rows, out)
+        images = {name: write_grid(out / f"grid_{name}.png", grid, truth) for name, (grid, truth) in grids.items()}
+        report = make_report(rows, claims, plots, images, width, height, gt_rays, str(device))
+        (out / "report.md").write_text(report)
+        if args.readme:
+            update_readme(Path(args.readme), summary_markdown(rows, claims, width, height, gt_rays, out))
+        print(f"wrote {out / 'results.csv'} ({len(rows)} rows), {out / 'report.md'}, {len(plots)} plots, "
+              f"{len(images)} image grids")
+        for c in claims:
+            print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
+        return 0
+    except BaseException:
+        for folder in made:  # created for this run: removed again while still empty
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
