@@ -72,9 +72,12 @@ CASES = [
      ["s.toml", "67092480 triangles (as declared)", "GiB", "available"]),
     ("mem-planes", lambda t: _toml(t, ('[[mesh]]\nshape = "plane"\nsubdivisions = 2048\n' * 6)) + [AS_4G],
      ["s.toml", "50331648 triangles", "GiB"]),
-    ("mem-ply-header", lambda t: _big_declared_ply(t) + [AS_4G], ["huge.ply", "200000000 triangles", "GiB"]),
-    ("mem-toml-ply", lambda t: (_big_declared_ply(t), _toml(t, '[[mesh]]\nfile = "huge.ply"\n' + '[[mesh]]\nshape = "box"'))[1]
-     + [AS_4G], ["s.toml", "200000012 triangles", "GiB"]),
+    ("mem-sparse-obj", lambda t: (_write(t, "big.obj", b""), os.truncate(t / "big.obj", 100 << 30),  # sparse
+                                  ["big.obj", AS_4G])[2],
+     ["big.obj", "3579139413 triangles (as declared)", "GiB"]),
+    ("ply-header-lies", _big_declared_ply, ["huge.ply", "truncated", "200000000 faces"]),  # not a memory error
+    ("toml-ply-header-lies", lambda t: (_big_declared_ply(t), _toml(t, '[[mesh]]\nfile = "huge.ply"'))[1],
+     ["s.toml", "mesh[0].file", "huge.ply", "truncated"]),
     # 3. absurd physical quantities: the range is in the message
     ("light-color-1e300", lambda t: _toml(t, BOX + LIGHT + "color = [1e300, 1e300, 1e300]"),
      ["'light[0].color'", "[0, 1e+06]"]),

@@ -181,7 +181,8 @@ def estimate_peak_bytes(declared, pixels: int, frames: int = 1) -> int:
 def _build_bytes(m) -> int:
     if m.kind == "file":  # a transform adds the shapes' difference: float64 copies of the arrays
         moved = m.triangles * (MOVED_SHAPE_BYTES_PER_TRIANGLE - SHAPE_BYTES_PER_TRIANGLE) if m.moved else 0
-        return m.triangles * FILE_BYTES_PER_TRIANGLE + m.vertices * FILE_BYTES_PER_VERTEX + moved
+        per_element = m.triangles * FILE_BYTES_PER_TRIANGLE + m.vertices * FILE_BYTES_PER_VERTEX + moved
+        return max(per_element, m.file_bytes)  # the loaders hold the whole file
     return m.triangles * (MOVED_SHAPE_BYTES_PER_TRIANGLE if m.moved else SHAPE_BYTES_PER_TRIANGLE)
 
 

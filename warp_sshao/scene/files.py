@@ -334,6 +334,7 @@ class DeclaredMesh:
     vertices: int
     moved: bool = False
     suffix: str = ""
+    file_bytes: int = 0
 
 
 def declared_meshes(spec) -> list[DeclaredMesh] | None:
@@ -355,7 +356,8 @@ def declared_meshes(spec) -> list[DeclaredMesh] | None:
             return None
     if p.suffix.lower() != ".toml":
         d = meshio.declared_size(p) if p.suffix.lower() in meshio.SUPPORTED_EXTENSIONS else None
-        return None if d is None else [DeclaredMesh("file", d.triangles, d.vertices, False, p.suffix.lower())]
+        return None if d is None else [DeclaredMesh("file", d.triangles, d.vertices, False, p.suffix.lower(),
+                                                    d.file_bytes)]
     r, doc = _read_toml(p)
     meshes = doc.get("mesh", [])
     if not isinstance(meshes, list):
@@ -372,7 +374,7 @@ def declared_meshes(spec) -> list[DeclaredMesh] | None:
                 continue
             d = meshio.declared_size(f)
             if d is not None:
-                out.append(DeclaredMesh("file", d.triangles, d.vertices, moved, f.suffix.lower()))
+                out.append(DeclaredMesh("file", d.triangles, d.vertices, moved, f.suffix.lower(), d.file_bytes))
         elif m.get("shape") in SHAPE_PARAMS:
             t, v = shape_size(m["shape"], m)
             out.append(DeclaredMesh("shape", t, v, moved))

@@ -389,6 +389,7 @@ def from_arrays(vertices, faces, corner_normals=None, source: str = "mesh", crea
 # --------------------------------------------------------------------------------------------
 _HEADER_LIMIT = 1 << 16  # bytes of a PLY/OFF header or a GLB JSON chunk looked at
 _SCAN_BLOCK = 1 << 24
+_COUNT_LIMIT = 2 << 30  # text files counted record by record up to this size
 _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
               "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
 
@@ -401,6 +402,7 @@ class DeclaredSize:
     vertices: int
     faces: int | None = None
     min_bytes: int | None = None
+    file_bytes: int = 0
 
 
 def declared_size(path) -> DeclaredSize | None:
@@ -409,22 +411,18 @@ def declared_size(path) -> DeclaredSize | None:
     gives no usable count (a corrupt header: the loader then reports it)."""
     p = Path(path)
     ext = p.suffix.lower()
+    readers = {".ply": _ply_size, ".off": _off_size, ".stl": _stl_size, ".obj": _obj_size,
+               ".glb": _gltf_size, ".gltf": _gltf_size, **{e: _usd_size for e in USD_EXTENSIONS}}
     try:
-        if ext == ".ply":
-            return _ply_size(p)
-        if ext == ".off":
-            return _off_size(p)
-        if ext == ".stl":
-            return _stl_size(p)
-        if ext == ".obj":
-            return _obj_size(p)
-        if ext in (".glb", ".gltf"):
-            return _gltf_size(p, ext)
-        if ext in USD_EXTENSIONS:
-            return _usd_size(p)
+        size = p.stat().st_size
+        d = readers[ext](p) if ext in readers else None
     except (OSError, ValueError, KeyError, TypeError, IndexError, UnicodeDecodeError, RecursionError):
         return None
-    return None
+    if d is None:
+        return None
+    # A header cannot declare more than the file holds (a lying or truncated header is the loader's to
+    # report): at least 3 bytes per triangle and 6 per vertex in any of these formats.
+    return DeclaredSize(min(d.triangles, size // 3), min(d.vertices, size // 6), d.faces, d.min_bytes, size)
 
 
 def _ply_size(p: Path) -> DeclaredSize | None:
@@ -479,11 +477,16 @@ def _stl_size(p: Path) -> DeclaredSize:
         n = int.from_bytes(head[80:84], "little")
         if 84 + 50 * n == size:
             return DeclaredSize(n, 3 * n)
+    if size > _COUNT_LIMIT:  # ~250 bytes per ASCII facet
+        return DeclaredSize(size // 250, 3 * (size // 250))
     n = _count_records(p, (b"facet normal",))[0]
     return DeclaredSize(n, 3 * n)
 
 
 def _obj_size(p: Path) -> DeclaredSize:
+    size = p.stat().st_size
+    if size > _COUNT_LIMIT:  # not worth reading twice: ~30 bytes per face line and its vertex share
+        return DeclaredSize(size // 30, size // 60)
     nf, nv = _count_records(p, (b"\nf ", b"\nv "))
     return DeclaredSize(nf, nv)
 
@@ -503,9 +506,10 @@ def _count_records(p: Path, needles: tuple[bytes, ...]) -> list[int]:
     return counts
 
 
-def _gltf_size(p: Path, ext: str) -> DeclaredSize | None:
+def _gltf_size(p: Path) -> DeclaredSize | None:
     import json
 
+    ext = p.suffix.lower()
     with open(p, "rb") as fh:
         if ext == ".glb":
             head = fh.read(20)
