@@ -121,13 +121,19 @@ class Animation:
         if self.kind == "rotate" and np.linalg.norm(self.axis) < 1e-12:
             raise InputError("animation axis must be a non-zero vector")
 
-    def reach(self, vertices: np.ndarray, t_end: float) -> float:
-        """A bound on |coordinate| of `vertices` moved by this animation at any time in [0, t_end]."""
+    def reach(self, vertices: np.ndarray, t_end: float, steps: int = 64) -> float:
+        """A bound on |coordinate| of `vertices` moved by this animation at any time in [0, t_end]: the
+        moved mesh lies in its moved bounding box, whose largest coordinate is at a corner; a
+        translation is largest at an end, a rotation is sampled and the arc between samples added."""
         v = np.asarray(vertices, np.float64)
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        times = [0.0, t_end] if self.kind == "translate" else np.linspace(0.0, t_end, steps + 1)
+        reach = max(float(np.abs(corners @ self.matrix(t)[:3, :3].T + self.matrix(t)[:3, 3]).max()) for t in times)
         if self.kind == "rotate":
-            p = np.asarray(self.pivot)
-            return float(np.abs(p).max() + np.sqrt(((v - p) ** 2).sum(axis=1)).max())
-        return float(np.abs(v).max() + np.abs(np.asarray(self.velocity)).max() * abs(t_end))
+            r = float(np.sqrt(((corners - np.asarray(self.pivot)) ** 2).sum(axis=1)).max())
+            reach += r * math.radians(abs(self.degrees_per_second * t_end) / steps)
+        return reach
 
     def matrix(self, t: float) -> np.ndarray:
         """4x4 (column-vector) world transform at time t seconds."""
