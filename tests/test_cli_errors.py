@@ -82,7 +82,7 @@ def _huge_render(pixels: int, args):
     """Args of a render whose memory estimate (about `pixels` render pixels) exceeds this machine."""
     from warp_sshao.cli import options as cli
 
-    avail = cli._available_memory()
+    avail = cli.available_memory()
     if avail is not None and pixels * cli.BYTES_PER_PIXEL < 0.8 * avail:
         pytest.skip(f"this machine has {avail / 2**30:.0f} GiB available: the render would fit")
     return args
@@ -143,11 +143,11 @@ CASES = [
     ("scene-bad-render-value", lambda t: [_write(t, "s.toml", _scene('[render]\nbands = 9\n[[mesh]]\nshape = "box"'))],
      ["s.toml", "bands", "[1, 4]"]),
     ("scene-transform-overflow", lambda t: [_write(t, "s.toml", _scene('[[mesh]]\nshape = "box"\ntranslate = [1e39, 0, 0]'))],
-     ["scene file 's.toml'", "'mesh[0]'", "translate", "beyond the supported"]),
+     ["scene file 's.toml'", "'mesh[0].translate'", "[-1e+08, 1e+08]", "1e+39"]),
     ("scene-scale-huge", lambda t: [_write(t, "s.toml", _scene('[[mesh]]\nshape = "box"\nscale = 1e30'))],
      ["scene file 's.toml'", "'mesh[0]'", "5e+29"]),  # used to segfault
     ("scene-scale-tiny", lambda t: [_write(t, "s.toml", _scene('[[mesh]]\nshape = "box"\nscale = 1e-30'))],
-     ["scene file 's.toml'", "too small to frame"]),  # used to say "transform [[0.0, ...]] is singular"
+     ["scene file 's.toml'", "'mesh[0]'", "spans 1.73e-30", "at least 1e-09"]),  # used to say "transform [[0.0, ...]] is singular"
     # --- camera files -------------------------------------------------------------------------------
     ("camera-missing-file", lambda t: ["figure1", "--camera", "nocam.json"], ["camera file 'nocam.json'", "does not exist"]),
     ("camera-missing-key", lambda t: _camera_args(t, fov_y_deg=_DROP), ["cam.json", "missing camera key 'fov_y_deg'"]),

@@ -23,7 +23,7 @@ def add_arguments(p) -> None:
     p.add_argument("--readme", metavar="README.md",
                    help="replace the section between <!-- bench:begin --> and <!-- bench:end --> with the table")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
-    p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=None, help=options.THREADS_HELP)
     p.add_argument("--quiet", action="store_true", help="no status lines or compilation note (the table is still printed)")
 
 
@@ -51,6 +51,11 @@ def run(args) -> int:
     if args.json:
         from ..io import check_output_path
         check_output_path(args.json, (".json",))
+    if args.readme:
+        from ..study.validate import check_readme
+        check_readme(args.readme, "<!-- bench:begin -->", "<!-- bench:end -->")
+    options.check_threads(args.threads)
+    options.check_scene_memory(args.scene, (args.width, args.height))
     device = options.init_warp(args.device, args.threads, quiet=args.quiet)
     sync = lambda: wp.synchronize_device(device)  # noqa: E731
     status = options.Status("bench", 1 if args.stage == "raster" else 7, args.quiet)

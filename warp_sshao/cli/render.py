@@ -1,15 +1,16 @@
 """``warp-sshao render`` and ``warp-sshao scenes``."""
 from __future__ import annotations
 
-from . import options
-
-import math
+import contextlib
 import sys
 import time
 from pathlib import Path
 
 from ..errors import InputError
 from ..settings import DEFAULT_HISTORY, MAX_HISTORY
+from . import options
+
+MIN_FPS, MAX_FPS = 0.01, 100.0  # GIF frame delays of 100 s .. 1/100 s
 
 
 def add_arguments(p) -> None:
@@ -28,7 +29,9 @@ def add_arguments(p) -> None:
     p.add_argument("--orbit", type=int, metavar="FRAMES",
                    help="render FRAMES frames (2..3600) of the camera orbiting the scene's target, with animated "
                         "meshes moving, to a .gif or one file per frame (--out DIR/%%03d.exr)")
-    p.add_argument("--fps", type=float, default=24.0, help="frame rate of --orbit and of mesh animations (default 24)")
+    p.add_argument("--fps", type=float, default=24.0,
+                   help=f"frame rate of --orbit's GIF and time step of mesh animations, {MIN_FPS:g}..{MAX_FPS:g} "
+                        f"(GIF frame delays are whole hundredths of a second) (default 24)")
     p.add_argument("--temporal", action="store_true",
                    help="with --orbit: blend each frame's filtered occlusion with the reprojected history of the "
                         "last frames (the pattern changes every frame; screen-space methods)")
@@ -49,32 +52,44 @@ def default_output(scene_name: str, method: str, orbit: bool = False, compare: b
     return Path("out") / (f"{stem}_{method}_orbit.gif" if orbit else f"{stem}_{method}.png")
 
 
-def _output_path(args, scene_name: str, method: str) -> Path:
+def _output_path(args, scene_name: str | None = None, method: str | None = None) -> Path:
+    """The validated output path: --out, else the default named after the scene and method. Its
+    folder may be missing only when it is out/, which the render creates once every input has been
+    accepted."""
     from ..io import check_output_path
-
     from ..viz.animate import frame_path, is_frame_pattern
 
     out = Path(args.out) if args.out else default_output(scene_name, method, bool(args.orbit), bool(args.compare))
     if is_frame_pattern(out):
         if not args.orbit:
-            raise InputError(f"--out '{out}': a per-frame pattern ('%') needs --orbit")
+            raise InputError(f"--out '{options.one_line(out)}': a per-frame pattern ('%') needs --orbit")
         try:
             first, second = frame_path(out, 0), frame_path(out, 1)
         except (TypeError, ValueError):
             first = second = None
         if first is None or first == second or "%" in str(out.parent):
-            raise InputError(f"--out '{out}': expected one integer field in the file name, such as DIR/%03d.exr")
-        check_output_path(first, (".exr", ".png"))
+            raise InputError(f"--out '{options.one_line(out)}': expected one integer field in the file name, "
+                             f"such as DIR/%03d.exr")
+        check_output_path(first, (".exr", ".png"), create_folder=out.parent == Path("out"))
         return out
     if args.orbit and out.suffix.lower() in (".exr", ".png"):
-        raise InputError(f"--out '{out}': with --orbit, expected a .gif or one file per frame from a pattern "
-                         f"such as DIR/%03d{out.suffix.lower()}")
+        raise InputError(f"--out '{options.one_line(out)}': with --orbit, expected a .gif or one file per frame "
+                         f"from a pattern such as DIR/%03d{out.suffix.lower()}")
     formats = (".gif",) if args.orbit else (".png",) if args.compare else (".exr", ".png")
-    if out.suffix.lower() not in formats:
-        check_output_path(out, formats)  # raises with the format message
-    if out.parent == Path("out") and not out.parent.exists():
-        out.parent.mkdir()  # the default output folder; any other folder must exist
-    return check_output_path(out, formats)
+    return check_output_path(out, formats, create_folder=out.parent == Path("out"))
+
+
+def _check_animation_reach(scene, frames: int, fps: float) -> None:
+    """Every animated mesh stays within the supported coordinates over the whole orbit."""
+    from ..scene.meshio import MAX_COORD
+
+    t_end = (frames - 1) / fps
+    for m in scene.meshes:
+        if m.animation is not None and m.n_triangles:
+            reach = m.animation.reach(m.vertices, t_end)
+            if not reach <= MAX_COORD:
+                raise InputError(f"mesh '{m.name}': its animation moves vertices to {reach:.3g} by t = {t_end:g} s "
+                                 f"(--orbit {frames} at --fps {fps:g}), beyond the supported +-{MAX_COORD:g}")
 
 
 def _compare_methods(text: str) -> list[str]:
@@ -90,7 +105,7 @@ def _compare_methods(text: str) -> list[str]:
 
 def _summary(out: Path, what: str, timings: dict, elapsed: float) -> str:
     stages = " ".join(f"{k} {v * 1e3:.1f} ms" for k, v in timings.items() if k != "upload")
-    return f"wrote {out} ({what}) in {elapsed:.2f} s | {stages}"
+    return f"wrote {options.one_line(out)} ({what}) in {elapsed:.2f} s | {stages}"
 
 
 def write_result(result, out: Path, lighting=None, exposure: float = 0.0) -> None:
@@ -105,29 +120,46 @@ def write_result(result, out: Path, lighting=None, exposure: float = 0.0) -> Non
 
 def run(args) -> int:
 
+    # Everything is validated before anything is created: arguments, the output path (with a probe
+    # file), the device and threads, the scene with its memory estimate.
     if args.orbit is not None and not 2 <= args.orbit <= 3600:
         raise InputError(f"--orbit: expected 2..3600 frames, got {args.orbit}")
-    if not (args.fps > 0 and math.isfinite(args.fps)):
-        raise InputError(f"--fps: expected a positive frame rate, got {args.fps}")
+    if not MIN_FPS <= args.fps <= MAX_FPS:
+        raise InputError(f"--fps: expected a frame rate in [{MIN_FPS:g}, {MAX_FPS:g}] (GIF frame delays are "
+                         f"whole hundredths of a second, up to 655 s), got {args.fps:g}")
     if not -20.0 <= args.exposure <= 20.0:
         raise InputError(f"--exposure: expected stops in [-20, 20], got {args.exposure}")
     if args.history is not None and not args.temporal:
         raise InputError("--history: needs --temporal")
     if args.temporal and not args.orbit:
         raise InputError("--temporal: needs --orbit FRAMES (the history is carried from frame to frame)")
-    methods = _compare_methods(args.compare) if args.compare else None
-    scene, camera, settings = options.load_inputs(args)
+    if args.history is not None and not 1 <= args.history <= MAX_HISTORY:
+        raise InputError(f"--history: expected 1..{MAX_HISTORY} frames, got {args.history}")
+    methods = _compare_methods(args.compare) if args.compare is not None else None
+    out = _output_path(args) if args.out else None  # the default's name needs the scene
+    options.check_threads(args.threads)
+    gif = args.orbit and not (args.out and "%" in Path(args.out).name)
+    scene, camera, settings = options.load_inputs(args, frames=args.orbit if gif else 1)  # GIF frames stay in memory
     if args.temporal and settings.method in ("gbuffer", "gt", "reference"):
         raise InputError(f"--temporal: applies to the screen-space methods, not --method {settings.method}")
     history = (DEFAULT_HISTORY if args.history is None else args.history) if args.temporal else None
-    if history is not None and not 1 <= history <= MAX_HISTORY:
-        raise InputError(f"--history: expected 1..{MAX_HISTORY} frames, got {history}")
-    if args.orbit and Path(args.out).suffix.lower() == ".gif":  # every frame stays in memory until the GIF is written
-        px = camera.width * camera.height
-        options.check_memory(px, scene.n_triangles, f"{camera.width}x{camera.height} x {args.orbit} frames",
-                         extra_bytes=px * args.orbit * options.BYTES_PER_GIF_PIXEL)
-    out = _output_path(args, scene.name, settings.method)
+    out = out or _output_path(args, scene.name, settings.method)
+    if args.orbit:
+        _check_animation_reach(scene, args.orbit, args.fps)
     device = options.init_warp(args.device, args.threads, quiet=args.quiet)
+    made_folder = not out.parent.exists()
+    if made_folder:
+        out.parent.mkdir()
+    try:
+        return _render(args, scene, camera, settings, device, methods, out, history)
+    except BaseException:
+        if made_folder:
+            with contextlib.suppress(OSError):
+                out.parent.rmdir()  # only if still empty
+        raise
+
+
+def _render(args, scene, camera, settings, device, methods, out: Path, history: int | None) -> int:
     t0 = time.perf_counter()
     if methods:
         from ..viz.compare import render_comparison

@@ -4,6 +4,7 @@ from __future__ import annotations
 from ..study.validate import README_BEGIN, README_END
 from . import options
 
+import contextlib
 import sys
 from pathlib import Path
 
@@ -26,7 +27,7 @@ def add_arguments(p) -> None:
                    help=f"replace the section between {README_BEGIN} and {README_END} in this file with the summary")
     p.add_argument("--camera", metavar="FILE.json", help="camera JSON used for every scene")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
-    p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=None, help=options.THREADS_HELP)
     p.add_argument("--strict", action="store_true", help="exit with status 3 when a claim does not hold")
     p.add_argument("--quiet", action="store_true", help="no progress bars or compilation note")
     p.add_argument("--temporal", action="store_true",
@@ -50,7 +51,8 @@ def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
 
 
 def run(args) -> int:
-    from ..study.validate import (FILTERS, band_limit_row, evaluate_claims, evaluate_row, make_plots, make_report,
+    from ..io import check_output_folder
+    from ..study.validate import (FILTERS, band_limit_row, check_readme, evaluate_claims, evaluate_row, make_plots, make_report,
                                   summary_markdown, trace_truth, update_readme, write_csv, write_grid)
     from tqdm import tqdm
 
@@ -76,54 +78,66 @@ def run(args) -> int:
         options.check_side(key, v)
     gt_rays = args.gt_rays or (1024 if args.full else 256)
     Settings(gt_rays=gt_rays)  # validates
-    scenes = [load_scene(s) for s in args.scenes]
-    camera_override = load_camera(args.camera) if args.camera else None
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out '{out}' exists and is not a directory")
+    check_output_folder(out, "--out")
+    if args.readme:
+        check_readme(args.readme)
+    options.check_threads(args.threads)
+    camera_override = load_camera(args.camera) if args.camera else None
+    scenes = []
+    for s in args.scenes:
+        options.check_scene_memory(s, (width, height))
+        scenes.append(load_scene(s))
+    device = options.init_warp(args.device, args.threads, quiet=args.quiet)
+    made = [f for f in (out, *out.parents) if not f.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
-    device = options.init_warp(args.device, args.threads, quiet=args.quiet)
 
-    filters = list(FILTERS)
-    distances = ["sphere", "volume"] if args.full else [Settings().distances]
-    ranges = [True, False] if args.full else [True]
-    rows, grids = [], {}
-    for scene in scenes:
-        cam = (camera_override or scene.camera).with_size(width, height)
-        truth = trace_truth(scene, cam, gt_rays, device, progress=not args.quiet)
-        grid = {"reference": truth["ref_rgb"], "gt (3 bands)": truth["gt_rgb"][3]}
-        # blur == on and lowpass == off for the methods without SH vectors: those rows would repeat
-        combos = [(m, n, b, f, d, r) for m in methods for n in samples for b in bands for f in filters
-                  for d in distances for r in ranges if m == "sshao" or f in ("on", "off")]
-        for m, n, b, f, d, r in tqdm(combos, desc=f"validate {scene.name}", disable=args.quiet, leave=False):
-            settings = Settings(method=m, samples=n, bands=b, distances=d, range_check=r, seed=0,
-                                **{k: v for k, v in FILTERS[f].items() if v is not None})
-            row, res = evaluate_row(scene, cam, settings, truth, device, args.repeat)
-            row.update(scene=scene.name, method=m, samples=n, bands=b, filter=f, distances=d, range_check=r)
-            rows.append(row)
-            if n == 16 and b == 3 and f == "on" and r and d == Settings().distances:
-                grid[m] = res.rgb.numpy()
-        grids[scene.name] = (grid, truth)
-        for b in bands:  # the band-limiting error itself: gt shaded with b bands vs the reference
-            e = band_limit_row(truth, b)
-            e.update(scene=scene.name, method=f"gt{b}", samples=gt_rays, bands=b, filter="-",
-                     distances="-", range_check="-")
-            rows.append(e)
-    write_csv(out / "results.csv", rows)
-    claims = evaluate_claims(rows)
-    plots = make_plots(rows, out)
-    images = {name: write_grid(out / f"grid_{name}.png", grid, truth) for name, (grid, truth) in grids.items()}
-    report = make_report(rows, claims, plots, images, width, height, gt_rays, str(device))
-    (out / "report.md").write_text(report)
-    if args.readme:
-        update_readme(Path(args.readme), summary_markdown(rows, claims, width, height, gt_rays, out))
-    print(f"wrote {out / 'results.csv'} ({len(rows)} rows), {out / 'report.md'}, {len(plots)} plots, "
-          f"{len(images)} image grids")
-    for c in claims:
-        print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
+    try:
+        filters = list(FILTERS)
+        distances = ["sphere", "volume"] if args.full else [Settings().distances]
+        ranges = [True, False] if args.full else [True]
+        rows, grids = [], {}
+        for scene in scenes:
+            cam = (camera_override or scene.camera).with_size(width, height)
+            truth = trace_truth(scene, cam, gt_rays, device, progress=not args.quiet)
+            grid = {"reference": truth["ref_rgb"], "gt (3 bands)": truth["gt_rgb"][3]}
+            # blur == on and lowpass == off for the methods without SH vectors: those rows would repeat
+            combos = [(m, n, b, f, d, r) for m in methods for n in samples for b in bands for f in filters
+                      for d in distances for r in ranges if m == "sshao" or f in ("on", "off")]
+            for m, n, b, f, d, r in tqdm(combos, desc=f"validate {scene.name}", disable=args.quiet, leave=False):
+                settings = Settings(method=m, samples=n, bands=b, distances=d, range_check=r, seed=0,
+                                    **{k: v for k, v in FILTERS[f].items() if v is not None})
+                row, res = evaluate_row(scene, cam, settings, truth, device, args.repeat)
+                row.update(scene=scene.name, method=m, samples=n, bands=b, filter=f, distances=d, range_check=r)
+                rows.append(row)
+                if n == 16 and b == 3 and f == "on" and r and d == Settings().distances:
+                    grid[m] = res.rgb.numpy()
+            grids[scene.name] = (grid, truth)
+            for b in bands:  # the band-limiting error itself: gt shaded with b bands vs the reference
+                e = band_limit_row(truth, b)
+                e.update(scene=scene.name, method=f"gt{b}", samples=gt_rays, bands=b, filter="-",
+                         distances="-", range_check="-")
+                rows.append(e)
+        write_csv(out / "results.csv", rows)
+        claims = evaluate_claims(rows)
+        plots = make_plots(rows, out)
+        images = {name: write_grid(out / f"grid_{name}.png", grid, truth) for name, (grid, truth) in grids.items()}
+        report = make_report(rows, claims, plots, images, width, height, gt_rays, str(device))
+        (out / "report.md").write_text(report)
+        if args.readme:
+            update_readme(Path(args.readme), summary_markdown(rows, claims, width, height, gt_rays, out))
+        print(f"wrote {out / 'results.csv'} ({len(rows)} rows), {out / 'report.md'}, {len(plots)} plots, "
+              f"{len(images)} image grids")
+        for c in claims:
+            print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
+    except BaseException:
+        for folder in made:  # created for this run: removed again while still empty
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
     failed = [c for c in claims if not c["holds"]]
     if failed and args.strict:
         print(f"warp-sshao: {len(failed)} of {len(claims)} claims do not hold (--strict)", file=sys.stderr)
@@ -156,7 +170,7 @@ def _run_temporal(args, samples: int) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
-    device = options.init_warp(args.device, args.threads)
+    device = options.init_warp(args.device, args.threads, quiet=args.quiet)
     for scene in scenes:
         cam = (camera_override or scene.camera).with_size(width, height)
         rows, info = run_study(scene, cam, samples, args.frames, 24.0, gt_rays, device, not args.quiet, DEFAULT_HISTORY)

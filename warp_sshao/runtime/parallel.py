@@ -13,6 +13,8 @@ from typing import Callable
 
 import warp as wp
 
+from ..settings import threads_from_env
+
 _CPU_FLAGS = getattr(wp.config, "cpu_compiler_flags", None) or "-march=native"  # Warp's own default
 
 # Module options of the kernels with sample loops, which run across pixel lanes (CPU_LANES): 16 lanes
@@ -47,12 +49,12 @@ def quiet_warp() -> None:
 
 
 def cpu_threads() -> int:
-    """Worker count: WARP_SSHAO_THREADS if set, else the cores this process may use."""
+    """Worker count: set_threads, else WARP_SSHAO_THREADS if set, else the cores this process may use."""
     if _THREADS is not None:
         return _THREADS
-    env = os.environ.get("WARP_SSHAO_THREADS")
-    if env:
-        return max(1, int(env))
+    env = threads_from_env()
+    if env is not None:
+        return env
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - non-Linux
