@@ -1,8 +1,11 @@
 """Noise removal after interleaved sampling (paper step 3).
 
-``deinterleave``: a geometry-aware 4x4 blur, run as a 4-tap horizontal then a 4-tap vertical pass.
-Four consecutive columns hold the four ``col % 4`` classes and four rows the ``row % 4`` classes, so
-the two passes together merge all 16 pattern sets (16N directions) per pixel at 8 taps instead of 16.
+``deinterleave``: a geometry-aware 4x4 blur, run as a horizontal then a vertical pass over taps
+-2..+2, the end taps (the same ``col % 4`` class) at half weight. Every window holds each ``col % 4``
+(``row % 4``) class at weight 1, so the two passes together merge all 16 pattern sets (16N directions)
+per pixel; the window is centred, so a linear gradient of the estimate passes unbiased (the 4-tap
+window -2..+1 shifts it by half a pixel per pass: sshao bitmask 1 x 8, AO PSNR against the ray-traced
+truth, 320x240, mean of five scenes 30.91 -> 31.42 dB, corner 34.00 -> 35.28; ssao-16 24.06 -> 24.13).
 Weights drop to zero across silhouettes and creases (a neighbour farther than a fraction of R from the
 centre's tangent plane, or with a different normal), so edges stay sharp.
 
@@ -60,12 +63,18 @@ def edge_weight(nc: wp.vec3, plane_c: float, x: wp.vec3, n: wp.vec3, inv_tol: fl
     return wp.where(x[2] < 0.0, w, 0.0)
 
 
+@wp.func(inline=True)
+def tap_weight(k: int) -> float:
+    """Taps -2 and +2 read the same pattern set: half each."""
+    return wp.where(wp.abs(k) == 2, 0.5, 1.0)
+
+
 @wp.func
 def blurred(src: wp.array2d(dtype=Any), gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
             inv_tol: float, horizontal: int, row: int, col: int):
-    """One pass of the separable blur at (row, col): the edge-weighted mean of taps -2..+1 along the
-    row (horizontal != 0) or the column, the 4-pixel window of one pattern-set cycle. Background
-    pixels keep their value."""
+    """One pass of the separable blur at (row, col): the edge-weighted mean of taps -2..+2 along the
+    row (horizontal != 0) or the column, the ends at half weight (one pattern-set cycle, centred).
+    Background pixels keep their value."""
     xc = gb_position[row, col]
     center = src[row, col]
     if xc[2] >= 0.0:
@@ -76,7 +85,7 @@ def blurred(src: wp.array2d(dtype=Any), gb_position: wp.array2d(dtype=wp.vec3), 
     w = src.shape[1]
     acc = center  # the centre's own weight is 1
     wsum = float(1.0)
-    for k in range(wp.static(-2), wp.static(2)):
+    for k in range(wp.static(-2), wp.static(3)):
         if k != 0:
             j = row
             i = col + k
@@ -84,7 +93,7 @@ def blurred(src: wp.array2d(dtype=Any), gb_position: wp.array2d(dtype=wp.vec3), 
                 j = row + k
                 i = col
             if j >= 0 and j < h and i >= 0 and i < w:
-                wt = edge_weight(nc, plane_c, gb_position[j, i], gb_normal[j, i], inv_tol)
+                wt = edge_weight(nc, plane_c, gb_position[j, i], gb_normal[j, i], inv_tol) * tap_weight(k)
                 acc += src[j, i] * wt
                 wsum += wt
     return acc * (1.0 / wsum)
@@ -186,7 +195,7 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str) -> wp.Kernel:
             j += 1
         dr = wp.where(horizontal != 0, 0, 1)
         dc = 1 - dr
-        for k in range(wp.static(-2), wp.static(2)):
+        for k in range(wp.static(-2), wp.static(3)):
             # k is a constant of the unrolled loop: a wp.static(k != 0) would make every process
             # generate this module's code to hash it (~170 ms; tests/test_module_hash.py)
             if k != 0:
@@ -200,7 +209,7 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str) -> wp.Kernel:
                     x = wp.vec3(gb_position[tr, tc, 0], gb_position[tr, tc, 1], gb_position[tr, tc, 2])
                     n = wp.vec3(gb_normal[tr, tc, 0], gb_normal[tr, tc, 1], gb_normal[tr, tc, 2])
                     wt = wp.where(inside, edge_weight(wp.vec3(ctr[3, j], ctr[4, j], ctr[5, j]), ctr[6, j], x, n,
-                                                      inv_tol), 0.0)
+                                                      inv_tol), 0.0) * tap_weight(k)
                     for ch in range(wp.static(channels)):
                         acc[ch, j] += src[tr, tc, ch] * wt
                     wsum[j] += wt
