@@ -28,8 +28,13 @@ blends the horizon of points in the outer part of R to the tangent plane, XeGTAO
 Visibility per slice, inside the normal's half circle [g - pi/2, g + pi/2] (g the angle of the normal
 projected into the slice):
   horizon: per side, the sample direction closest to v; everything beyond it is occluded (GTAO).
-  bitmask: 32 sectors of pi/32 spanning the half circle; a sample occludes the sectors whose centres
-    lie between its front angle and the angle of the point pushed back in depth by the thickness.
+  bitmask: 32 sectors of pi/32 spanning the half circle; a sample stands for the segment from its
+    point to that point pushed back in depth by the thickness, and occludes the sectors whose centres
+    lie between the angles of the segment's part inside the ball of radius R about x (the hard cut of
+    a solid: a segment whose front lies beyond R can still reach into the ball. Against dropping the
+    whole sample when its front is beyond R, 1 x 8, AO PSNR: spheres 24.90 -> 25.75, thin 28.07 ->
+    27.43, terrain 36.17 -> 36.52, five-scene mean 31.42 -> 31.45 dB; held out: figure1 24.02 ->
+    24.94, bunny 30.01 -> 30.85 dB).
 
 Estimators. Occluded arcs [lo, hi] enter through the antiderivatives J_ab(th) = int_0^th c^a s^b |s|
 (c = cos, s = sin), a + b <= D, exact (a Fourier series of degree D + 1, ``j_table``): per slice the
@@ -364,12 +369,19 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                         fa = xn * qs - u
                         fb = t * u
                         rho2 = fa * fa + fb * fb
-                        ok = ok and rho2 < st[17, j] * qs * qs
                         if wp.static(bitmask):
-                            # the back point: pushed back in depth by the thickness
+                            # the occluder is the segment from the point to the point pushed back in depth
+                            # by the thickness, lambda q in [u, ub]; only its part inside the ball of
+                            # radius R about x occludes (the hard cut), lambda in xn (1 -+ sqrt(disc)) / (1 + t^2)
                             ub = u + h.thickness * ig
-                            th_f = fast_atan2(fb, fa)
-                            th_b = fast_atan2(t * ub, xn * qs - ub)
+                            w2 = 1.0 / (1.0 + t * t)
+                            disc = st[17, j] * (1.0 + t * t) - t * t * xn * xn
+                            sq = wp.sqrt(wp.max(disc, 0.0))
+                            lf = wp.max(u, qs * (xn - sq) * w2)
+                            lb = wp.min(ub, qs * (xn + sq) * w2)
+                            ok = ok and disc > 0.0 and lf < lb
+                            th_f = fast_atan2(t * lf, xn * qs - lf)
+                            th_b = fast_atan2(t * lb, xn * qs - lb)
                             base = sv[9, j]
                             u0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
                             u1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
@@ -382,6 +394,7 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                             set_ = ok and last >= first and last >= 0 and first <= 31
                             masks[j] = masks[j] | wp.where(set_, bits, wp.uint32(0))
                         else:
+                            ok = ok and rho2 < st[17, j] * qs * qs
                             rho_q = wp.sqrt(wp.max(rho2, 1.0e-30))
                             hc = fa / rho_q
                             lim = wp.where(side == 0, sv[13, j], sv[14, j])
