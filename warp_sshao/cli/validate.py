@@ -1,7 +1,7 @@
 """``warp-sshao validate``: arguments and the run; the study itself is ``study.validate``."""
 from __future__ import annotations
 
-from ..study.validate import README_BEGIN, README_END
+from ..study.validate import ESTIMATORS, README_BEGIN, README_END
 from . import options
 
 from pathlib import Path
@@ -17,7 +17,13 @@ def add_arguments(p) -> None:
     p.add_argument("--height", type=int, help="image height (default 120, --full 240)")
     p.add_argument("--samples", default="4,8,16,32", help="comma-separated sample counts (default 4,8,16,32)")
     p.add_argument("--bands", default="1,2,3,4", help="comma-separated band counts (default 1,2,3,4)")
-    p.add_argument("--methods", default="ssao,ssdo,sshao", help="comma-separated methods (default ssao,ssdo,sshao)")
+    p.add_argument("--methods", default=",".join(ESTIMATORS),
+                   help="comma-separated methods: ssao, ssdo, sshao (the paper's point estimator), sshao_horizon, "
+                        "sshao_bitmask, gtao, vbao (default: all)")
+    p.add_argument("--fetches", default="8,16,32,64",
+                   help="depth fetches per pixel of the slice walks (sshao_horizon, sshao_bitmask, gtao, vbao), "
+                        "comma-separated: 2 x slices x steps, steps up to 8 first (default 8,16,32,64: 1x4, 1x8, "
+                        "2x8, 4x8)")
     p.add_argument("--gt-rays", type=int, dest="gt_rays", help="rays per pixel of the truth (default 256, --full 1024)")
     p.add_argument("--repeat", type=int, default=3, help="timed repetitions per row, median reported (default 3)")
     p.add_argument("--readme", metavar="README.md",
@@ -41,8 +47,10 @@ def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
 
 
 def run(args) -> int:
-    from ..study.validate import (FILTERS, band_limit_row, evaluate_claims, evaluate_row, make_plots, make_report,
-                                  summary_markdown, trace_truth, update_readme, write_csv, write_grid)
+    from ..study.validate import (FILTERS, SLICE_WALKS, band_limit_row, check_fetches, evaluate_claims, evaluate_row,
+                                  make_pareto_plots, make_plots, make_report, slice_split, summary_markdown,
+                                  trace_truth, update_readme, write_csv, write_grid)
+    from ..runtime.parallel import tile_count
     from tqdm import tqdm
 
     from ..scene.camera import load_camera
@@ -53,9 +61,11 @@ def run(args) -> int:
     samples = _int_list(args.samples, "samples", 1, 4096)
     bands = _int_list(args.bands, "bands", 1, 4)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    bad = [m for m in methods if m not in ("ssao", "ssdo", "sshao")]
+    bad = [m for m in methods if m not in ESTIMATORS]
     if not methods or bad:
-        raise InputError(f"--methods: expected a comma-separated list of ssao, ssdo, sshao, got {args.methods!r}")
+        raise InputError(f"--methods: expected a comma-separated list of {', '.join(ESTIMATORS)}, got {args.methods!r}")
+    fetches = _int_list(args.fetches, "fetches", 2, 1024)
+    check_fetches(fetches)
     if not 1 <= args.repeat <= 100:
         raise InputError(f"--repeat: expected 1..100, got {args.repeat}")
     width = args.width or (320 if args.full else 160)
@@ -85,13 +95,19 @@ def run(args) -> int:
         truth = trace_truth(scene, cam, gt_rays, device, progress=not args.quiet)
         grid = {"reference": truth["ref_rgb"], "gt (3 bands)": truth["gt_rgb"][3]}
         # blur == on and lowpass == off for the methods without SH vectors: those rows would repeat
-        combos = [(m, n, b, f, d, r) for m in methods for n in samples for b in bands for f in filters
-                  for d in distances for r in ranges if m == "sshao" or f in ("on", "off")]
+        # (n: samples of a point method, depth fetches of a slice walk)
+        combos = [(m, n, b, f, d, r) for m in methods for n in (fetches if m in SLICE_WALKS else samples)
+                  for b in bands for f in filters for d in distances for r in ranges
+                  if m.startswith("sshao") or f in ("on", "off")]
         for m, n, b, f, d, r in tqdm(combos, desc=f"validate {scene.name}", disable=args.quiet, leave=False):
-            settings = Settings(method=m, samples=n, bands=b, distances=d, range_check=r, seed=0,
-                                **{k: v for k, v in FILTERS[f].items() if v is not None})
+            method, visibility = ESTIMATORS[m]
+            walk = dict(zip(("slices", "steps"), slice_split(n))) if m in SLICE_WALKS else {}
+            settings = Settings(method=method, visibility=visibility, samples=16 if walk else n, bands=b, distances=d,
+                                range_check=r, seed=0, **walk, **{k: v for k, v in FILTERS[f].items() if v is not None})
             row, res = evaluate_row(scene, cam, settings, truth, device, args.repeat)
-            row.update(scene=scene.name, method=m, samples=n, bands=b, filter=f, distances=d, range_check=r)
+            row.update(scene=scene.name, method=m, samples="-" if walk else n, bands=b, filter=f, distances=d,
+                       range_check=r, visibility=visibility, slices=walk.get("slices", "-"),
+                       steps=walk.get("steps", "-"), fetches=n)
             rows.append(row)
             if n == 16 and b == 3 and f == "on" and r and d == Settings().distances:
                 grid[m] = res.rgb.numpy()
@@ -99,11 +115,11 @@ def run(args) -> int:
         for b in bands:  # the band-limiting error itself: gt shaded with b bands vs the reference
             e = band_limit_row(truth, b)
             e.update(scene=scene.name, method=f"gt{b}", samples=gt_rays, bands=b, filter="-",
-                     distances="-", range_check="-")
+                     distances="-", range_check="-", visibility="-", slices="-", steps="-", fetches="-")
             rows.append(e)
     write_csv(out / "results.csv", rows)
     claims = evaluate_claims(rows)
-    plots = make_plots(rows, out)
+    plots = make_plots(rows, out) + make_pareto_plots(rows, out, tile_count(device))
     images = {name: write_grid(out / f"grid_{name}.png", grid, truth) for name, (grid, truth) in grids.items()}
     report = make_report(rows, claims, plots, images, width, height, gt_rays, str(device))
     (out / "report.md").write_text(report)

@@ -19,8 +19,31 @@ FILTERS = {
     "blur": dict(deinterleave=True, lowpass_sigma_deg=0.0),
     "lowpass": dict(deinterleave=False, lowpass_sigma_deg=None),
 }
+# validate's method names: the point methods, and the slice-walk estimators (issue-15 baselines);
+# "sshao" is the paper's point estimator here whatever sshao's default visibility, so that the
+# paper's claims below keep comparing the paper's estimator
+ESTIMATORS = {"ssao": ("ssao", "points"), "ssdo": ("ssdo", "points"), "sshao": ("sshao", "points"),
+              "sshao_horizon": ("sshao", "horizon"), "sshao_bitmask": ("sshao", "bitmask"),
+              "gtao": ("gtao", "horizon"), "vbao": ("vbao", "bitmask")}
+SLICE_WALKS = ("sshao_horizon", "sshao_bitmask", "gtao", "vbao")
 README_BEGIN = "<!-- validate:begin -->"
 README_END = "<!-- validate:end -->"
+
+
+def slice_split(fetches: int) -> tuple[int, int]:
+    """(slices, steps) of a slice walk that reads `fetches` depths per pixel (2 sides x slices x steps):
+    steps first up to 8, then slices (at 32 fetches 2 x 8 measured above 1 x 16: docs/horizon.md)."""
+    steps = min(fetches // 2, 8)
+    return fetches // (2 * steps), steps
+
+
+def check_fetches(values: list[int]) -> None:
+    from ..errors import InputError
+
+    for f in values:
+        if not (f % 2 == 0 and 2 <= f <= 1024 and (f <= 16 or f % 16 == 0)):
+            raise InputError(f"--fetches: expected even depth-fetch counts in [2, 16] or multiples of 16 up to "
+                             f"1024 (2 sides x slices x steps), got {f}")
 
 
 def trace_truth(scene, cam, gt_rays: int, device, progress: bool) -> dict:
@@ -80,7 +103,8 @@ def band_limit_row(truth, bands: int) -> dict:
             "sample_ms": float("nan"), "filter_ms": float("nan"), "shade_ms": float("nan"), "frame_ms": float("nan")}
 
 
-COLUMNS = ["scene", "method", "samples", "bands", "filter", "distances", "range_check", "ao_rmse", "ao_psnr",
+COLUMNS = ["scene", "method", "samples", "bands", "filter", "distances", "range_check", "visibility", "slices",
+           "steps", "fetches", "ao_rmse", "ao_psnr",
            "sht_rel_l2", "rgb_rmse", "rgb_psnr", "ssim", "flip", "ref_rgb_rmse", "sample_ms", "filter_ms",
            "shade_ms", "frame_ms"]
 
@@ -158,6 +182,50 @@ def evaluate_claims(rows: list[dict]) -> list[dict]:
         claims.append({"claim": "with one band SSSHO equals AO (SSAO's ao and shading)",
                        "measured": f"max |difference| of ao RMSE + image RMSE {max(one):.2e} over {len(one)} rows",
                        "holds": bool(max(one) < 1e-4)})
+    return claims + horizon_claims(rows)
+
+
+def horizon_claims(rows: list[dict]) -> list[dict]:
+    """Issue 15's targets for the slice-walk estimators, from the rows at their default slices x steps
+    (3 bands, filters on) beside SSAO's 16 samples."""
+    import numpy as np
+
+    from ..settings import Settings
+
+    s = Settings()
+    at = dict(bands=3, filter="on", distances=s.distances, range_check=True)
+    default = dict(slices=s.slices, steps=s.steps, **at)
+    claims = []
+    for m, each, mean in (("sshao_bitmask", 29.0, 33.0), ("gtao", 26.0, None)):
+        sel = _find(rows, method=m, **default)
+        if sel:
+            v = [r["ao_psnr"] for r in sel]
+            claims.append({"claim": f"{m} at its defaults ({s.slices} x {s.steps}): AO PSNR >= {each:g} dB on every scene"
+                           + (f" and >= {mean:g} dB on average" if mean else ""),
+                           "measured": "; ".join(f"{r['scene']} {r['ao_psnr']:.2f}" for r in sel)
+                           + f"; mean {np.mean(v):.2f}",
+                           "holds": bool(min(v) >= each and (mean is None or np.mean(v) >= mean))})
+    b = _find(rows, method="sshao_bitmask", scene="figure1", **default)
+    a = _find(rows, method="ssao", scene="figure1", samples=16, **at)
+    if a and b:
+        ratio = b[0]["rgb_rmse"] / a[0]["rgb_rmse"]
+        claims.append({"claim": "figure1: sshao_bitmask's shaded RMSE <= 0.7x ssao's (16 samples)",
+                       "measured": f"{b[0]['rgb_rmse']:.4f} vs {a[0]['rgb_rmse']:.4f} ({ratio:.3f}x)",
+                       "holds": bool(ratio <= 0.7)})
+    eq = []
+    for a in _find(rows, method="ssao", samples=16, **at):
+        cheap = [r for r in _find(rows, method="sshao_bitmask", scene=a["scene"], **at)
+                 if r["sample_ms"] <= a["sample_ms"]]
+        if cheap:
+            best = max(cheap, key=lambda r: r["ao_psnr"])
+            eq.append((a["scene"], best["ao_psnr"] - a["ao_psnr"], best["fetches"]))
+        else:
+            eq.append((a["scene"], float("nan"), "-"))
+    if eq:
+        claims.append({"claim": "equal time: the best sshao_bitmask row whose sampling time is at most ssao-16's is "
+                                ">= 3 dB AO PSNR above it on every scene",
+                       "measured": "; ".join(f"{sc} {d:+.2f} dB ({f} fetches)" for sc, d, f in eq),
+                       "holds": all(d >= 3.0 for _, d, _ in eq)})
     return claims
 
 
@@ -194,6 +262,56 @@ def make_plots(rows: list[dict], out: Path) -> list[str]:
         fig.suptitle(f"{scene}: error versus cost")
         fig.tight_layout()
         name = f"error_cost_{scene}.png"
+        with atomic_output(out / name) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+        plt.close(fig)
+        names.append(name)
+    return names
+
+
+def make_pareto_plots(rows: list[dict], out: Path, threads: int) -> list[str]:
+    """Per scene, AO PSNR and shaded RMSE against the sampling kernel's time, every estimator through
+    its sample counts or depth-fetch budgets (3 bands, filters on), with the Pareto front (no other
+    row both faster and better) drawn through."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..io import atomic_output
+    from ..settings import Settings
+
+    at = dict(bands=3, filter="on", distances=Settings().distances, range_check=True)
+    names = []
+    for scene in sorted({r["scene"] for r in rows if not r["method"].startswith("gt")}):
+        sel = [r for r in _find(rows, scene=scene, **at) if r["method"] in ESTIMATORS]
+        if not sel:
+            continue
+        fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
+        for k, (key, better) in enumerate((("ao_psnr", max), ("rgb_rmse", min))):
+            for m in ESTIMATORS:
+                line = sorted((r for r in sel if r["method"] == m), key=lambda r: r["fetches"])
+                if line:
+                    ax[k].plot([r["sample_ms"] for r in line], [r[key] for r in line], "o-", ms=4, label=m)
+                    for r in line:
+                        ax[k].annotate(str(r["fetches"]), (r["sample_ms"], r[key]), fontsize=6,
+                                       textcoords="offset points", xytext=(3, 2))
+            front, best = [], None
+            for r in sorted(sel, key=lambda r: r["sample_ms"]):
+                if best is None or better(r[key], best) != best:
+                    front.append(r)
+                    best = r[key]
+            ax[k].step([r["sample_ms"] for r in front], [r[key] for r in front], "k--", where="post", lw=0.8,
+                       label="Pareto front")
+            ax[k].set_xscale("log")
+            ax[k].set_xlabel(f"sampling kernel (ms, {threads} threads)")
+            ax[k].grid(alpha=0.3)
+        ax[0].set_ylabel("AO PSNR vs truth (dB)")
+        ax[1].set_ylabel("shaded RMSE vs truth (3 bands)")
+        ax[0].legend(fontsize=7)
+        fig.suptitle(f"{scene}: error versus time (labels: depth fetches per pixel)")
+        fig.tight_layout()
+        name = f"pareto_{scene}.png"
         with atomic_output(out / name) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
         plt.close(fig)
@@ -238,8 +356,8 @@ def summary_rows(rows: list[dict]) -> list[dict]:
 
     d = Settings().distances
     return [r for r in rows if r["method"].startswith("gt") or
-            (r["bands"] == 3 and r["distances"] == d and r["range_check"] is True and r["samples"] in (4, 16)
-             and r["filter"] in ("on", "off"))]
+            (r["bands"] == 3 and r["distances"] == d and r["range_check"] is True and r["filter"] in ("on", "off")
+             and (r["fetches"] == 16 if r["method"] in SLICE_WALKS else r["samples"] in (4, 16)))]
 
 
 def make_report(rows, claims, plots, images, width, height, gt_rays, device) -> str:
@@ -249,14 +367,14 @@ def make_report(rows, claims, plots, images, width, height, gt_rays, device) -> 
              "## Claims\n", _table(claims, ["claim", "measured", "holds"]), "\n## Summary (3 bands)\n",
              _table(summary_rows(rows), COLUMNS), "\n## Plots\n"]
     parts += [f"![{p}]({p})\n" for p in plots]
-    parts.append("\n## Images (16 samples, 3 bands, filters on; bottom row: error against the truth)\n")
+    parts.append("\n## Images (16 samples or depth fetches, 3 bands, filters on; bottom row: error against the truth)\n")
     parts += [f"![{p}]({p})\n" for p in images.values()]
     parts += ["\n## All rows\n", _table(rows, COLUMNS), "\n"]
     return "\n".join(parts)
 
 
 def summary_markdown(rows, claims, width, height, gt_rays, out: Path) -> str:
-    cols = ["scene", "method", "samples", "filter", "ao_rmse", "sht_rel_l2", "rgb_rmse", "ssim", "flip", "sample_ms"]
+    cols = ["scene", "method", "samples", "fetches", "filter", "ao_psnr", "ao_rmse", "sht_rel_l2", "rgb_rmse", "ssim", "flip", "sample_ms"]
     return "\n".join([
         f"Produced by `warp-sshao validate {' '.join(sorted({r['scene'] for r in rows}))} --out {out} --readme README.md` "
         f"({width}x{height}, truth {gt_rays} rays per pixel, 3 bands; full tables in `{out}/report.md`).\n",

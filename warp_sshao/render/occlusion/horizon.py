@@ -372,16 +372,18 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                         if wp.static(bitmask):
                             # the occluder is the segment from the point to the point pushed back in depth
                             # by the thickness, lambda q in [u, ub]; only its part inside the ball of
-                            # radius R about x occludes (the hard cut), lambda in xn (1 -+ sqrt(disc)) / (1 + t^2)
+                            # radius R about x occludes (the hard cut): lambda (1 + t^2) in xn -+ sqrt(disc).
+                            # Taken times (1 + t^2) (the angles are scale-free): no division
                             ub = u + h.thickness * ig
-                            w2 = 1.0 / (1.0 + t * t)
-                            disc = st[17, j] * (1.0 + t * t) - t * t * xn * xn
+                            w2 = 1.0 + t * t
+                            disc = st[17, j] * w2 - t * t * xn * xn
                             sq = wp.sqrt(wp.max(disc, 0.0))
-                            lf = wp.max(u, qs * (xn - sq) * w2)
-                            lb = wp.min(ub, qs * (xn + sq) * w2)
+                            lf = wp.max(u * w2, qs * (xn - sq))
+                            lb = wp.min(ub * w2, qs * (xn + sq))
                             ok = ok and disc > 0.0 and lf < lb
-                            th_f = fast_atan2(t * lf, xn * qs - lf)
-                            th_b = fast_atan2(t * lb, xn * qs - lb)
+                            xq = xn * qs * w2
+                            th_f = fast_atan2(t * lf, xq - lf)
+                            th_b = fast_atan2(t * lb, xq - lb)
                             base = sv[9, j]
                             u0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
                             u1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)

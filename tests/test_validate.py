@@ -1,0 +1,70 @@
+"""``validate`` with the slice-walk estimators: fetch budgets, the issue-15 claims from rows, bad input
+and a tiny end-to-end run (rows, Pareto plot)."""
+import csv
+import subprocess
+import sys
+
+import pytest
+
+from warp_sshao.errors import InputError
+from warp_sshao.settings import Settings
+from warp_sshao.study.validate import check_fetches, horizon_claims, slice_split
+
+
+def test_slice_split_reads_the_budget():
+    for fetches, want in ((2, (1, 1)), (8, (1, 4)), (16, (1, 8)), (32, (2, 8)), (64, (4, 8)), (1024, (64, 8))):
+        assert slice_split(fetches) == want
+        slices, steps = want
+        assert 2 * slices * steps == fetches
+    check_fetches([2, 8, 16, 48])
+    for bad in (7, 0, 24, 2048):
+        with pytest.raises(InputError, match="--fetches"):
+            check_fetches([bad])
+
+
+def _row(scene, method, psnr, ms, rgb=0.02, fetches=16, samples="-"):
+    s = Settings()
+    walk = slice_split(fetches) if method != "ssao" else ("-", "-")
+    return dict(scene=scene, method=method, samples=samples, bands=3, filter="on", distances=s.distances,
+                range_check=True, slices=walk[0], steps=walk[1], fetches=fetches, ao_psnr=psnr, rgb_rmse=rgb,
+                sample_ms=ms)
+
+
+def test_horizon_claims_decide_from_the_rows():
+    rows = [_row("figure1", "ssao", 20.0, 10.0, rgb=0.03, samples=16), _row("corner", "ssao", 26.0, 10.0, samples=16),
+            _row("figure1", "sshao_bitmask", 30.0, 20.0, rgb=0.02), _row("corner", "sshao_bitmask", 37.0, 20.0),
+            _row("figure1", "sshao_bitmask", 23.5, 9.0, fetches=8), _row("corner", "sshao_bitmask", 28.0, 9.0, fetches=8),
+            _row("figure1", "gtao", 27.0, 20.0), _row("corner", "gtao", 25.0, 20.0)]
+    claims = {c["claim"].split(":")[0].split(" at")[0]: c for c in horizon_claims(rows)}
+    assert claims["sshao_bitmask"]["holds"] and "mean 33.50" in claims["sshao_bitmask"]["measured"]
+    assert not claims["gtao"]["holds"]  # corner 25 < 26
+    assert claims["figure1"]["holds"] and "0.667x" in claims["figure1"]["measured"]
+    eq = claims["equal time"]
+    assert "figure1 +3.50 dB (8 fetches)" in eq["measured"] and "corner +2.00 dB" in eq["measured"]
+    assert not eq["holds"]
+
+
+def test_validate_rejects_unknown_methods_and_budgets(tmp_path):
+    for args, frag in ((["--methods", "ssao,hbao"], "--methods"), (["--fetches", "24"], "--fetches")):
+        r = subprocess.run([sys.executable, "-m", "warp_sshao", "validate", "corner", "--out", "val", *args],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        lines = r.stderr.splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and frag in lines[0], r.stderr
+        assert not (tmp_path / "val").exists()
+
+
+def test_validate_runs_the_slice_walks(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "warp_sshao", "validate", "corner", "--out", "val", "--width", "24",
+                        "--height", "16", "--gt-rays", "8", "--methods", "ssao,sshao_bitmask,gtao", "--samples", "16",
+                        "--fetches", "8,16", "--bands", "3", "--repeat", "1", "--quiet"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader(open(tmp_path / "val" / "results.csv")))
+    walks = {(x["method"], x["filter"], x["fetches"]): x for x in rows if x["method"] in ("sshao_bitmask", "gtao")}
+    # sshao gets all four filters, gtao (no SH vectors) on and off, each at both budgets
+    assert len(walks) == 2 * 4 + 2 * 2
+    x = walks["sshao_bitmask", "on", "16"]
+    assert (x["visibility"], x["slices"], x["steps"], x["samples"]) == ("bitmask", "1", "8", "-")
+    assert walks["gtao", "on", "8"]["steps"] == "4"
+    assert (tmp_path / "val" / "pareto_corner.png").stat().st_size > 1000
+    assert "sshao_bitmask at its defaults" in r.stdout
