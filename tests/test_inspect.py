@@ -20,7 +20,7 @@ W, H = 96, 72
 @pytest.fixture(scope="module")
 def data():
     scene = load_scene("figure1", W, H)
-    return ic.inspect_data(scene, scene.camera, Settings(samples=8, gt_rays=64), device="cpu")
+    return ic.inspect_data(scene, scene.camera, Settings(samples=8, gt_rays=64, visibility="points"), device="cpu")
 
 
 @pytest.fixture(scope="module")

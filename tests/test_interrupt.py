@@ -94,6 +94,7 @@ def test_sigint_during_screen_space_render(tmp_path):
     """A screen-space method runs one long Warp launch per worker thread: the process must not wait
     for those launches to finish before it exits."""
     rc, out, err, elapsed = _interrupt(
-        ["render", "figure1", "--method", "sshao", "--samples", "4096", "--width", "1600", "--height", "1200",
+        ["render", "figure1", "--method", "sshao", "--visibility", "points", "--samples", "4096", "--width", "1600",
+         "--height", "1200",
          "--out", "X.exr", "--quiet"], tmp_path, ready=None)
     _check(rc, out, err, elapsed, tmp_path)

@@ -18,7 +18,7 @@ def test_open_plane_is_open_and_shT_is_the_clamped_cosine():
     cam = Camera(eye=(0, 1.5, 2), target=(0, 0, 0), width=48, height=32)
     g, _ = gbuffer_for(v, f, cam)
     for bands in (1, 2, 3, 4):
-        res = sshao(g, frame_for(cam, 0.5, bands=bands), Settings(samples=16, bands=bands))
+        res = sshao(g, frame_for(cam, 0.5, bands=bands), Settings(samples=16, bands=bands, visibility="points"))
         cov = g.coverage.numpy() > 0
         n = g.sh_normal.numpy()[cov][0]
         assert np.all(res.ao.numpy()[cov] == pytest.approx(1.0, abs=1e-6))
@@ -48,7 +48,8 @@ def test_inside_corner_matches_closed_form():
     v, f = corner_scene()
     g, _ = gbuffer_for(v, f, CORNER_CAMERA)
     radius = 0.6
-    res = sshao(g, frame_for(CORNER_CAMERA, radius, bands=3), Settings(samples=64, bands=3, seed=1, distances="sphere"))
+    res = sshao(g, frame_for(CORNER_CAMERA, radius, bands=3), Settings(samples=64, bands=3, seed=1, distances="sphere",
+                                                                       visibility="points"))
     pos_cam = g.position.numpy()
     cov = g.coverage.numpy() > 0
     # back to world space: floor pixels near both walls
@@ -77,7 +78,7 @@ def test_interleaved_sets_average_to_one_set_of_16N():
     v, f = corner_scene()
     g, _ = gbuffer_for(v, f, CORNER_CAMERA)
     n = 32
-    settings = Settings(samples=n, bands=3, interleave=False)
+    settings = Settings(samples=n, bands=3, interleave=False, visibility="points")
     frame = frame_for(CORNER_CAMERA, 0.6, bands=3)
     pat = interleaved_pattern(n, seed=7)
     per_set = [sshao(g, frame, settings, pattern=pat[s:s + 1]) for s in range(16)]
@@ -100,7 +101,7 @@ def test_one_band_sshao_equals_ssao_and_ssdo_ao():
     v, f = corner_scene()
     g, _ = gbuffer_for(v, f, CORNER_CAMERA)
     frame = frame_for(CORNER_CAMERA, 0.6, bands=1)
-    s = Settings(samples=16, bands=1)
+    s = Settings(samples=16, bands=1, visibility="points")
     a = METHODS["sshao"](g, frame, s).ao.numpy()
     b = METHODS["ssao"](g, frame, s).ao.numpy()
     c = METHODS["ssdo"](g, frame, s).ao.numpy()
@@ -149,7 +150,7 @@ def test_warp_kernel_equals_numpy_twin(bands, range_check, samples):
     v, f = merge([*[(vv, ff) for vv, ff in [corner_scene()]],
                   quad_grid((0.5, 0.3, 0.5), (0.4, 0, 0), (0, 0.2, 0.3), 2)])
     g, _ = gbuffer_for(v, f, CORNER_CAMERA)
-    s = Settings(samples=samples, bands=bands, range_check=range_check, seed=3)
+    s = Settings(samples=samples, bands=bands, range_check=range_check, seed=3, visibility="points")
     res = sshao(g, frame_for(CORNER_CAMERA, 0.6, bands=bands), s)
     gb = g.numpy()
     ao, shv, sht = sshao_numpy(gb["position"], gb["sh_normal"], gb["geo_normal"], CORNER_CAMERA, 0.6,
@@ -173,7 +174,8 @@ def test_fused_frame_equals_sh_buffer_path(deinterleave, lowpass):
 
     scene = load_scene("figure1")
     cam = scene.camera.with_size(64, 48)
-    s = Settings(method="sshao", samples=8, bands=3, deinterleave=deinterleave, lowpass_sigma_deg=lowpass)
+    s = Settings(method="sshao", visibility="points", samples=8, bands=3, deinterleave=deinterleave,
+                 lowpass_sigma_deg=lowpass)
     a = render(scene, s, cam, device="cpu", want_sh=True)
     b = render(scene, s, cam, device="cpu", want_sh=False)
     assert b.occlusion.shT is None and a.occlusion.shT is not None
@@ -222,7 +224,7 @@ def test_pixel_lanes_equal_one_pixel_per_thread(monkeypatch, method, bands, fuse
     frame = frame_for(cam, 0.5, light_sh=light, bands=bands)
     if fused:
         frame.fused_light, frame.want_shv = light, False
-    s = Settings(samples=samples, bands=bands, interleave=interleave)
+    s = Settings(samples=samples, bands=bands, interleave=interleave, visibility="points")
 
     def outputs():
         res = METHODS[method](g, frame, s)

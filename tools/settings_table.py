@@ -14,7 +14,9 @@ from warp_sshao.settings import Settings
 BEGIN, END = "<!-- settings:begin -->", "<!-- settings:end -->"
 FLAGS = {"method": "--method", "samples": "--samples", "bands": "--bands", "radius": "--radius", "seed": "--seed",
          "distances": "--distances", "range_check": "--no-range-check", "interleave": "--no-interleave",
-         "deinterleave": "--no-deinterleave", "lowpass_sigma_deg": "--lowpass", "gt_rays": "--gt-rays"}
+         "deinterleave": "--no-deinterleave", "lowpass_sigma_deg": "--lowpass", "gt_rays": "--gt-rays",
+         "visibility": "--visibility", "slices": "--slices", "steps": "--steps", "thickness": "--thickness",
+         "falloff": "--falloff"}
 
 
 def field_docs() -> dict[str, str]:

@@ -19,15 +19,21 @@ MAX_RADIUS = 1e30  # finite radii stay far inside float32
 @dataclass(frozen=True)
 class Settings:
     method: str = "sshao"
-    """Which image to make: gbuffer, ssao, sshao (the paper), ssdo, gtao (horizon-based AO), vbao
+    """Which image to make: gbuffer, ssao, sshao (SSSHO; the paper's estimator with visibility
+    "points"), ssdo, gtao (horizon-based AO), vbao
     (visibility-bitmask AO), gt (ray-traced SH truth) or reference (ray-traced, lighting not
     band-limited)."""
-    visibility: str = "points"
-    """SSSHO's visibility estimate: "points" (the paper: N point samples in the hemisphere's volume,
-    occluded where the G-buffer is closer), "horizon" (per slice, everything below the highest sample
-    is occluded, GTAO's) or "bitmask" (32 sectors per slice set between each sample's front and back,
-    the visibility bitmask's); the visible arcs are projected into shV and shT exactly. Cost: points
-    ~N depth fetches; horizon and bitmask 2 x slices x steps fetches."""
+    visibility: str = "bitmask"
+    """SSSHO's visibility estimate: "bitmask" (32 sectors per slice set between each sample's front and
+    back, the visibility bitmask's), "horizon" (per slice, everything below the highest sample is
+    occluded, GTAO's) or "points" (the paper: N point samples in the hemisphere's volume, occluded
+    where the G-buffer is closer); the visible arcs are projected into shV and shT exactly. Bitmask
+    by default: AO PSNR against the ray-traced truth (320x240, R = 0.5, defaults, filters on) corner /
+    spheres / thin / stairs / terrain 35.1 / 25.8 / 27.4 / 32.5 / 36.5 dB against the points'
+    26.7 / 22.2 / 18.1 / 22.9 / 30.7 (horizon 35.3 / 26.6 / 23.5 / 31.6 / 36.0), and on figure1 the
+    shaded RMSE 0.55x SSAO's (points 0.88x). Cost: points ~N depth fetches (sampling kernel ~1.3x
+    SSAO's at 16); horizon and bitmask 2 x slices x steps fetches (bitmask at 1 x 8 ~2.3-2.5x SSAO-16's
+    kernel on this CPU)."""
     samples: int = 16
     """Screen-space samples per pixel, N >= 1 (1..4096). Cost: linear in N for ssao/sshao/ssdo."""
     bands: int = 3
@@ -63,17 +69,24 @@ class Settings:
     1.379 (2.904). Cost: none (folded into the blur's last pass or the lighting vector)."""
     slices: int = 1
     """Slices per pixel of gtao, vbao and sshao with horizon or bitmask visibility, 1..64; the 4x4
-    interleave rotates them per pixel (16 x slices directions per block, merged by the blur). Steps
-    matter more than slices at equal fetches (sshao bitmask, AO PSNR vs the ray-traced truth, 5 scenes,
-    320x240, R = 0.5: 1 x 8 mean 29.7 dB, 2 x 4 26.5 dB). Cost: linear, plus a per-slice SH projection."""
+    interleave rotates them per pixel (16 x slices directions per block, merged by the blur). At equal
+    fetches steps before slices (sshao bitmask, mean AO PSNR against the ray-traced truth of five scenes,
+    320x240, R = 0.5: 32 fetches 1 x 16 32.42 dB, 2 x 8 32.40; 64 fetches 2 x 16 33.65, 4 x 8 32.47), and
+    a slice costs more than 8 steps (its setup and SH projection). Cost: linear."""
     steps: int = 8
     """Depth fetches per slice and side (gtao, vbao, horizon/bitmask sshao), 1..256, evenly spread out
-    to the screen extent of R; the defaults (1 x 8 x 2 sides) fetch as often as SSAO's 16 samples.
-    Cost: linear."""
+    to the screen extent of R, jittered per pattern set. The defaults (1 x 8 x 2 sides) fetch as often
+    as SSAO's 16 samples: sshao bitmask mean AO PSNR (as for slices) 1 x 4 28.86, 1 x 8 31.45, 1 x 16
+    32.42 dB at ~1.4x, ~2.3-2.9x and ~3.2x (measured before the thickness clip) SSAO-16's sampling
+    kernel. Cost: linear."""
     thickness: float | str = "0.5R"
     """Occluder thickness of the bitmask (vbao, sshao --visibility bitmask): a sample occludes the
     sectors between its surface point and that point pushed back by this much in depth (view-space z).
-    World units (> 0), or a multiple of R written "<k>R" (e.g. "0.5R"). Cost: 0."""
+    World units (> 0), or a multiple of R written "<k>R" (e.g. "0.5R"). 0.5R measured best on average
+    (sshao bitmask 1 x 8, AO PSNR 0.25R / 0.5R / 1R: five-scene mean 31.01 / 31.45 / 30.26 dB, spheres
+    21.50 / 25.75 / 27.07, thin 29.84 / 27.43 / 21.87; held out figure1 22.18 / 24.94 / 21.03, bunny
+    26.98 / 30.85 / 33.08): occluders thinner than it darken what lies behind them, thicker ones leave
+    it too open. Cost: 0."""
     falloff: float = 0.0
     """Horizon falloff (gtao, sshao --visibility horizon) as a fraction of R, 0..1: samples farther than
     (1 - falloff) R raise the horizon less, to nothing at R (XeGTAO's falloff, its default 0.615);

@@ -103,7 +103,7 @@ def run(args) -> int:
     ms["shade"] = median_time(lambda: shade_fused(occ.lit, g), rep, sync) * 1e3
 
     def frame_of(method):
-        return lambda: render(scene, settings.with_(method=method), cam, device=device, dscene=ds, want_sh=False)
+        return lambda: render(scene, points.with_(method=method), cam, device=device, dscene=ds, want_sh=False)
 
     frame_sshao = frame_of("sshao")
     frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao}, rep, sync)
