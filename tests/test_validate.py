@@ -12,12 +12,12 @@ from warp_sshao.study.validate import check_fetches, horizon_claims, slice_split
 
 
 def test_slice_split_reads_the_budget():
-    for fetches, want in ((2, (1, 1)), (8, (1, 4)), (16, (1, 8)), (32, (2, 8)), (64, (4, 8)), (1024, (64, 8))):
+    for fetches, want in ((2, (1, 1)), (8, (1, 4)), (16, (1, 8)), (32, (1, 16)), (64, (2, 16)), (2048, (64, 16))):
         assert slice_split(fetches) == want
         slices, steps = want
         assert 2 * slices * steps == fetches
-    check_fetches([2, 8, 16, 48])
-    for bad in (7, 0, 24, 2048):
+    check_fetches([2, 8, 24, 32, 96])
+    for bad in (7, 0, 48, 4096):
         with pytest.raises(InputError, match="--fetches"):
             check_fetches([bad])
 
@@ -33,7 +33,8 @@ def _row(scene, method, psnr, ms, rgb=0.02, fetches=16, samples="-"):
 def test_horizon_claims_decide_from_the_rows():
     rows = [_row("figure1", "ssao", 20.0, 10.0, rgb=0.03, samples=16), _row("corner", "ssao", 26.0, 10.0, samples=16),
             _row("figure1", "sshao_bitmask", 30.0, 20.0, rgb=0.02), _row("corner", "sshao_bitmask", 37.0, 20.0),
-            _row("figure1", "sshao_bitmask", 23.5, 9.0, fetches=8), _row("corner", "sshao_bitmask", 28.0, 9.0, fetches=8),
+            _row("figure1", "sshao_bitmask", 23.5, 9.0, fetches=8),
+            _row("corner", "sshao_bitmask", 28.0, 9.0, fetches=8),
             _row("figure1", "gtao", 27.0, 20.0), _row("corner", "gtao", 25.0, 20.0)]
     claims = {c["claim"].split(":")[0].split(" at")[0]: c for c in horizon_claims(rows)}
     assert claims["sshao_bitmask"]["holds"] and "mean 33.50" in claims["sshao_bitmask"]["measured"]
@@ -45,7 +46,7 @@ def test_horizon_claims_decide_from_the_rows():
 
 
 def test_validate_rejects_unknown_methods_and_budgets(tmp_path):
-    for args, frag in ((["--methods", "ssao,hbao"], "--methods"), (["--fetches", "24"], "--fetches")):
+    for args, frag in ((["--methods", "ssao,hbao"], "--methods"), (["--fetches", "48"], "--fetches")):
         r = subprocess.run([sys.executable, "-m", "warp_sshao", "validate", "corner", "--out", "val", *args],
                            cwd=tmp_path, capture_output=True, text=True, timeout=120)
         lines = r.stderr.splitlines()

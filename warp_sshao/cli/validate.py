@@ -22,8 +22,8 @@ def add_arguments(p) -> None:
                         "sshao_bitmask, gtao, vbao (default: all)")
     p.add_argument("--fetches", default="8,16,32,64",
                    help="depth fetches per pixel of the slice walks (sshao_horizon, sshao_bitmask, gtao, vbao), "
-                        "comma-separated: 2 x slices x steps, steps up to 8 first (default 8,16,32,64: 1x4, 1x8, "
-                        "2x8, 4x8)")
+                        "comma-separated: 2 x slices x steps, steps up to 16 first (default 8,16,32,64: 1x4, 1x8, "
+                        "1x16, 2x16)")
     p.add_argument("--gt-rays", type=int, dest="gt_rays", help="rays per pixel of the truth (default 256, --full 1024)")
     p.add_argument("--repeat", type=int, default=3, help="timed repetitions per row, median reported (default 3)")
     p.add_argument("--readme", metavar="README.md",
@@ -64,7 +64,7 @@ def run(args) -> int:
     bad = [m for m in methods if m not in ESTIMATORS]
     if not methods or bad:
         raise InputError(f"--methods: expected a comma-separated list of {', '.join(ESTIMATORS)}, got {args.methods!r}")
-    fetches = _int_list(args.fetches, "fetches", 2, 1024)
+    fetches = _int_list(args.fetches, "fetches", 2, 2048)
     check_fetches(fetches)
     if not 1 <= args.repeat <= 100:
         raise InputError(f"--repeat: expected 1..100, got {args.repeat}")

@@ -32,8 +32,10 @@ README_END = "<!-- validate:end -->"
 
 def slice_split(fetches: int) -> tuple[int, int]:
     """(slices, steps) of a slice walk that reads `fetches` depths per pixel (2 sides x slices x steps):
-    steps first up to 8, then slices (at 32 fetches 2 x 8 measured above 1 x 16: docs/horizon.md)."""
-    steps = min(fetches // 2, 8)
+    steps first up to 16, then slices. sshao bitmask, mean AO PSNR of five scenes (docs/horizon.md):
+    32 fetches 1 x 16 32.42 dB, 2 x 8 32.40 (a slice costs more than 8 steps); 64 fetches 2 x 16 33.65,
+    4 x 8 32.47."""
+    steps = min(fetches // 2, 16)
     return fetches // (2 * steps), steps
 
 
@@ -41,9 +43,9 @@ def check_fetches(values: list[int]) -> None:
     from ..errors import InputError
 
     for f in values:
-        if not (f % 2 == 0 and 2 <= f <= 1024 and (f <= 16 or f % 16 == 0)):
-            raise InputError(f"--fetches: expected even depth-fetch counts in [2, 16] or multiples of 16 up to "
-                             f"1024 (2 sides x slices x steps), got {f}")
+        if not (f % 2 == 0 and 2 <= f <= 2048 and (f <= 32 or f % 32 == 0)):
+            raise InputError(f"--fetches: expected even depth-fetch counts in [2, 32] or multiples of 32 up to "
+                             f"2048 (2 sides x slices x steps), got {f}")
 
 
 def trace_truth(scene, cam, gt_rays: int, device, progress: bool) -> dict:
@@ -200,7 +202,8 @@ def horizon_claims(rows: list[dict]) -> list[dict]:
         sel = _find(rows, method=m, **default)
         if sel:
             v = [r["ao_psnr"] for r in sel]
-            claims.append({"claim": f"{m} at its defaults ({s.slices} x {s.steps}): AO PSNR >= {each:g} dB on every scene"
+            claims.append({"claim": f"{m} at its defaults ({s.slices} x {s.steps}): AO PSNR >= {each:g} dB on every "
+                                    "scene"
                            + (f" and >= {mean:g} dB on average" if mean else ""),
                            "measured": "; ".join(f"{r['scene']} {r['ao_psnr']:.2f}" for r in sel)
                            + f"; mean {np.mean(v):.2f}",
@@ -367,14 +370,16 @@ def make_report(rows, claims, plots, images, width, height, gt_rays, device) -> 
              "## Claims\n", _table(claims, ["claim", "measured", "holds"]), "\n## Summary (3 bands)\n",
              _table(summary_rows(rows), COLUMNS), "\n## Plots\n"]
     parts += [f"![{p}]({p})\n" for p in plots]
-    parts.append("\n## Images (16 samples or depth fetches, 3 bands, filters on; bottom row: error against the truth)\n")
+    parts.append("\n## Images (16 samples or depth fetches, 3 bands, filters on; bottom row: error against the "
+                 "truth)\n")
     parts += [f"![{p}]({p})\n" for p in images.values()]
     parts += ["\n## All rows\n", _table(rows, COLUMNS), "\n"]
     return "\n".join(parts)
 
 
 def summary_markdown(rows, claims, width, height, gt_rays, out: Path) -> str:
-    cols = ["scene", "method", "samples", "fetches", "filter", "ao_psnr", "ao_rmse", "sht_rel_l2", "rgb_rmse", "ssim", "flip", "sample_ms"]
+    cols = ["scene", "method", "samples", "fetches", "filter", "ao_psnr", "ao_rmse", "sht_rel_l2", "rgb_rmse", "ssim",
+            "flip", "sample_ms"]
     return "\n".join([
         f"Produced by `warp-sshao validate {' '.join(sorted({r['scene'] for r in rows}))} --out {out} --readme README.md` "
         f"({width}x{height}, truth {gt_rays} rays per pixel, 3 bands; full tables in `{out}/report.md`).\n",
