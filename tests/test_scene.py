@@ -11,7 +11,7 @@ from warp_sshao.errors import InputError
 from warp_sshao.scene.lights import DistantLight, Lighting
 from warp_sshao.scene.files import (DEFAULT_LIGHTING, Animation, Mesh, Scene, list_scenes, load_scene)
 
-BUILTINS = ["figure1", "corner", "spheres", "bunny", "stress", "dynamic"]
+BUILTINS = ["figure1", "corner", "spheres", "bunny", "stress", "dynamic", "thin", "stairs", "terrain"]
 
 
 def _toml_error(tmp_path, text, *fragments, name="s.toml"):

@@ -267,6 +267,10 @@ BUILTIN_SCENES: dict[str, tuple[str, Path | Callable[[], Scene]]] = {
                _build_stress),
     "dynamic": ("animated: a ball circling a column and a turning slab, blue and yellow lights (try --orbit)",
                 SCENES_DIR / "dynamic.toml"),
+    # the horizon study's scenes (docs/horizon.md): occluders thinner than R, steps, a heightfield
+    "thin": ("thin occluders (plank, panel, poles, shelf) on a floor", SCENES_DIR / "thin.toml"),
+    "stairs": ("six steps against a side wall", SCENES_DIR / "stairs.toml"),
+    "terrain": ("rolling heightfield terrain (a 40 x 40-quad OBJ)", SCENES_DIR / "terrain.toml"),
 }
 
 
