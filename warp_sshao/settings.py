@@ -32,8 +32,7 @@ class Settings:
     spheres / thin / stairs / terrain 35.1 / 25.8 / 27.4 / 32.5 / 36.5 dB against the points'
     26.7 / 22.2 / 18.1 / 22.9 / 30.7 (horizon 35.3 / 26.6 / 23.5 / 31.6 / 36.0), and on figure1 the
     shaded RMSE 0.55x SSAO's (points 0.88x). Cost: points ~N depth fetches (sampling kernel ~1.3x
-    SSAO's at 16); horizon and bitmask 2 x slices x steps fetches (bitmask at 1 x 8 ~2.3-2.5x SSAO-16's
-    kernel on this CPU)."""
+    SSAO's at 16); horizon and bitmask 2 x slices x steps fetches (``steps``)."""
     samples: int = 16
     """Screen-space samples per pixel, N >= 1 (1..4096). Cost: linear in N for ssao/sshao/ssdo."""
     bands: int = 3
@@ -76,9 +75,10 @@ class Settings:
     steps: int = 8
     """Depth fetches per slice and side (gtao, vbao, horizon/bitmask sshao), 1..256, evenly spread out
     to the screen extent of R, jittered per pattern set. The defaults (1 x 8 x 2 sides) fetch as often
-    as SSAO's 16 samples: sshao bitmask mean AO PSNR (as for slices) 1 x 4 28.86, 1 x 8 31.45, 1 x 16
-    32.42 dB at ~1.4x, ~2.3-2.9x and ~3.2x (measured before the thickness clip) SSAO-16's sampling
-    kernel. Cost: linear."""
+    as SSAO's 16 samples: sshao bitmask mean AO PSNR (as for slices) 1 x 2 24.03, 1 x 4 28.86, 1 x 8
+    31.45, 1 x 16 32.42 dB (ssao-16 24.13). Cost: linear, ~0.2x SSAO-16's sampling kernel per step
+    (both sides) plus ~0.6x per pixel and slice (figure1 1280x720, 2 threads on a loaded host: 1 x 2
+    ~0.9x, 1 x 8 2.2-2.9x; 3.56x in a bench run on a quieter host, where SSAO runs faster)."""
     thickness: float | str = "0.5R"
     """Occluder thickness of the bitmask (vbao, sshao --visibility bitmask): a sample occludes the
     sectors between its surface point and that point pushed back by this much in depth (view-space z).
