@@ -9,8 +9,8 @@ from pathlib import Path
 
 def add_arguments(p) -> None:
     p.add_argument("scene", nargs="?", default="figure1", help="scene to time (default figure1)")
-    p.add_argument("--width", type=int, default=1280, help="image width, 1..16384 (default 1280)")
-    p.add_argument("--height", type=int, default=720, help="image height, 1..16384 (default 720)")
+    p.add_argument("--width", type=int, default=1280, help=f"image width, 1..{options.MAX_SIDE} (default 1280)")
+    p.add_argument("--height", type=int, default=720, help=f"image height, 1..{options.MAX_SIDE} (default 720)")
     p.add_argument("--samples", type=int, default=16, help="screen-space samples per pixel, 1..4096 (default 16)")
     p.add_argument("--bands", type=int, default=3, help="SH bands, 1..4 (default 3)")
     p.add_argument("--repeat", type=int, default=7, help="timed repetitions per stage (median reported), 1..1000 (default 7)")
@@ -24,10 +24,12 @@ def add_arguments(p) -> None:
                    help="replace the section between <!-- bench:begin --> and <!-- bench:end --> with the table")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
     p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+    p.add_argument("--quiet", action="store_true", help="no status lines or compilation note (the table is still printed)")
 
 
 def run(args) -> int:
-    from ..study.bench import _format_table, _write_json, host_scaling, median_time, median_times_interleaved, thread_speedup
+    from ..study.bench import (_format_table, _write_json, engine_frame, host_scaling, median_time,
+                               median_times_interleaved, thread_speedup)
     import numpy as np
     import warp as wp
 
@@ -35,7 +37,7 @@ def run(args) -> int:
     from ..errors import InputError
     from ..render.filtering import deinterleave, lowpass_vector
     from ..render.occlusion import METHODS, Frame
-    from ..render.pipeline import camera_light_sh, render, render_gbuffer, scene_radius
+    from ..render.pipeline import camera_light_sh, render_gbuffer, scene_radius
     from ..render.raster import rasterize, resolve_gbuffer, upload_scene
     from ..scene.files import load_scene
     from ..settings import Settings
@@ -44,14 +46,14 @@ def run(args) -> int:
     if not 1 <= args.repeat <= 1000:
         raise InputError(f"--repeat: expected 1..1000, got {args.repeat}")
     for key in ("width", "height"):
-        if not 1 <= getattr(args, key) <= 16384:
-            raise InputError(f"--{key}: expected 1..16384 pixels, got {getattr(args, key)}")
+        options.check_side(key, getattr(args, key))
     settings = Settings(samples=args.samples, bands=args.bands, gt_rays=args.gt_rays)
     if args.json:
         from ..io import check_output_path
         check_output_path(args.json, (".json",))
-    device = options.init_warp(args.device, args.threads)
+    device = options.init_warp(args.device, args.threads, quiet=args.quiet)
     sync = lambda: wp.synchronize_device(device)  # noqa: E731
+    status = options.Status("bench", 1 if args.stage == "raster" else 7, args.quiet)
     rep = args.repeat
     ms: dict[str, float] = {}
 
@@ -62,6 +64,7 @@ def run(args) -> int:
         return median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3, stress.n_triangles
 
     if args.stage == "raster":
+        status(f"rasterizing the stress scene, {rep} times")
         t, n = stress_raster_ms()
         print(f"raster stress ({n} triangles, {args.width}x{args.height}, {device}, "
               f"{parallel.tile_count(device)} threads): median {t:.1f} ms over {rep} runs, "
@@ -89,6 +92,7 @@ def run(args) -> int:
     from dataclasses import replace
     frame_sh = replace(frame, want_shv=True, fused_light=None)
 
+    status(f"raster and resolve ({args.scene}, {args.width}x{args.height}, {rep} runs each after a warm-up)")
     ms["raster"] = median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3
     ms["resolve"] = median_time(lambda: resolve_gbuffer(vis, ds), rep, sync) * 1e3
     # "sshao" is the paper's point estimator; sshao_horizon / sshao_bitmask the slice walk's SSSHO
@@ -97,25 +101,39 @@ def run(args) -> int:
     for vis in ("horizon", "bitmask"):
         methods[f"sshao_{vis}"] = lambda vis=vis: METHODS["sshao"](g, frame, settings.with_(visibility=vis))
     methods["sshao_sh_buffers"] = lambda: METHODS["sshao"](g, frame_sh, points)
+    status("sampling kernels: ssao, sshao, ssdo, gtao, vbao, sshao horizon and bitmask, sshao writing SH buffers")
     ms.update({k: v * 1e3 for k, v in median_times_interleaved(methods, rep, sync).items()})
+    status("filter and shade")
     occ = METHODS["sshao"](g, frame, points)
     ms["filter"] = median_time(lambda: deinterleave(occ.lit, g, radius), rep, sync) * 1e3
     ms["shade"] = median_time(lambda: shade_fused(occ.lit, g), rep, sync) * 1e3
 
     def frame_of(method):
-        return lambda: render(scene, points.with_(method=method), cam, device=device, dscene=ds, want_sh=False)
+        return engine_frame(scene, points.with_(method=method), cam, device, ds)
 
     frame_sshao = frame_of("sshao")
-    frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao}, rep, sync)
+    # the same frame with temporal accumulation, a still camera (reprojection, tests and blend cost
+    # the same for any motion): the warm-up run starts the history, every timed frame blends
+    from ..render.temporal import History
+    history = History()
+    history.prime(0.0, cam)
+    status("whole frames: ssao, sshao, sshao with temporal accumulation")
+    frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao,
+                                       "frame_sshao_temporal": engine_frame(scene, points, cam, device, ds,
+                                                                            history)}, rep, sync)
     ms.update({k: v * 1e3 for k, v in frames.items()})
     threads = parallel.tile_count(device)
     speedup = ceiling = None
+    status(f"thread speedup ({threads} threads over 1) and this machine's ceiling"
+           if wp.get_device(device).is_cpu and threads > 1 else "thread speedup: skipped (one worker)")
     if wp.get_device(device).is_cpu and threads > 1:
         speedup = thread_speedup(frame_sshao, threads, rep, sync)
         ceiling = host_scaling((cam.height, cam.width), threads, rep, device, sync)
+    status("raster stress scene (over 1M triangles)")
     stress_ms, stress_tris = stress_raster_ms()
 
     gt_rate = embree_rate = None
+    status(f"ground-truth rays ({settings.gt_rays} per pixel at a quarter of the size), and Embree on the same rays")
     if "gt" in METHODS:
         gcam = cam.with_size(max(1, args.width // 4), max(1, args.height // 4))
         gg = render_gbuffer(ds, gcam)
@@ -135,6 +153,7 @@ def run(args) -> int:
         "ratios": {"sshao_over_ssao": ms["sshao"] / ms["ssao"], "frame_sshao_over_frame_ssao": ms["frame_sshao"] / ms["frame_ssao"],
                    "ssdo_over_sshao": ms["ssdo"] / ms["sshao"],
                    "sshao_sh_buffers_over_ssao": ms["sshao_sh_buffers"] / ms["ssao"],
+                   "frame_temporal_over_frame_sshao": ms["frame_sshao_temporal"] / ms["frame_sshao"],
                    "sshao_bitmask_over_ssao": ms["sshao_bitmask"] / ms["ssao"],
                    "sshao_horizon_over_ssao": ms["sshao_horizon"] / ms["ssao"],
                    "gtao_over_ssao": ms["gtao"] / ms["ssao"], "vbao_over_ssao": ms["vbao"] / ms["ssao"]},

@@ -9,29 +9,67 @@ import time
 from pathlib import Path
 
 from ..errors import InputError
+from ..settings import DEFAULT_HISTORY, MAX_HISTORY
 
 
 def add_arguments(p) -> None:
     options.add_scene_args(p)
     options.add_settings_args(p)
-    p.add_argument("--out", default="out/render.png",
+    p.add_argument("--out", default=None,
                    help="output file: .exr (all channels, docs/conventions.md) or .png (tone-mapped sRGB); "
-                        ".gif with --orbit; .png with --compare. The folder must exist (out/ is created) "
-                        "(default out/render.png)")
+                        "with --orbit a .gif, or one file per frame from a printf-style pattern such as "
+                        "DIR/%%03d.exr or DIR/%%03d.png; .png with --compare. The folder must exist (out/ is "
+                        "created) (default out/SCENE_METHOD.png, out/SCENE_METHOD_orbit.gif, out/SCENE_compare.png)")
+    p.add_argument("--exposure", type=float, default=0.0,
+                   help="PNG/GIF brightness in stops: radiance x 2^EXPOSURE before the tone curve, which keeps "
+                        "values up to 0.5 (mid-grey) as they are and rolls higher ones off towards white (default 0)")
     p.add_argument("--compare", metavar="M1,M2,...",
                    help="render these methods (e.g. ssao,sshao,gt) into one labelled side-by-side PNG with a close-up")
     p.add_argument("--orbit", type=int, metavar="FRAMES",
                    help="render FRAMES frames (2..3600) of the camera orbiting the scene's target, with animated "
-                        "meshes moving, to a .gif")
+                        "meshes moving, to a .gif or one file per frame (--out DIR/%%03d.exr)")
     p.add_argument("--fps", type=float, default=24.0, help="frame rate of --orbit and of mesh animations (default 24)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    p.add_argument("--temporal", action="store_true",
+                   help="with --orbit: blend each frame's filtered occlusion with the reprojected history of the "
+                        "last frames (the pattern changes every frame; screen-space methods)")
+    p.add_argument("--history", type=int, default=None, metavar="FRAMES",
+                   help=f"--temporal's history length N: frames blended with weight 1/N, 1..{MAX_HISTORY} "
+                        f"(default {DEFAULT_HISTORY})")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, compilation note or summary")
 
 
-def _output_path(args) -> Path:
+def default_output(scene_name: str, method: str, orbit: bool = False, compare: bool = False) -> Path:
+    """out/SCENE_METHOD.png (out/SCENE_METHOD_orbit.gif, out/SCENE_compare.png), the scene's name
+    reduced to letters, digits, '-' and '_'."""
+    import re
+
+    stem = re.sub(r"[^A-Za-z0-9_-]+", "_", scene_name).strip("_") or "scene"
+    if compare:
+        return Path("out") / f"{stem}_compare.png"
+    return Path("out") / (f"{stem}_{method}_orbit.gif" if orbit else f"{stem}_{method}.png")
+
+
+def _output_path(args, scene_name: str, method: str) -> Path:
     from ..io import check_output_path
 
+    from ..viz.animate import frame_path, is_frame_pattern
+
+    out = Path(args.out) if args.out else default_output(scene_name, method, bool(args.orbit), bool(args.compare))
+    if is_frame_pattern(out):
+        if not args.orbit:
+            raise InputError(f"--out '{out}': a per-frame pattern ('%') needs --orbit")
+        try:
+            first, second = frame_path(out, 0), frame_path(out, 1)
+        except (TypeError, ValueError):
+            first = second = None
+        if first is None or first == second or "%" in str(out.parent):
+            raise InputError(f"--out '{out}': expected one integer field in the file name, such as DIR/%03d.exr")
+        check_output_path(first, (".exr", ".png"))
+        return out
+    if args.orbit and out.suffix.lower() in (".exr", ".png"):
+        raise InputError(f"--out '{out}': with --orbit, expected a .gif or one file per frame from a pattern "
+                         f"such as DIR/%03d{out.suffix.lower()}")
     formats = (".gif",) if args.orbit else (".png",) if args.compare else (".exr", ".png")
-    out = Path(args.out)
     if out.suffix.lower() not in formats:
         check_output_path(out, formats)  # raises with the format message
     if out.parent == Path("out") and not out.parent.exists():
@@ -55,13 +93,14 @@ def _summary(out: Path, what: str, timings: dict, elapsed: float) -> str:
     return f"wrote {out} ({what}) in {elapsed:.2f} s | {stages}"
 
 
-def write_result(result, out: Path) -> None:
+def write_result(result, out: Path, lighting=None, exposure: float = 0.0) -> None:
+    """EXR: every channel as rendered; PNG: the display image with `lighting`'s sky as background."""
     from ..io import to_display, write_exr, write_png
 
     if out.suffix.lower() == ".exr":
         write_exr(out, result.channels(), result.header())
     else:
-        write_png(out, to_display(result.display_image(), tone=result.rgb is not None))
+        write_png(out, to_display(result.display_image(lighting), tone=result.rgb is not None, exposure=exposure))
 
 
 def run(args) -> int:
@@ -70,30 +109,48 @@ def run(args) -> int:
         raise InputError(f"--orbit: expected 2..3600 frames, got {args.orbit}")
     if not (args.fps > 0 and math.isfinite(args.fps)):
         raise InputError(f"--fps: expected a positive frame rate, got {args.fps}")
+    if not -20.0 <= args.exposure <= 20.0:
+        raise InputError(f"--exposure: expected stops in [-20, 20], got {args.exposure}")
+    if args.history is not None and not args.temporal:
+        raise InputError("--history: needs --temporal")
+    if args.temporal and not args.orbit:
+        raise InputError("--temporal: needs --orbit FRAMES (the history is carried from frame to frame)")
     methods = _compare_methods(args.compare) if args.compare else None
     scene, camera, settings = options.load_inputs(args)
-    if args.orbit:  # every frame stays in memory until the GIF is written
+    if args.temporal and settings.method in ("gbuffer", "gt", "reference"):
+        raise InputError(f"--temporal: applies to the screen-space methods, not --method {settings.method}")
+    history = (DEFAULT_HISTORY if args.history is None else args.history) if args.temporal else None
+    if history is not None and not 1 <= history <= MAX_HISTORY:
+        raise InputError(f"--history: expected 1..{MAX_HISTORY} frames, got {history}")
+    if args.orbit and Path(args.out).suffix.lower() == ".gif":  # every frame stays in memory until the GIF is written
         px = camera.width * camera.height
         options.check_memory(px, scene.n_triangles, f"{camera.width}x{camera.height} x {args.orbit} frames",
                          extra_bytes=px * args.orbit * options.BYTES_PER_GIF_PIXEL)
-    out = _output_path(args)
-    device = options.init_warp(args.device, args.threads)
+    out = _output_path(args, scene.name, settings.method)
+    device = options.init_warp(args.device, args.threads, quiet=args.quiet)
     t0 = time.perf_counter()
     if methods:
         from ..viz.compare import render_comparison
 
-        timings = render_comparison(scene, camera, settings, methods, device, out, progress=not args.quiet)
+        timings = render_comparison(scene, camera, settings, methods, device, out, progress=not args.quiet,
+                                    exposure=args.exposure)
         what = f"{', '.join(methods)} side by side, {camera.width}x{camera.height}"
     elif args.orbit:
         from ..viz.animate import render_orbit
 
-        timings = render_orbit(scene, camera, settings, device, out, args.orbit, args.fps, progress=not args.quiet)
-        what = f"{args.orbit} frames of {settings.method}, median frame {timings['frame'] * 1e3:.1f} ms"
+        timings = render_orbit(scene, camera, settings, device, out, args.orbit, args.fps, progress=not args.quiet,
+                               history=history, exposure=args.exposure)
+        what = f"{args.orbit} frames of {settings.method}" + (f", temporal (history {history})" if history else "") \
+            + f", median frame {timings['frame'] * 1e3:.1f} ms"
     else:
         from tqdm import tqdm
 
-        from ..render.pipeline import render
+        from ..render.pipeline import render, warm_up
 
+        # compile and load the frame's kernels first: the stage times and the total are the render's own
+        want_sh = out.suffix.lower() == ".exr"
+        dscene = warm_up(scene, settings, camera, device, want_sh=want_sh)
+        t0 = time.perf_counter()
         # A stage bar, shown only when the render takes over a second; the ray-traced methods draw
         # their own per-pixel bar instead.
         t_start = time.perf_counter()
@@ -101,13 +158,13 @@ def run(args) -> int:
         try:
             with tqdm(total=1 if settings.method == "gbuffer" else 4, desc=settings.method, delay=1.0,
                       disable=not staged, leave=False) as bar:
-                result = render(scene, settings, camera, device=device, progress=not args.quiet,
-                                want_sh=out.suffix.lower() == ".exr", on_stage=lambda _stage: bar.update(1))
+                result = render(scene, settings, camera, device=device, dscene=dscene, progress=not args.quiet,
+                                want_sh=want_sh, on_stage=lambda _stage: bar.update(1))
         except KeyboardInterrupt:
             if staged and time.perf_counter() - t_start > 1.0:
                 sys.stderr.write("\n")  # end the bar's line before the CLI's one-line message
             raise
-        write_result(result, out)
+        write_result(result, out, scene.lighting, args.exposure)
         timings = result.timings
         count = f"{settings.gt_rays} rays" if settings.method in ("gt", "reference") else f"{settings.samples} samples"
         what = f"{settings.method}, {camera.width}x{camera.height}, {count}, {settings.bands} bands, " \

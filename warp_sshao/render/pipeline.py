@@ -1,18 +1,20 @@
 """``render()`` composes the stages and records per-stage times; it owns no algorithm itself.
 
-    upload_scene -> rasterize -> resolve_gbuffer -> METHODS[method] -> deinterleave -> sh_lowpass -> shade
+    upload_scene -> rasterize -> resolve_gbuffer -> METHODS[method] -> deinterleave -> sh_lowpass
+    [-> temporal.History.accumulate] -> shade
 """
 from __future__ import annotations
 
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import warp as wp
 
-from .. import sh
+from .. import __version__, sh
+from ..io import EXR_CHANNELS, split_channels
 from ..scene.camera import Camera
 from .filtering import deinterleave, deinterleave_shade, deinterleave_shade_ao, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
@@ -36,46 +38,57 @@ class RenderResult:
     def channels(self) -> dict[str, np.ndarray]:
         """EXR channels named as in docs/conventions.md (camera space)."""
         g = self.gbuffer.numpy()
-        ch: dict[str, np.ndarray] = {}
-        if self.rgb is not None:
-            rgb = self.rgb.numpy()
-            ch.update({"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2]})
-        ch["A"] = g["coverage"]
-        ch["Z"] = g["depth"]
-        for name in ("position", "sh_normal", "geo_normal"):
-            for k, axis in enumerate("XYZ"):
-                ch[f"{name}.{axis}"] = g[name][..., k]
-        for k, c in enumerate("RGB"):
-            ch[f"albedo.{c}"] = g["albedo"][..., k]
         prim = g["prim_index"]
         if self.prim_map is not None:  # name the file's triangles, counting the skipped degenerate ones
             prim = np.where(prim >= 0, self.prim_map[np.maximum(prim, 0)], -1)
-        ch["prim_index"] = prim.astype(np.float32)
+        g["prim_index"] = prim.astype(np.float32)
         occ = self.occlusion
+        layers = {"rgb": self.rgb, **g, "ao": None, "shV": None, "shT": None, "bent_normal": self.bent_normal,
+                  "motion": self.gbuffer.motion}
         if occ is not None:
-            ch["ao"] = occ.ao.numpy()
-            nb = occ.bands * occ.bands
-            for name, arr in (("shV", occ.shV), ("shT", occ.shT)):
-                if arr is not None:
-                    a = arr.numpy()
-                    for k in range(nb):
-                        ch[f"{name}.{k}"] = a[..., k]
-        if self.bent_normal is not None:
-            b = self.bent_normal.numpy()
-            for k, axis in enumerate("XYZ"):
-                ch[f"bent_normal.{axis}"] = b[..., k]
+            layers.update(ao=occ.ao, shV=occ.shV, shT=occ.shT)
+        nb = occ.bands * occ.bands if occ is not None else 0
+        ch: dict[str, np.ndarray] = {}
+        for name in EXR_CHANNELS:
+            a = layers[name]
+            if a is not None:
+                ch.update(split_channels(name, a if isinstance(a, np.ndarray) else a.numpy(), nb))
         return ch
 
-    def header(self) -> dict[str, str]:
+    def header(self) -> dict:
+        """EXR header attributes (docs/conventions.md, "Output files"): the string attributes (camera
+        JSON, method, samples, bands, radius, seed, gt_rays, software), and typed ones: worldToCamera
+        (M44f, Imath's row-vector convention p_cam = p_world M: the transpose of Camera.view_matrix),
+        cameraEye / cameraTarget / cameraUp (V3f), cameraFovY (degrees) / cameraNear / cameraFar
+        (float), every Settings field as "settings.<name>" (int, float, string; booleans 0/1; radius
+        the R used) and softwareVersion (the package version; OpenEXR drops an attribute named "version")."""
         s = self.settings
-        return {"camera": json.dumps(self.camera.to_json_dict()), "method": s.method, "samples": str(s.samples),
+        c = self.camera
+        typed = {"worldToCamera": np.ascontiguousarray(c.view_matrix().T, np.float32),
+                 "cameraEye": np.asarray(c.eye, np.float32), "cameraTarget": np.asarray(c.target, np.float32),
+                 "cameraUp": np.asarray(c.up, np.float32), "cameraFovY": float(c.fov_y_deg),
+                 "cameraNear": float(c.near), "cameraFar": float(c.far), "softwareVersion": __version__}
+        for f in fields(Settings):
+            v = float(self.radius) if f.name == "radius" else getattr(s, f.name)
+            typed[f"settings.{f.name}"] = int(v) if isinstance(v, bool) else v
+        return {"camera": json.dumps(c.to_json_dict()), "method": s.method, "samples": str(s.samples),
                 "bands": str(s.bands), "radius": repr(float(self.radius)), "seed": str(s.seed),
-                "gt_rays": str(s.gt_rays), "software": "warp_sshao"}
+                "gt_rays": str(s.gt_rays), "software": "warp_sshao", **typed}
 
-    def display_image(self) -> np.ndarray:
-        """(H, W, 3) linear image for PNG: shaded RGB, else ao, else shaded normals."""
+    def display_image(self, lighting=None) -> np.ndarray:
+        """(H, W, 3) linear image for PNG: shaded RGB, else ao, else shaded normals. With `lighting`
+        (the scene's) the shaded image shows its sky or environment where no geometry covers a pixel."""
         if self.rgb is not None:
-            return self.rgb.numpy()
+            rgb = self.rgb.numpy()
+            if lighting is None:
+                return rgb
+            empty = self.gbuffer.coverage.numpy() == 0
+            if empty.any():
+                rgb = rgb.copy()  # on the CPU .numpy() shares the render's buffer
+                rays = self.camera.pixel_rays()[empty]
+                world = (rays / np.linalg.norm(rays, axis=1, keepdims=True)) @ self.camera.view_rotation()
+                rgb[empty] = lighting.background(world)
+            return rgb
         if self.occlusion is not None:
             return np.repeat(self.occlusion.ao.numpy()[..., None], 3, axis=2)
         g = self.gbuffer.numpy()
@@ -118,9 +131,26 @@ def render_gbuffer(dscene: DeviceScene, camera: Camera, timings: dict | None = N
     return g
 
 
+WARM_UP_SIZE = 16  # pixels per side of warm_up's frame: every kernel runs, in a few milliseconds
+WARM_UP_RAYS = 16  # rays per pixel of its ray-traced frame (a runtime parameter of the same kernels)
+
+
+def warm_up(scene, settings: Settings, camera: Camera | None = None, device=None, t: float = 0.0,
+            dscene: DeviceScene | None = None, want_sh: bool = True) -> DeviceScene:
+    """Render a WARM_UP_SIZE-square frame with `settings` so that every Warp module the frame needs is
+    compiled and loaded (the first use compiles for seconds); a ``render`` after it times only its
+    own work. Returns the uploaded scene, for that render to reuse."""
+    camera = (camera or scene.camera).with_size(WARM_UP_SIZE, WARM_UP_SIZE)
+    if dscene is None:
+        dscene = upload_scene(*scene.flatten(t), device=device)
+    render(scene, settings.with_(gt_rays=min(settings.gt_rays, WARM_UP_RAYS)), camera, t=t, dscene=dscene,
+           want_sh=want_sh)
+    return dscene
+
+
 def render(scene, settings: Settings, camera: Camera | None = None, device=None, t: float = 0.0,
            dscene: DeviceScene | None = None, progress: bool = False, want_sh: bool = True,
-           on_stage=None) -> RenderResult:
+           on_stage=None, history=None) -> RenderResult:
     """Render `scene` (a ``scene.Scene``) with `settings`; `camera` defaults to the scene's.
 
     `want_sh` False is for frames whose SH buffers nobody reads (PNG, animation, benchmark): shV and
@@ -130,7 +160,9 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     SH-buffer path's (tested); only the stored shT is missing. SSAO's second blur pass always shades
     (``deinterleave_shade_ao``), as an engine would run it.
     `on_stage(name)` is called after each stage ("gbuffer", "sample", "filter", "shade"), e.g. to
-    drive a progress bar."""
+    drive a progress bar. `history` (``temporal.History``, screen-space methods): this frame takes
+    the history's per-frame pattern, its filtered outputs are blended with the history (timed as
+    "temporal") and become the next frame's; the filters then never shade in their last pass."""
     done = on_stage or (lambda _name: None)
     camera = camera or scene.camera
     timings: dict[str, float] = {}
@@ -161,16 +193,18 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     frame = Frame(camera=camera, radius=radius, light_sh=light_sh, scene=dscene, lighting=scene.lighting,
                   world_to_camera=camera.view_rotation(), progress=progress, scene_extent=diag, want_shv=want_sh,
                   fused_light=fused)
-    occ = METHODS[settings.method](g, frame, settings)
+    occ = METHODS[settings.method](g, frame, history.frame_settings(settings) if history else settings)
     _sync(device)
     timings["sample"] = time.perf_counter() - t0
     done("sample")
-    result.occlusion = occ
+    # the filter and shade passes return new buffers; they go into a new OcclusionResult (the frame's
+    # result.occlusion), never into the method's own, which stays as it was sampled
+    occ = result.occlusion = replace(occ, timings=dict(occ.timings))
 
     t0 = time.perf_counter()
     # SSAO's and the fused SSSHO frame's second blur pass shades too (deinterleave_shade_ao,
     # deinterleave_shade): their "shade" time is then 0
-    shaded = screen_space and settings.deinterleave and (occ.lit is not None or ao_only)
+    shaded = screen_space and settings.deinterleave and (occ.lit is not None or ao_only) and history is None
     if shaded and occ.lit is not None:
         result.rgb, occ.ao = deinterleave_shade(occ.lit, g, radius)
         occ.lit = None
@@ -179,7 +213,9 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
         if occ.shV is not None:  # GTAO's and VBAO's bent normal
             occ.shV = deinterleave(occ.shV, g, radius)
     elif screen_space and settings.deinterleave:
-        if occ.shT is not None:  # ao follows from the filtered shT (band 0) when shading
+        if occ.lit is not None:  # the fused SSSHO frame with a history: blended before shading
+            occ.lit = deinterleave(occ.lit, g, radius)
+        elif occ.shT is not None:  # ao follows from the filtered shT (band 0) when shading
             occ.shT = deinterleave(occ.shT, g, radius, g_l)
             if occ.shV is not None:
                 occ.shV = deinterleave(occ.shV, g, radius, g_l)
@@ -195,6 +231,15 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     _sync(device)
     timings["filter"] = time.perf_counter() - t0
     done("filter")
+    if history is not None:
+        t0 = time.perf_counter()
+        lit_shaded = history.accumulate(occ, g, scene, t, camera)
+        if lit_shaded is not None:  # the fused frame's blend shaded too
+            result.rgb, occ.ao = lit_shaded
+            occ.lit = None
+            shaded = True
+        _sync(device)
+        timings["temporal"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     if shaded:

@@ -125,6 +125,14 @@ class GBuffer:
     face_albedo vec3    (F,) the scene's per-triangle albedo, which prim_index points into
     vertices, faces     the frame's camera-space vertices and the scene's faces
 
+    Set by ``reproject`` (the previous frame's camera and rigid mesh poses), else None:
+    motion        vec2  this pixel's position in the previous frame minus its centre, in pixels
+                        (+x right, +y down; docs/conventions.md's ``motion.X/.Y``); 0 if empty or if
+                        the point was behind the previous camera
+    prev_position vec3  the pixel's surface point in the previous frame's camera space (its mesh in
+                        the previous pose); 0 if empty
+    prev_normal   vec3  its shading normal there (carried by the same rigid motion); 0 if empty
+
     geo_normal, depth, albedo and coverage follow from the others; they are made on first use (a
     frame that only shades reads the albedo through prim_index and never writes them).
     """
@@ -136,6 +144,9 @@ class GBuffer:
     vertices: wp.array
     faces: wp.array
     camera: Camera
+    motion: wp.array | None = field(default=None, repr=False, compare=False)
+    prev_position: wp.array | None = field(default=None, repr=False, compare=False)
+    prev_normal: wp.array | None = field(default=None, repr=False, compare=False)
     _derived: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
@@ -631,6 +642,39 @@ def derive_attributes(row0: int, gb_position: wp.array2d(dtype=wp.vec3), gb_prim
     out_coverage[row, col] = wp.where(covered, 1.0, 0.0)
 
 
+@wp.func(inline=True)
+def motion_of(p: RasterParams, x: wp.vec3, row: int, col: int) -> wp.vec2:
+    """Pixel (row, col)'s motion vector (GBuffer.motion) when its point is x in the camera space of
+    the previous frame (p): x's projection there minus the pixel's centre; 0 behind that camera."""
+    iz = -1.0 / wp.where(x[2] < 0.0, x[2], -1.0)
+    m = wp.vec2(0.5 * float(p.width) + x[0] * iz * float(p.sx) - (float(col) + 0.5),
+                0.5 * float(p.height) - x[1] * iz * float(p.sy) - (float(row) + 0.5))
+    return wp.where(x[2] < 0.0, m, wp.vec2(0.0))
+
+
+@wp.kernel
+def reproject_pixels(row0: int, p: RasterParams, gb_position: wp.array2d(dtype=wp.vec3),
+                     gb_normal: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
+                     face_group: wp.array(dtype=wp.int32), to_prev: wp.array(dtype=wp.mat44),
+                     out_motion: wp.array2d(dtype=wp.vec2), out_prev_position: wp.array2d(dtype=wp.vec3),
+                     out_prev_normal: wp.array2d(dtype=wp.vec3)):
+    # p: the previous frame's camera; to_prev[face_group[tri]]: the rigid map from this frame's
+    # camera space to the previous one's for the triangle's mesh (its motion and the camera's)
+    r, col = wp.tid()
+    row = row0 + r
+    tri = gb_prim[row, col]
+    if tri < 0:
+        out_motion[row, col] = wp.vec2(0.0)
+        out_prev_position[row, col] = wp.vec3(0.0)
+        out_prev_normal[row, col] = wp.vec3(0.0)
+        return
+    m = to_prev[face_group[tri]]
+    x = wp.transform_point(m, gb_position[row, col])
+    out_motion[row, col] = motion_of(p, x, row, col)
+    out_prev_position[row, col] = x
+    out_prev_normal[row, col] = wp.transform_vector(m, gb_normal[row, col])
+
+
 # ------------------------------------------------------------------------------------------------
 # Python wrappers
 
@@ -701,4 +745,23 @@ def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
     else:
         launch_rows(resolve_pixels, shape, [params, vis.keys, vis.vertices, scene.faces, scene.corner_normals,
                                             *outputs], device)
+    return g
+
+
+def reproject(g: GBuffer, face_group: wp.array, to_prev: np.ndarray, prev_camera: Camera) -> GBuffer:
+    """Set `g`'s ``motion``, ``prev_position`` and ``prev_normal`` (GBuffer) for the previous frame
+    seen by `prev_camera` (its image size must be `g`'s). Motion is rigid per group of triangles:
+    `face_group` (F,) int32 the group of each flattened triangle, `to_prev` (G, 4, 4) the map from
+    this frame's camera space to the previous frame's for each group (``Scene.face_groups``, ``Scene.motion_to``)."""
+    device = g.device
+    if (prev_camera.height, prev_camera.width) != g.shape:
+        raise ValueError(f"the previous camera's image is {prev_camera.width}x{prev_camera.height}, "
+                         f"this frame's {g.shape[1]}x{g.shape[0]}")
+    ensure_loaded(__name__, device)
+    g.motion = buffers.empty(g.shape, wp.vec2, device)
+    g.prev_position = buffers.empty(g.shape, wp.vec3, device)
+    g.prev_normal = buffers.empty(g.shape, wp.vec3, device)
+    mats = wp.array(np.ascontiguousarray(to_prev, np.float32).reshape(-1, 4, 4), dtype=wp.mat44, device=device)
+    launch_rows(reproject_pixels, g.shape, [raster_params(prev_camera), g.position, g.sh_normal, g.prim_index,
+                                            face_group, mats, g.motion, g.prev_position, g.prev_normal], device)
     return g

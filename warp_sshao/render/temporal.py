@@ -1,0 +1,295 @@
+"""Temporal accumulation: each frame's filtered occlusion blended with the reprojected history.
+
+Per covered pixel, after the 4x4 blur (``pipeline.render`` with a ``History``):
+
+1. Reprojection. ``raster.reproject`` gives the pixel's surface point and normal in the previous
+   frame (previous camera, previous pose of its rigidly animated mesh) and its position there
+   (``motion``). The previous frame's output is fetched there bilinearly.
+2. Disocclusion. A bilinear tap counts only where the previous frame saw the same surface: the
+   expected point lies within ``PLANE_TOLERANCE`` x its depth of the tap's tangent plane, and the
+   tap's normal is within ``NORMAL_COS`` of the expected one. Taps that fail drop out of the
+   bilinear weights; below ``MIN_WEIGHT`` of them left, the history is rejected (the pixel restarts).
+3. Rotation. SH vectors are camera-space: the history (shT) is rotated from the previous camera's
+   frame into this one's (``sh.rotation_matrix``). Scalars (ao, irradiance, radiance) are not.
+4. Clamping. Each channel of the history is clamped to the min/max of the current filtered values
+   over the 4x4 window of the blur (columns and rows -2..+1, covered pixels only): history that
+   disagrees with what this frame sees (a moving contact shadow, a surface that changed) is pulled
+   into this frame's range instead of ghosting.
+5. Blend. out = h + (current - h) / n with n = min(count + 1, length): a plain mean over the first
+   frames, an exponential average with weight 1 / length after that. The count is kept per pixel
+   (bilinearly reprojected), 1 where the history was rejected.
+
+The blend works on whatever per-pixel outputs the method produced, after filtering: shT (ao follows
+from it), else ao, plus SSDO's radiance, or the fused SSSHO frame's (irradiance, ao). A method added
+later gets it without change. shV and the bent normal stay the current frame's.
+
+So that history adds directions instead of repeating them, frame k draws its 4x4 pattern (and the
+horizon methods their slices) from seed + (k mod PATTERN_CYCLE) (``History.frame_settings``): every
+frame's 16 sets are new, each stratified as the seeded one.
+"""
+
+import numpy as np
+import warp as wp
+
+from .. import sh
+from ..errors import InputError
+from ..runtime import buffers
+from ..runtime.parallel import ensure_loaded, launch_rows
+from ..scene.camera import Camera
+from ..settings import DEFAULT_HISTORY, MAX_HISTORY
+from .raster import GBuffer, RasterParams, motion_of, raster_params, reproject
+from .shading import exit_radiance, shade_fused
+
+wp.set_module_options({"enable_backward": False})
+
+# Disocclusion thresholds. Plane distance as a fraction of the point's depth: 0 on any plane the
+# tap lies on (a floor at a grazing angle too), a tessellated sphere's neighbouring facet stays far
+# below it, a surface in front of or behind the point far above it.
+PLANE_TOLERANCE = 0.01
+NORMAL_COS = 0.9  # normals within ~26 degrees
+MIN_WEIGHT = 0.25  # bilinear weight of the accepted taps below which the history is rejected
+PATTERN_CYCLE = 64  # per-frame pattern seeds seed + (k mod this)
+
+
+@wp.struct
+class BlendParams:
+    width: int
+    height: int
+    length: float  # the history length: the largest n of the 1/n weight
+    plane_tol: float
+    normal_cos: float
+    min_weight: float
+
+
+@wp.func
+def accepted(hist_position: wp.array2d(dtype=wp.vec3), hist_normal: wp.array2d(dtype=wp.vec3), p: BlendParams,
+             row: int, col: int, xe: wp.vec3, ne: wp.vec3) -> float:
+    """1 where tap (row, col) of the previous frame holds the surface the expected point xe (normal
+    ne, previous camera space) lies on, else 0."""
+    if row < 0 or row >= p.height or col < 0 or col >= p.width:
+        return 0.0
+    xp = hist_position[row, col]
+    if xp[2] >= 0.0:
+        return 0.0
+    n = hist_normal[row, col]
+    if wp.abs(wp.dot(n, xe - xp)) > p.plane_tol * (-xe[2]) or wp.dot(n, ne) < p.normal_cos:
+        return 0.0
+    return 1.0
+
+
+def _make_blend(channels: int, rotate: bool, shade: bool = False) -> wp.Kernel:
+    """The blend of a buffer whose first `channels` floats per pixel are blended (the rest are
+    written 0: SH entries past bands^2), rotated between the cameras' frames when `rotate` (SH). The
+    reprojection (``raster.reproject``'s) runs in the same kernel, which writes the motion vectors.
+    `shade`: the buffer is the fused SSSHO frame's (irradiance, ao), also shaded as
+    ``shading.shade_fused`` does it (out_rgb, out_ao): one pass less."""
+    Vec = wp.types.vector(length=channels, dtype=wp.float32)
+    Rot = wp.types.matrix(shape=(channels, channels), dtype=wp.float32)
+
+    def blend_history(row0: int, p: BlendParams, prev: RasterParams, cur: wp.array3d(dtype=float),
+                      hist: wp.array3d(dtype=float), hist_count: wp.array2d(dtype=float),
+                      hist_position: wp.array2d(dtype=wp.vec3), hist_normal: wp.array2d(dtype=wp.vec3),
+                      gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
+                      gb_prim: wp.array2d(dtype=wp.int32), face_group: wp.array(dtype=wp.int32),
+                      to_prev: wp.array(dtype=wp.mat44), rot: Rot, face_albedo: wp.array(dtype=wp.vec3),
+                      out: wp.array3d(dtype=float), out_count: wp.array2d(dtype=float),
+                      out_motion: wp.array2d(dtype=wp.vec2), out_rgb: wp.array2d(dtype=wp.vec3),
+                      out_ao: wp.array2d(dtype=float)):
+        r, col = wp.tid()
+        row = row0 + r
+        for k in range(wp.static(channels), cur.shape[2]):
+            out[row, col, k] = 0.0
+        tri = gb_prim[row, col]
+        if tri < 0:  # background
+            for k in range(wp.static(channels)):
+                out[row, col, k] = cur[row, col, k]
+            out_count[row, col] = 0.0
+            out_motion[row, col] = wp.vec2(0.0)
+            if wp.static(shade):
+                out_rgb[row, col] = wp.vec3(0.0)
+                out_ao[row, col] = 0.0
+            return
+        # the current neighbourhood's range: the blur's 4x4 window, covered pixels only
+        lo = Vec()
+        hi = Vec()
+        for k in range(wp.static(channels)):
+            lo[k] = cur[row, col, k]
+            hi[k] = lo[k]
+        for dj in range(wp.static(-2), wp.static(2)):
+            for di in range(wp.static(-2), wp.static(2)):
+                j = wp.clamp(row + dj, 0, p.height - 1)
+                i = wp.clamp(col + di, 0, p.width - 1)
+                if gb_prim[j, i] >= 0:
+                    for k in range(wp.static(channels)):
+                        v = cur[j, i, k]
+                        lo[k] = wp.min(lo[k], v)
+                        hi[k] = wp.max(hi[k], v)
+        # the point and its normal in the previous frame, and where it was seen there
+        m = to_prev[face_group[tri]]
+        xe = wp.transform_point(m, gb_position[row, col])
+        ne = wp.transform_vector(m, gb_normal[row, col])
+        motion = motion_of(prev, xe, row, col)
+        out_motion[row, col] = motion
+        # bilinear fetch at the reprojected position, disoccluded taps left out
+        qx = float(col) + motion[0]  # tap i's centre is at i + 0.5: the taps around col + 0.5 + motion
+        qy = float(row) + motion[1]
+        x0 = int(wp.floor(qx))
+        y0 = int(wp.floor(qy))
+        fx = qx - float(x0)
+        fy = qy - float(y0)
+        h = Vec()
+        wsum = float(0.0)
+        csum = float(0.0)
+        if xe[2] < 0.0:
+            for t in range(4):
+                tx = x0 + t % 2
+                ty = y0 + t // 2
+                wt = wp.where(t % 2 == 1, fx, 1.0 - fx) * wp.where(t // 2 == 1, fy, 1.0 - fy)
+                wt = wt * accepted(hist_position, hist_normal, p, ty, tx, xe, ne)
+                if wt > 0.0:
+                    for k in range(wp.static(channels)):
+                        h[k] = h[k] + wt * hist[ty, tx, k]
+                    csum += wt * hist_count[ty, tx]
+                    wsum += wt
+        n = float(1.0)
+        if wsum >= p.min_weight:
+            inv = 1.0 / wsum
+            h = h * inv
+            if wp.static(rotate):
+                h = rot * h
+            n = wp.min(csum * inv + 1.0, p.length)
+            a = 1.0 / n
+            for k in range(wp.static(channels)):
+                v = wp.clamp(h[k], lo[k], hi[k])
+                h[k] = v + (cur[row, col, k] - v) * a
+        else:
+            for k in range(wp.static(channels)):
+                h[k] = cur[row, col, k]
+        for k in range(wp.static(channels)):
+            out[row, col, k] = h[k]
+        out_count[row, col] = n
+        if wp.static(shade):
+            out_rgb[row, col] = exit_radiance(tri, face_albedo, wp.vec3(h[0], h[1], h[2]))
+            out_ao[row, col] = wp.clamp(h[3], 0.0, 1.0)
+
+    return wp.Kernel(blend_history, key=f"blend_history_{channels}{'_sh' if rotate else ''}{'_lit' if shade else ''}",
+                     module=wp.get_module(__name__))
+
+
+# every variant built at import, so that the module compiles once: ao (1), radiance (3), the fused
+# frame's (irradiance, ao) (4, shaded), and shT of 1..4 bands (1, 4, 9, 16; rotated past band 0)
+BLEND = {(c, rot, lit): _make_blend(c, rot, lit) for c, rot, lit in ((1, False, False), (3, False, False),
+                                                                     (4, False, True), (4, True, False),
+                                                                     (9, True, False), (16, True, False))}
+
+
+def _float_view(a: wp.array) -> wp.array:
+    return a.reshape((*a.shape, 1)) if a.dtype == wp.float32 else a.view(float)
+
+
+# the per-pixel outputs that are blended, and whether they hold SH vectors
+BLENDED = (("lit", False), ("shT", True), ("ao", False), ("radiance", False))
+
+
+_GROUPS: dict = {}
+
+
+def _face_groups(scene, device) -> wp.array:
+    """``Scene.face_groups`` on the device, kept for the last scene seen per device."""
+    key = str(wp.get_device(device))
+    if key not in _GROUPS or _GROUPS[key][0] is not scene:
+        _GROUPS[key] = (scene, wp.array(scene.face_groups(), dtype=wp.int32, device=device))
+    return _GROUPS[key][1]
+
+
+def motion_vectors(g: GBuffer, scene, t: float, camera: Camera, t_prev: float, prev_camera: Camera) -> GBuffer:
+    """``raster.reproject`` of `g` (`scene` at time t seen by `camera`) to the frame at time t_prev
+    seen by `prev_camera`: sets g.motion, g.prev_position and g.prev_normal."""
+    to_prev = scene.motion_to(t, t_prev, camera.view_matrix(), prev_camera.view_matrix())
+    return reproject(g, _face_groups(scene, g.device), to_prev, prev_camera)
+
+
+class History:
+    """The state carried from frame to frame by ``pipeline.render(..., history=)``: the previous
+    frame's time and camera (for the motion vectors), its G-buffer points and normals, its blended
+    outputs and their per-pixel frame counts. `length`: the history length N of the 1/N weight,
+    1..MAX_HISTORY (1: every frame alone, but each with its own pattern)."""
+
+    def __init__(self, length: int = DEFAULT_HISTORY):
+        if isinstance(length, bool) or not isinstance(length, int) or not 1 <= length <= MAX_HISTORY:
+            raise InputError(f"--history: expected a whole number of frames in [1, {MAX_HISTORY}], got {length!r}")
+        self.length = length
+        self.frame = 0  # frames accumulated so far
+        self._pose: tuple[float, Camera] | None = None
+        # the previous frame: "camera", "position", "normal" (its G-buffer), "count" (frames per
+        # pixel) and each blended output by name; None before the first frame
+        self.state: dict | None = None
+
+    def prime(self, t: float, camera: Camera) -> None:
+        """Set the previous frame's time and camera without any history (the frame before the first
+        of an orbit): the first frame then gets motion vectors too."""
+        self._pose = (t, camera)
+
+    def frame_settings(self, settings):
+        """`settings` for this frame's occlusion: the pattern seed moved on by the frame index."""
+        return settings.with_(seed=(settings.seed + self.frame % PATTERN_CYCLE) % (2 ** 31))
+
+    def accumulate(self, occ, g: GBuffer, scene, t: float, camera: Camera):
+        """Blend `occ`'s filtered outputs (``occlusion.OcclusionResult``, replaced in place) with the
+        history, set `g`'s motion vectors (`scene` at time t seen by `camera`), and keep this frame
+        as the next one's history. Returns the shaded (rgb, ao) of the fused SSSHO frame's ``lit``
+        (``shading.shade_fused`` of the blend, in the same kernel), else None."""
+        device = g.device
+        pose = self._pose if self._pose is not None and (self._pose[1].height, self._pose[1].width) == g.shape \
+            else None
+        prev = self.state if pose is not None else None
+        names = [name for name, _ in BLENDED if getattr(occ, name) is not None
+                 and not (name == "ao" and (occ.shT is not None or occ.lit is not None))]
+        names = [name for name in names if prev is not None and name in prev
+                 and prev[name].shape == getattr(occ, name).shape and prev[name].dtype == getattr(occ, name).dtype]
+        state = {"camera": camera, "position": g.position, "normal": g.sh_normal}
+        state.update({name: getattr(occ, name) for name, _ in BLENDED if getattr(occ, name) is not None})
+        count = shaded = None
+        if pose is not None and not names:  # nothing to blend: the motion vectors alone
+            motion_vectors(g, scene, t, camera, *pose)
+        elif names:
+            ensure_loaded(__name__, device)
+            g.motion = buffers.empty(g.shape, wp.vec2, device)
+            groups = _face_groups(scene, device)
+            to_prev = scene.motion_to(t, pose[0], camera.view_matrix(), pose[1].view_matrix()).astype(np.float32)
+            rel = camera.view_rotation() @ np.asarray(prev["camera"].view_rotation()).T
+            p = BlendParams()
+            p.height, p.width = g.shape
+            p.length = float(self.length)
+            p.plane_tol, p.normal_cos, p.min_weight = PLANE_TOLERANCE, NORMAL_COS, MIN_WEIGHT
+            count = buffers.empty(g.shape, float, device)
+        for name in names:
+            cur = getattr(occ, name)
+            is_sh = dict(BLENDED)[name]
+            channels = occ.bands * occ.bands if is_sh else _float_view(cur).shape[2]
+            rotate = is_sh and occ.bands > 1
+            rot = wp.types.matrix(shape=(channels, channels), dtype=wp.float32)(*np.asarray(
+                sh.rotation_matrix(rel, occ.bands) if rotate else np.eye(channels), np.float32).ravel())
+            out = buffers.empty(cur.shape, cur.dtype, device)
+            lit = name == "lit"
+            rgb = buffers.empty(g.shape if lit else (1, 1), wp.vec3, device)
+            ao = buffers.empty(g.shape if lit else (1, 1), float, device)
+            launch_rows(BLEND[channels, rotate, lit], g.shape,
+                        [p, raster_params(pose[1]), _float_view(cur), _float_view(prev[name]), prev["count"],
+                         prev["position"], prev["normal"], g.position, g.sh_normal, g.prim_index, groups,
+                         wp.array(to_prev, dtype=wp.mat44, device=device), rot, g.face_albedo, _float_view(out),
+                         count, g.motion, rgb, ao], device)
+            if lit:
+                shaded = (rgb, ao)
+            setattr(occ, name, out)
+            state[name] = out
+        if count is None:  # no history blended: every covered pixel starts its count
+            count = buffers.empty(g.shape, float, device)
+            wp.copy(count, g.coverage)
+            if occ.lit is not None:
+                shaded = shade_fused(occ.lit, g)
+        state["count"] = count
+        self.state = state
+        self._pose = (t, camera)
+        self.frame += 1
+        return shaded
