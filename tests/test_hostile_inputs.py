@@ -322,7 +322,8 @@ def test_sigterm_sighup_leave_nothing(tmp_path, sig, out):
 
     import time
 
-    args = ["render", "figure1", "--method", "sshao", "--samples", "4096", "--width", "1600", "--height", "1200",
+    args = ["render", "figure1", "--method", "sshao", "--visibility", "points", "--samples", "4096", "--width", "1600",
+            "--height", "1200",
             "--quiet"] + (["--out", out] if out else [])
     p = subprocess.Popen([sys.executable, "-m", "warp_sshao", *args], cwd=tmp_path, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, env=dict(os.environ, PYTHONUNBUFFERED="1"))

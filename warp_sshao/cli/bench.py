@@ -114,7 +114,7 @@ def run(args) -> int:
     ms["shade"] = median_time(lambda: shade_fused(occ.lit, g), rep, sync) * 1e3
 
     def frame_of(method):
-        return engine_frame(scene, settings.with_(method=method), cam, device, ds)
+        return engine_frame(scene, points.with_(method=method), cam, device, ds)
 
     frame_sshao = frame_of("sshao")
     # the same frame with temporal accumulation, a still camera (reprojection, tests and blend cost
@@ -124,7 +124,7 @@ def run(args) -> int:
     history.prime(0.0, cam)
     status("whole frames: ssao, sshao, sshao with temporal accumulation")
     frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao,
-                                       "frame_sshao_temporal": engine_frame(scene, settings, cam, device, ds,
+                                       "frame_sshao_temporal": engine_frame(scene, points, cam, device, ds,
                                                                             history)}, rep, sync)
     ms.update({k: v * 1e3 for k, v in frames.items()})
     threads = parallel.tile_count(device)
