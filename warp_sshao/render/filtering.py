@@ -11,6 +11,7 @@ centre's tangent plane, or with a different normal), so edges stay sharp.
 std. dev. sigma. When the blur runs it applies the scale in its last pass (no extra pass).
 """
 
+import functools
 import math
 from typing import Any
 
@@ -18,7 +19,7 @@ import numpy as np
 import warp as wp
 
 from ..runtime import buffers
-from ..runtime.parallel import CPU_LANES, FMA_OPTIONS, SIMD_OPTIONS, ensure_loaded, lane_module, launch_rows, pixel_lanes
+from ..runtime.parallel import FMA_OPTIONS, SIMD_OPTIONS, ensure_loaded, lane_module, launch_rows, pixel_lanes
 from .raster import GBuffer
 from .shading import Quadric, exit_radiance, quadric_channel, quadric_irradiance
 from ..sh import lowpass_factors, vec16
@@ -250,9 +251,12 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str) -> wp.Kernel:
     return wp.Kernel(blur_lanes, key=key, module=wp.get_module(module))
 
 
-# all built at import, so that the module compiles once with every variant
-BLUR_LANES = {(CPU_LANES, c, shade): _make_blur_lanes(CPU_LANES, c, shade)
-              for c, shade in ((1, ""), (3, ""), (4, ""), (16, ""), (4, "lit"), (1, "ao"))}
+@functools.cache
+def blur_lanes_kernels(lanes: int) -> dict:
+    """The blur kernels for `lanes` pixel lanes, keyed (channels, shade), made on first use, every
+    variant of a lane count at once so that its module compiles once with all of them."""
+    return {(c, shade): _make_blur_lanes(lanes, c, shade)
+            for c, shade in ((1, ""), (3, ""), (4, ""), (16, ""), (4, "lit"), (1, "ao"))}
 
 
 def _channels(dtype) -> int:
@@ -274,7 +278,7 @@ def _blur_lanes(lanes: int, src: wp.array, gbuffer: GBuffer, inv_tol: float, hor
     albedo = gbuffer.face_albedo
     if albedo.shape[0] == 0:  # the shading lanes read entry 0 for empty pixels (weighted 0): there must be one
         albedo = wp.zeros(1, dtype=wp.vec3, device=src.device)
-    launch_rows(BLUR_LANES[lanes, channels, shade], gbuffer.shape,
+    launch_rows(blur_lanes_kernels(lanes)[channels, shade], gbuffer.shape,
                 [_float_view(src), gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.prim_index,
                  albedo.view(float), inv_tol, horizontal, scale_vec, Quadric() if quadric is None else quadric,
                  _float_view(out), out_ao], src.device, lanes)

@@ -13,21 +13,76 @@ from typing import Callable
 
 import warp as wp
 
+from ..errors import InputError
+
 _CPU_FLAGS = getattr(wp.config, "cpu_compiler_flags", None) or "-march=native"  # Warp's own default
 
-# Module options of the kernels with sample loops, which run across pixel lanes (CPU_LANES): 16 lanes
-# of float32 fill one AVX-512 register, which clang uses only when asked (-mprefer-vector-width=512;
-# figure1 1280x720, 16 samples: SSAO kernel 17.5 -> 13.4 ms, SSSHO 23.8 -> 16.8 ms against 8 lanes in
-# 256-bit registers; on a CPU without AVX-512 a lane group takes two registers). -ffp-contract=fast
-# fuses Warp's one-operation-per-statement multiplies and adds into FMAs; interleave 1 keeps one
-# vector body (SSAO kernel 15.1 -> 14.0 ms). -mstackrealign -mstack-alignment=64 puts the lane
-# matrices kept on the stack at a fixed cache-line offset: without it a kernel's speed followed the
-# caller's stack depth (a one-line change in run_tiles moved the SSAO kernel 18 -> 16 ms, SSSHO not
-# at all). CUDA ignores these.
+
+def _numpy_cpu_features() -> dict:
+    """NumPy's run-time CPU feature table (CPUID and the OS's register-state check on x86, HWCAP on
+    Arm), or {} where this NumPy has none."""
+    for name in ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"):
+        try:
+            import importlib
+            return dict(importlib.import_module(name).__cpu_features__)
+        except (ImportError, AttributeError):
+            continue
+    return {}
+
+
+def _cpuinfo_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith(("flags", "Features")):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def detect_isa() -> str:
+    """The widest vector ISA of this CPU, the one Warp's CPU compiler targets (-march=native):
+    "avx512" (AVX-512F: 16 float32 per register), "avx2" (with FMA: 8), "sse" (x86-64's baseline: 4),
+    "neon" (aarch64: 4) or "generic"."""
+    import platform
+
+    machine = platform.machine().lower()
+    if machine in ("aarch64", "arm64"):
+        return "neon"
+    if machine not in ("x86_64", "amd64", "i686", "x86"):
+        return "generic"
+    feats = _numpy_cpu_features()
+    if feats:
+        has = lambda name: bool(feats.get(name.upper()))  # noqa: E731
+    else:
+        flags = _cpuinfo_flags()
+        has = lambda name: name.lower() in flags  # noqa: E731
+    if has("avx512f"):
+        return "avx512"
+    if has("avx2") and (has("fma3") if feats else has("fma")):
+        return "avx2"
+    return "sse"
+
+
+HOST_ISA = detect_isa()
+# float32 per vector register of each ISA
+VECTOR_FLOATS = {"avx512": 16, "avx2": 8, "sse": 4, "neon": 4, "generic": 4}
+
+# Module options of the kernels with sample loops, which run across pixel lanes (``pixel_lanes``).
+# clang uses 512-bit registers only when asked (-mprefer-vector-width=512; figure1 1280x720, 16
+# samples, AVX-512: SSAO kernel 17.5 -> 13.4 ms, SSSHO 23.8 -> 16.8 ms against 256-bit registers);
+# on other CPUs the flag names the register width they have. -ffp-contract=fast fuses Warp's
+# one-operation-per-statement multiplies and adds into FMAs; interleave 1 keeps one vector body (SSAO
+# kernel 15.1 -> 14.0 ms). -mstackrealign -mstack-alignment=64 puts the lane matrices kept on the
+# stack at a fixed cache-line offset: without it a kernel's speed followed the caller's stack depth (a
+# one-line change in run_tiles moved the SSAO kernel 18 -> 16 ms, SSSHO not at all). CUDA ignores these.
+_WIDTH_FLAG = (f" -mprefer-vector-width={VECTOR_FLOATS[HOST_ISA] * 32}"
+               if HOST_ISA in ("avx512", "avx2", "sse") else "")
 SIMD_OPTIONS = {
     "enable_backward": False,
     "cpu_compiler_flags": (f"{_CPU_FLAGS} -ffp-contract=fast -mllvm -force-vector-interleave=1"
-                           " -mprefer-vector-width=512 -mstackrealign -mstack-alignment=64"),
+                           f"{_WIDTH_FLAG} -mstackrealign -mstack-alignment=64"),
 }
 # Arithmetic-bound per-pixel kernels without a sample loop: FMAs only (the blur: ~5%).
 FMA_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": f"{_CPU_FLAGS} -ffp-contract=fast"}
@@ -179,15 +234,45 @@ def ensure_loaded(module_name: str, device) -> None:
         _LOADED.add(key)
 
 
-# Pixels per kernel thread of the sample-loop kernels on CPU ("pixel lanes", occlusion.common): one
-# AVX-512 register of float32 (figure1 1280x720, 16 samples, against SIMD across 8 samples of one
-# pixel: SSAO kernel 31 -> 13.4 ms, SSSHO 48 -> 16.8 ms; 32 lanes: 15.2 and 24.7 ms). On CUDA a
-# thread shades one pixel.
-CPU_LANES = 16
+# Pixels per kernel thread of the lane kernels on CPU ("pixel lanes", occlusion.common) for each
+# vector ISA, LANES_PER_ISA_PLACEHOLDER
+ISA_LANES = {"avx512": 16, "avx2": 16, "sse": 8, "neon": 8, "generic": 4}
+MAX_LANES = 64
+# The lane count in use on CPU (None: the host's, ``cpu_lanes``); tests set it to build other widths.
+CPU_LANES: int | None = None
+
+
+def cpu_lanes() -> int:
+    """Pixel lanes of the CPU kernels: WARP_SSHAO_LANES if set (1..MAX_LANES), else the host ISA's
+    (``ISA_LANES[HOST_ISA]``). Raises InputError for a bad WARP_SSHAO_LANES."""
+    if CPU_LANES is not None:
+        return CPU_LANES
+    env = os.environ.get("WARP_SSHAO_LANES", "").strip()
+    if not env:
+        return ISA_LANES[HOST_ISA]
+    try:
+        n = int(env)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= MAX_LANES:
+        raise InputError(f"WARP_SSHAO_LANES: expected an integer 1..{MAX_LANES} (pixels per CPU kernel thread), "
+                         f"got {env!r}")
+    return n
 
 
 def pixel_lanes(device) -> int:
-    return CPU_LANES if wp.get_device(device).is_cpu else 1
+    """Pixels per kernel thread of the lane kernels on `device`: ``cpu_lanes()`` on CPU, 1 on CUDA."""
+    return cpu_lanes() if wp.get_device(device).is_cpu else 1
+
+
+def register_block(lanes: int) -> int:
+    """Lanes per vector register of the host (``VECTOR_FLOATS``), or the largest power of two under it
+    that divides `lanes`: kernels whose per-lane sums outnumber the registers run their lanes in
+    blocks of this width."""
+    b = VECTOR_FLOATS[HOST_ISA]
+    while lanes % b:
+        b //= 2
+    return b
 
 
 def lane_module(name: str, lanes: int, options: dict) -> str:

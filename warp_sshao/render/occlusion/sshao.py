@@ -30,7 +30,7 @@ import numpy as np
 import warp as wp
 
 from ...runtime import buffers
-from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
+from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes, register_block
 from ..raster import GBuffer
 from ...settings import Settings
 from ...sh import monomial_matrix_np, rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
@@ -62,6 +62,8 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
     compile time: the moment pass is the only per-sample cost beyond SSAO's."""
     nb = bands * bands
     Acc = wp.types.matrix(shape=(nb, lanes), dtype=wp.float32)
+    block = register_block(lanes)
+    Block = wp.types.matrix(shape=(nb, block), dtype=wp.float32)
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Mask = wp.types.vector(length=lanes, dtype=wp.uint32)  # bit i: sample i0 + i occluded
     Lit = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # (irradiance RGB, ao) per lane
@@ -110,29 +112,43 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
                     j += 1
                 bit = bit << wp.uint32(1)
                 i += 1
-            hits = wp.uint32(0)  # the samples occluded in some lane
-            j = int(0)
-            while j < wp.static(lanes):
-                hits = hits | mask[j]
-                j += 1
-            # moment pass over those samples only, lowest bit first (the order of the dense sum).
-            # Chunk sums of their own: the chunk loop's accumulators then stay out of the test
+            # moment pass, one register's width of lanes at a time (``parallel.register_block``: the 9
+            # sums x 16 lanes of bands 3 would take 18 of AVX2's 16 registers and spill), over the
+            # samples occluded in some lane of the block only, lowest bit first (the order of the dense
+            # sum). Block sums of their own, then chunk sums: the accumulators stay out of the test
             # pass's registers (with them there, clang spilled the screen map)
             part_t = Acc()
             part_v = Acc()
-            while hits != wp.uint32(0):
-                rest = hits & (hits - wp.uint32(1))
-                low = hits ^ rest
-                hits = rest
-                pt = pattern[q, i0 + wp.bit_count(low - wp.uint32(1))]
+            b0 = int(0)
+            while b0 < wp.static(lanes):
+                blk_t = Block()
+                blk_v = Block()
+                todo = wp.uint32(0)
                 j = int(0)
-                while j < wp.static(lanes):
-                    h = wp.where((mask[j] & low) != wp.uint32(0), 1.0, 0.0)
-                    for k in range(wp.static(nb)):
-                        part_t[k, j] += h * pt[MOMENTS + k, j]
-                        if wp.static(want_shv):
-                            part_v[k, j] += h * pt[MOMENTS + nb + k, j]
+                while j < wp.static(block):
+                    todo = todo | mask[b0 + j]
                     j += 1
+                while todo != wp.uint32(0):
+                    rest = todo & (todo - wp.uint32(1))
+                    low = todo ^ rest
+                    todo = rest
+                    pt = pattern[q, i0 + wp.bit_count(low - wp.uint32(1))]
+                    j = int(0)
+                    while j < wp.static(block):
+                        h = wp.where((mask[b0 + j] & low) != wp.uint32(0), 1.0, 0.0)
+                        for k in range(wp.static(nb)):
+                            blk_t[k, j] += h * pt[MOMENTS + k, b0 + j]
+                            if wp.static(want_shv):
+                                blk_v[k, j] += h * pt[MOMENTS + nb + k, b0 + j]
+                        j += 1
+                j = int(0)
+                while j < wp.static(block):
+                    for k in range(wp.static(nb)):
+                        part_t[k, b0 + j] = blk_t[k, j]
+                        if wp.static(want_shv):
+                            part_v[k, b0 + j] = blk_v[k, j]
+                    j += 1
+                b0 += wp.static(block)
             occ_t += part_t
             if wp.static(want_shv):
                 occ_v += part_v
