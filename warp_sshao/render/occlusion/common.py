@@ -191,13 +191,29 @@ def pattern_table(rows: np.ndarray, interleave: bool, lanes: int, device) -> wp.
     return wp.array(table, dtype=dtype, device=device)
 
 
-def cached_table(key: tuple, settings: Settings, lanes: int, device, make_rows) -> wp.array:
-    """``pattern_table`` of make_rows(seeded_pattern(settings)), cached per method key, pattern
-    settings, lane count and device."""
-    full = (key, settings.samples, settings.seed, settings.distances, bool(settings.interleave), lanes,
+def block_table(rows: np.ndarray, interleave: bool, lanes: int, block: int, device) -> wp.array:
+    """``pattern_table``'s layout cut into blocks of `block` lanes, one vector per row and block:
+    (4 * phases, N, R * lanes / block) array of vector(block), entry [q, i, r * (lanes / block) + b]
+    holding lanes b * block .. (b + 1) * block - 1 of row r. A kernel reads one row of one block
+    with one vector load, where an entry of ``pattern_table`` is a whole matrix, which is copied on
+    every read (a call to memcpy beyond 256 bytes on x86-64)."""
+    rows = np.asarray(rows, np.float64)
+    n_rows, _sets, n = rows.shape
+    table = pattern_table(rows, interleave, lanes, "cpu").numpy()  # (4 * phases, n, R, lanes)
+    blocks = table.reshape(table.shape[0], n, n_rows * (lanes // block), block)
+    return wp.array(np.ascontiguousarray(blocks), dtype=wp.types.vector(length=block, dtype=wp.float32),
+                    device=device)
+
+
+def cached_table(key: tuple, settings: Settings, lanes: int, device, make_rows, block: int | None = None) -> wp.array:
+    """``pattern_table`` (with `block`: ``block_table``) of make_rows(seeded_pattern(settings)), cached
+    per method key, pattern settings, lane count, block and device."""
+    full = (key, settings.samples, settings.seed, settings.distances, bool(settings.interleave), lanes, block,
             str(wp.get_device(device)))
     if full not in _PATTERN_CACHE:
-        _PATTERN_CACHE[full] = pattern_table(make_rows(seeded_pattern(settings)), settings.interleave, lanes, device)
+        rows = make_rows(seeded_pattern(settings))
+        _PATTERN_CACHE[full] = (pattern_table(rows, settings.interleave, lanes, device) if block is None else
+                                block_table(rows, settings.interleave, lanes, block, device))
     return _PATTERN_CACHE[full]
 
 

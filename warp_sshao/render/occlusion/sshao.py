@@ -35,10 +35,10 @@ from ..raster import GBuffer
 from ...settings import Settings
 from ...sh import monomial_matrix_np, rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
 from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix,
+                     block_table, cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix,
                      mapped_occluded, pattern_row, pattern_table, sample_rows)
 
-OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of the SSSHO pattern table; MOMENTS: first moment row
+OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of ``sshao_rows``: the offsets, then from MOMENTS the moments
 MASK_BITS = wp.constant(32)  # samples per chunk: one bit each in a uint32 per lane
 
 
@@ -67,12 +67,15 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Mask = wp.types.vector(length=lanes, dtype=wp.uint32)  # bit i: sample i0 + i occluded
     Lit = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # (irradiance RGB, ao) per lane
-    Pattern = wp.types.matrix(shape=(MOMENTS + nb * (2 if want_shv else 1), lanes), dtype=wp.float32)
+    Offsets = wp.types.matrix(shape=(MOMENTS, lanes), dtype=wp.float32)
+    BlockVec = wp.types.vector(length=block, dtype=wp.float32)
+    nblk = lanes // block
     State = lane_state_type(lanes, MAP_FRAME_ROWS)
 
     def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
                             gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
-                            pattern: wp.array2d(dtype=Pattern), light: wp.array(dtype=LightMatrix),
+                            offsets: wp.array2d(dtype=Offsets), moments: wp.array3d(dtype=BlockVec),
+                            light: wp.array(dtype=LightMatrix),
                             out_ao: wp.array2d(dtype=float), out_shv: wp.array2d(dtype=vec16),
                             out_sht: wp.array2d(dtype=vec16), out_lit: wp.array2d(dtype=wp.vec4)):
         r, group = wp.tid()
@@ -101,7 +104,7 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
             bit = wp.uint32(1)
             i = int(0)
             while i < nc:
-                pt = pattern[q, i0 + i]
+                pt = offsets[q, i0 + i]
                 j = int(0)
                 while j < wp.static(lanes):  # across pixels: SIMD lanes on CPU
                     h = mapped_occluded(p, planes, wp.vec4(st[MU, j], st[MU + 1, j], st[MU + 2, j], st[MU + 3, j]),
@@ -120,6 +123,7 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
             part_t = Acc()
             part_v = Acc()
             b0 = int(0)
+            bi = int(0)  # b0 / block
             while b0 < wp.static(lanes):
                 blk_t = Block()
                 blk_v = Block()
@@ -132,15 +136,25 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
                     rest = todo & (todo - wp.uint32(1))
                     low = todo ^ rest
                     todo = rest
-                    pt = pattern[q, i0 + wp.bit_count(low - wp.uint32(1))]
+                    s = i0 + wp.bit_count(low - wp.uint32(1))
+                    hm = BlockVec()
                     j = int(0)
                     while j < wp.static(block):
-                        h = wp.where((mask[b0 + j] & low) != wp.uint32(0), 1.0, 0.0)
-                        for k in range(wp.static(nb)):
-                            blk_t[k, j] += h * pt[MOMENTS + k, b0 + j]
-                            if wp.static(want_shv):
-                                blk_v[k, j] += h * pt[MOMENTS + nb + k, b0 + j]
+                        hm[j] = wp.where((mask[b0 + j] & low) != wp.uint32(0), 1.0, 0.0)
                         j += 1
+                    # one vector load per moment, outside the lane loops (a load inside one kept it scalar)
+                    for k in range(wp.static(nb)):
+                        mt = moments[q, s, k * wp.static(nblk) + bi]
+                        j = int(0)
+                        while j < wp.static(block):
+                            blk_t[k, j] += hm[j] * mt[j]
+                            j += 1
+                        if wp.static(want_shv):
+                            mv = moments[q, s, (nb + k) * wp.static(nblk) + bi]
+                            j = int(0)
+                            while j < wp.static(block):
+                                blk_v[k, j] += hm[j] * mv[j]
+                                j += 1
                 j = int(0)
                 while j < wp.static(block):
                     for k in range(wp.static(nb)):
@@ -149,6 +163,7 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
                             part_v[k, b0 + j] = blk_v[k, j]
                     j += 1
                 b0 += wp.static(block)
+                bi += 1
             occ_t += part_t
             if wp.static(want_shv):
                 occ_v += part_v
@@ -254,11 +269,16 @@ def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarra
     fused = frame.fused_light is not None
     bands, want_shv = settings.bands, frame.want_shv and not fused
     params = derive_params(settings, frame, lanes)
+    block = register_block(lanes)
+    # the offsets for the test pass, the moments in register-wide blocks for the moment pass
     if pattern is None:
-        table = cached_table(("sshao", bands, want_shv), settings, lanes, device,
-                             lambda pat: sshao_rows(pat, bands, want_shv))
+        offsets = cached_table(("sshao_offsets",), settings, lanes, device, lambda pat: sshao_rows(pat, 1, False)[:MOMENTS])
+        moments = cached_table(("sshao", bands, want_shv), settings, lanes, device,
+                               lambda pat: sshao_rows(pat, bands, want_shv)[MOMENTS:], block)
     else:
-        table = pattern_table(sshao_rows(pattern, bands, want_shv), settings.interleave, lanes, device)
+        rows = sshao_rows(pattern, bands, want_shv)
+        offsets = pattern_table(rows[:MOMENTS], settings.interleave, lanes, device)
+        moments = block_table(rows[MOMENTS:], settings.interleave, lanes, block, device)
     shape = gbuffer.shape
     one = (1, 1)  # placeholder for an output this mode does not write
     res = OcclusionResult(ao=buffers.empty(one if fused else shape, float, device), bands=bands,
@@ -268,7 +288,7 @@ def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarra
     light = fused_light_matrix(frame.fused_light, bands) if fused else np.zeros((0, 3))
     t0 = time.perf_counter()
     launch_rows(samplers(lanes)[bands, want_shv, fused], shape,
-                [params, *lane_views(gbuffer), gbuffer.plane, table, light_matrix(light, device),
+                [params, *lane_views(gbuffer), gbuffer.plane, offsets, moments, light_matrix(light, device),
                  res.ao, res.shV, res.shT, res.lit], device, lanes)
     if fused:
         res.ao = res.shT = None
