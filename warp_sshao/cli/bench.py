@@ -5,6 +5,7 @@ from __future__ import annotations
 from . import options
 
 import math
+import sys
 from pathlib import Path
 
 def add_arguments(p) -> None:
@@ -22,6 +23,15 @@ def add_arguments(p) -> None:
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.add_argument("--readme", metavar="README.md",
                    help="replace the section between <!-- bench:begin --> and <!-- bench:end --> with the table")
+    p.add_argument("--equal-error", action="store_true", dest="equal_error",
+                   help="also the equal-error comparison with ray tracing: each estimator's AO RMSE against a "
+                        "ray-traced truth, the rays per pixel Embree needs for the same RMSE, and the time ratio "
+                        "(JSON equal_error_speedup_vs_embree: the best estimator's; minutes at 1280x720)")
+    p.add_argument("--estimators", default=None,
+                   help="comma-separated screen-space methods of --equal-error (default: every screen-space AO "
+                        "estimator registered, e.g. ssao,sshao)")
+    p.add_argument("--truth-rays", type=int, default=1024, dest="truth_rays",
+                   help="rays per pixel of --equal-error's truth, 1..65536 (default 1024)")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
     p.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
 
@@ -47,6 +57,21 @@ def run(args) -> int:
         if not 1 <= getattr(args, key) <= 16384:
             raise InputError(f"--{key}: expected 1..16384 pixels, got {getattr(args, key)}")
     settings = Settings(samples=args.samples, bands=args.bands, gt_rays=args.gt_rays)
+    estimators = None
+    if args.equal_error:
+        from ..study.equal_error import default_estimators
+        if not 1 <= args.truth_rays <= 65536:
+            raise InputError(f"--truth-rays: expected 1..65536, got {args.truth_rays}")
+        known = default_estimators()
+        estimators = [m.strip() for m in args.estimators.split(",") if m.strip()] if args.estimators else known
+        bad = [m for m in estimators if m not in known]
+        if bad or not estimators:
+            raise InputError(f"--estimators: expected a comma-separated list of {', '.join(known)}, "
+                             f"got {args.estimators!r}")
+        try:
+            import embreex  # noqa: F401
+        except ImportError:
+            raise InputError("--equal-error: needs Embree's Python binding (pip install embreex)") from None
     if args.json:
         from ..io import check_output_path
         check_output_path(args.json, (".json",))
@@ -124,7 +149,8 @@ def run(args) -> int:
         embree_rate = embree_rate_on_gbuffer(gg, gframe, settings, ds)
 
     out = {
-        "device": str(device), "threads": threads, "scene": args.scene,
+        "device": str(device), "threads": threads, "scene": args.scene, "isa": parallel.device_isa(device),
+        "lanes": parallel.pixel_lanes(device),
         "settings": {"width": args.width, "height": args.height, "samples": args.samples, "bands": args.bands,
                      "repeat": rep, "radius": radius, "gt_rays_per_pixel": settings.gt_rays},
         "stages_ms": ms,
@@ -135,7 +161,14 @@ def run(args) -> int:
         "raster_stress_mtris_per_s": stress_tris / (stress_ms * 1e-3) / 1e6,
         "thread_speedup": speedup, "host_speedup": ceiling, "gt_mrays_per_s": gt_rate, "embree_mrays_per_s": embree_rate,
     }
+    if estimators:
+        from ..study.equal_error import equal_error, format_equal_error
+        out["equal_error"] = equal_error(scene, cam, settings, device, estimators, args.truth_rays, rep, threads,
+                                         progress=lambda line: print(line, file=sys.stderr, flush=True))
+        out["equal_error_speedup_vs_embree"] = out["equal_error"]["equal_error_speedup_vs_embree"]
     table = _format_table(out)
+    if estimators:
+        table += "\n" + format_equal_error(out["equal_error"])
     print(table)
     if args.json:
         _write_json(args.json, out)
@@ -143,6 +176,6 @@ def run(args) -> int:
         from ..study.validate import update_readme
         cmd = (f"warp-sshao bench {args.scene} --width {args.width} --height {args.height} --samples {args.samples} "
                f"--bands {args.bands} --repeat {rep}")
-        update_readme(Path(args.readme), f"Measured by `{cmd}` on this machine ({out['device']}, "
+        update_readme(Path(args.readme), f"Measured by `{cmd}` on this machine ({out['device']}, {out['isa']}, "
                       f"{out['threads']} threads):\n\n```\n{table}\n```", "<!-- bench:begin -->", "<!-- bench:end -->")
     return 0

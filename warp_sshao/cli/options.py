@@ -159,6 +159,8 @@ def init_warp(device: str | None, threads: int | None):
         raise InputError(f"--threads: expected >= 1, got {threads}")
     import warp as wp
 
+    from ..runtime.parallel import cpu_lanes
+    cpu_lanes()  # a bad WARP_SSHAO_LANES fails here, before any work
     captured = _init_capturing_stderr(wp)
     wants_cuda = device is not None and str(device).startswith("cuda")
     if threads is not None:

@@ -265,6 +265,12 @@ def pixel_lanes(device) -> int:
     return cpu_lanes() if wp.get_device(device).is_cpu else 1
 
 
+def device_isa(device) -> str:
+    """What the lane kernels on `device` are built for: the CPU's ``HOST_ISA``, or "cuda sm_XY"."""
+    dev = wp.get_device(device)
+    return HOST_ISA if dev.is_cpu else f"cuda sm_{dev.arch}"
+
+
 def register_block(lanes: int) -> int:
     """Lanes per vector register of the host (``VECTOR_FLOATS``), or the largest power of two under it
     that divides `lanes`: kernels whose per-lane sums outnumber the registers run their lanes in

@@ -94,7 +94,8 @@ def _format_table(out: dict) -> str:
     print = lines.append  # noqa: A001  (collect the lines of the table)
     s = out["settings"]
     print(f"warp-sshao bench: {out['scene']} {s['width']}x{s['height']}, {s['samples']} samples, {s['bands']} bands, "
-          f"device {out['device']}, {out['threads']} threads, median of {s['repeat']} after warm-up")
+          f"device {out['device']} ({out['isa']}, {out['lanes']} pixel lanes), {out['threads']} threads, "
+          f"median of {s['repeat']} after warm-up")
     print(f"{'stage':<14}{'ms':>10}")
     for k, v in out["stages_ms"].items():
         print(f"{k:<14}{v:>10.2f}")

@@ -118,10 +118,8 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
             # moment pass, one register's width of lanes at a time (``parallel.register_block``: the 9
             # sums x 16 lanes of bands 3 would take 18 of AVX2's 16 registers and spill), over the
             # samples occluded in some lane of the block only, lowest bit first (the order of the dense
-            # sum). Block sums of their own, then chunk sums: the accumulators stay out of the test
-            # pass's registers (with them there, clang spilled the screen map)
-            part_t = Acc()
-            part_v = Acc()
+            # sum). Block sums of their own, added to the frame's once per chunk: the accumulators stay
+            # out of the test pass's registers (with them there, clang spilled the screen map)
             b0 = int(0)
             bi = int(0)  # b0 / block
             while b0 < wp.static(lanes):
@@ -158,15 +156,12 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
                 j = int(0)
                 while j < wp.static(block):
                     for k in range(wp.static(nb)):
-                        part_t[k, b0 + j] = blk_t[k, j]
+                        occ_t[k, b0 + j] += blk_t[k, j]
                         if wp.static(want_shv):
-                            part_v[k, b0 + j] = blk_v[k, j]
+                            occ_v[k, b0 + j] += blk_v[k, j]
                     j += 1
                 b0 += wp.static(block)
                 bi += 1
-            occ_t += part_t
-            if wp.static(want_shv):
-                occ_v += part_v
             i0 += MASK_BITS
         # per pixel: open minus occluded moments, rotated to camera space; the stores follow in a
         # loop of their own so that this one stays in SIMD lanes
