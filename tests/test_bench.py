@@ -26,6 +26,8 @@ def test_bench_json_and_readme(tmp_path, capsys):
                "--gt-rays", "16", "--threads", "2", "--json", str(out), "--readme", str(readme)) == 0
     d = json.loads(out.read_text())
     assert d["device"] == "cpu" and d["threads"] == 2
+    from warp_sshao.runtime import parallel
+    assert d["isa"] == parallel.HOST_ISA and d["lanes"] == parallel.cpu_lanes()
     assert d["settings"] | {"width": 32, "height": 24, "samples": 4, "bands": 2, "repeat": 1} == d["settings"]
     assert STAGES <= set(d["stages_ms"]) and all(v > 0 or k == "shade" for k, v in d["stages_ms"].items())
     ms = d["stages_ms"]
@@ -41,7 +43,23 @@ def test_bench_json_and_readme(tmp_path, capsys):
     assert "old" not in text and "frame_sshao" in text
 
 
+def test_bench_equal_error(tmp_path, capsys):
+    """Embree's run reaches the estimator's RMSE against the truth, and the speedup is the ratio of
+    the two times."""
+    out = tmp_path / "bench.json"
+    assert run("bench", "corner", "--width", "24", "--height", "16", "--samples", "4", "--repeat", "1", "--gt-rays", "4",
+               "--equal-error", "--estimators", "sshao", "--truth-rays", "64", "--json", str(out)) == 0
+    e = json.loads(out.read_text())["equal_error"]
+    r = e["estimators"]["sshao"]
+    assert e["best"] == "sshao" and list(e["estimators"]) == ["sshao"] and e["truth_rays_per_pixel"] == 64
+    assert 0 < r["rmse"] < 0.5 and r["embree_rays_per_pixel"] >= 1 and r["embree_rmse"] <= r["rmse"]
+    assert json.loads(out.read_text())["equal_error_speedup_vs_embree"] == pytest.approx(r["embree_ms"] / r["frame_ms"])
+    assert "equal_error_speedup_vs_embree" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("args, expected", [
+    (["--equal-error", "--estimators", "gt"], "--estimators: expected"),
+    (["--equal-error", "--truth-rays", "0"], "--truth-rays: expected 1..65536"),
     (["--repeat", "0"], "--repeat: expected 1..1000"),
     (["--width", "0"], "--width: expected 1..16384"),
     (["--samples", "0"], "samples"),

@@ -59,5 +59,5 @@ def test_bad_lanes_env_is_one_line(tmp_path, capsys, monkeypatch, value):
     out = tmp_path / "x.png"
     assert main(["render", "corner", "--width", "8", "--height", "6", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("WARP_SSHAO_LANES") and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "WARP_SSHAO_LANES: expected an integer" in err and len(err.splitlines()) == 1 and "Traceback" not in err
     assert not out.exists()
