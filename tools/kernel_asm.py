@@ -2,12 +2,13 @@
 of the kernel's forward function, its instruction count, vector instructions, gathers, and the
 vector stack traffic (spills and reloads: vector moves to or from rsp/rbp offsets).
 
-    python tools/kernel_asm.py MODULE_PREFIX KERNEL_PREFIX [--all]
+    python tools/kernel_asm.py MODULE_PREFIX KERNEL_PREFIX [--all] [--cache DIR]
 
 MODULE_PREFIX: the cached module's directory name without the hash, e.g.
 warp_sshao.render.occlusion.sshao.lanes16 (the newest matching build is read); KERNEL_PREFIX: the
 kernel's key, e.g. sample_sh_occlusion_16_3_lit. Needs objdump. Loops under 8 instructions are left out
-unless --all.
+unless --all. --cache: another kernel cache (a build for another CPU, e.g. compiled with
+``-target-cpu skylake-avx512`` in place of ``-march=native``; such a build is read, not run).
 """
 import argparse
 import re
@@ -21,8 +22,8 @@ VEC = re.compile(r"\b(v\w+)\s+(.*)")
 STACK = re.compile(r"\((%rsp|%rbp)\)")
 
 
-def newest_object(prefix: str) -> Path:
-    root = Path(wp.config.kernel_cache_dir or "")
+def newest_object(prefix: str, cache: str | None) -> Path:
+    root = Path(cache) if cache else Path(wp.config.kernel_cache_dir or "")
     dirs = sorted(root.glob(f"wp_{prefix}_*"), key=lambda p: p.stat().st_mtime)
     if not dirs:
         sys.exit(f"no cached build of {prefix} under {root}")
@@ -51,10 +52,11 @@ def main():
     ap.add_argument("module")
     ap.add_argument("kernel")
     ap.add_argument("--all", action="store_true")
+    ap.add_argument("--cache", help="kernel cache directory (default: Warp's)")
     a = ap.parse_args()
     wp.config.quiet = True
     wp.init()
-    obj = newest_object(a.module)
+    obj = newest_object(a.module, a.cache)
     lines = function_lines(obj, a.kernel)
     if not lines:
         sys.exit(f"no forward function {a.kernel}* in {obj}")

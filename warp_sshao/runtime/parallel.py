@@ -235,7 +235,12 @@ def ensure_loaded(module_name: str, device) -> None:
 
 
 # Pixels per kernel thread of the lane kernels on CPU ("pixel lanes", occlusion.common) for each
-# vector ISA, LANES_PER_ISA_PLACEHOLDER
+# vector ISA. AVX-512: one register of float32 (figure1 1280x720, 16 samples, against SIMD across 8
+# samples of one pixel: SSAO kernel 31 -> 13.4 ms, SSSHO 48 -> 16.8 ms; 32 lanes: 15.2 and 24.7 ms).
+# AVX2: two registers, the per-sample work (pattern loads, loop control) shared by twice the pixels
+# (one thread, A/B: SSAO kernel 16 lanes 0.70x the time of 8, SSSHO 0.74x). SSE and NEON: two
+# 128-bit registers likewise (not measured). Kernels whose per-lane sums outnumber the registers run
+# them in blocks of one register (``register_block``).
 ISA_LANES = {"avx512": 16, "avx2": 16, "sse": 8, "neon": 8, "generic": 4}
 MAX_LANES = 64
 # The lane count in use on CPU (None: the host's, ``cpu_lanes``); tests set it to build other widths.
