@@ -27,10 +27,10 @@ def newest_object(prefix: str, cache: str | None) -> Path:
     dirs = sorted(root.glob(f"wp_{prefix}_*"), key=lambda p: p.stat().st_mtime)
     if not dirs:
         sys.exit(f"no cached build of {prefix} under {root}")
-    objs = list(dirs[-1].glob("*.o"))
+    objs = sorted(dirs[-1].glob("*.o"), key=lambda p: p.stat().st_mtime)  # one per CPU target: the newest
     if not objs:
         sys.exit(f"no object file in {dirs[-1]}")
-    return objs[0]
+    return objs[-1]
 
 
 def function_lines(obj: Path, kernel: str) -> list[tuple[int, str]]:

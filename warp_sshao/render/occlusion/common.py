@@ -274,16 +274,11 @@ LaneColumn = wp.types.vector(length=MAP_FRAME_ROWS, dtype=wp.float32)
 
 
 @wp.func(inline=True)
-def lane_column(p: OcclusionParams, position: wp.array3d(dtype=float), normal: wp.array3d(dtype=float),
-                row: int, col: int) -> LaneColumn:
-    """One lane's column of the lane state (rows ``MU``..``MF`` + 8) for pixel (row, col): the screen map
-    d = -s_z, u = sx s_x + (W/2) d, v = (H/2) d - sy s_y of s = x + R F o, the range check's bound and
-    the frame. Columns past the image's edge repeat its last pixel (their results are never stored).
-    `position` and `normal` are the G-buffer's float views (H, W, 3) (``lane_views``): loads of whole
-    vec3 structs would keep the lane loop scalar."""
-    c = wp.min(col, p.width - 1)
-    x = wp.vec3(position[row, c, 0], position[row, c, 1], position[row, c, 2])
-    f = tangent_frame(wp.vec3(normal[row, c, 0], normal[row, c, 1], normal[row, c, 2]))
+def lane_column_of(p: OcclusionParams, x: wp.vec3, n: wp.vec3) -> LaneColumn:
+    """One lane's column of the lane state (rows ``MU``..``MF`` + 8) for the point x with shading normal
+    n: the screen map d = -s_z, u = sx s_x + (W/2) d, v = (H/2) d - sy s_y of s = x + R F o, the range
+    check's bound and the frame."""
+    f = tangent_frame(n)
     d0 = -x[2]
     d = wp.vec3(f[2, 0], f[2, 1], f[2, 2]) * (-p.radius)
     u = wp.vec3(f[0, 0], f[0, 1], f[0, 2]) * (p.radius * p.sx) + d * p.half_width
@@ -292,6 +287,26 @@ def lane_column(p: OcclusionParams, position: wp.array3d(dtype=float), normal: w
                       p.half_height * d0 - p.sy * x[1], v[0], v[1], v[2],
                       d0, d[0], d[1], d[2], near_limit(p, x),
                       f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1], f[2, 2])
+
+
+@wp.func(inline=True)
+def lane_column(p: OcclusionParams, position: wp.array3d(dtype=float), normal: wp.array3d(dtype=float),
+                row: int, col: int) -> LaneColumn:
+    """``lane_column_of`` for pixel (row, col), loaded from the G-buffer's float views (H, W, 3)
+    (``lane_views``: loads of whole vec3 structs would keep the lane loop scalar). Columns past the
+    image's edge repeat its last pixel (their results are never stored). The lane kernels load a
+    group's inputs first (``lane_inputs_type``) and call ``lane_column_of`` in a loop of its own."""
+    c = wp.min(col, p.width - 1)
+    return lane_column_of(p, wp.vec3(position[row, c, 0], position[row, c, 1], position[row, c, 2]),
+                          wp.vec3(normal[row, c, 0], normal[row, c, 1], normal[row, c, 2]))
+
+
+def lane_inputs_type(lanes: int):
+    """(6, lanes): each lane's position and shading normal. The lane kernels load them in a loop of
+    their own, then compute the lane state from it: loads through Warp's runtime strides are gathers,
+    which on AVX2 CPUs whose gathers are slow (AMD Zen) clang's cost model keeps scalar, and with them
+    the whole loop, division included (the SSAO kernel spent 15% of its time filling the lane state)."""
+    return wp.types.matrix(shape=(6, lanes), dtype=wp.float32)
 
 
 @wp.func(inline=True)

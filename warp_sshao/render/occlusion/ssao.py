@@ -12,7 +12,7 @@ from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_la
 from ..raster import GBuffer
 from ...settings import Settings
 from .common import (MAP_ROWS, MD, MNEAR, MU, MV, Frame, OcclusionParams, OcclusionResult, cached_table, derive_params,
-                     lane_column, lane_state_type, lane_views, mapped_occluded, pattern_row, sample_rows)
+                     lane_column_of, lane_inputs_type, lane_state_type, lane_views, mapped_occluded, pattern_row, sample_rows)
 
 OX, OY, OZ, C = 0, 1, 2, 3  # rows of the SSAO pattern table
 
@@ -26,6 +26,7 @@ def _make_sampler(lanes: int):
     """The SSAO kernel for `lanes` pixel lanes (``common``: one pixel per thread on CUDA)."""
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Pattern = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)
+    Inputs = lane_inputs_type(lanes)
     State = lane_state_type(lanes, MAP_ROWS)
 
     def sample_ao(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
@@ -37,10 +38,18 @@ def _make_sampler(lanes: int):
         # the lanes' points and frames, filled here: a matrix passed to or returned from a function
         # is copied, and the copies cost more than the loop below
         st = State()
+        gx = Inputs()  # loaded apart from the arithmetic, which then runs in SIMD lanes (``lane_inputs_type``)
+        j = int(0)
+        while j < wp.static(lanes):
+            cl = wp.min(c0 + j, p.width - 1)  # past the edge: its last pixel (results never stored)
+            for k in range(3):
+                gx[k, j] = gb_position[row, cl, k]
+                gx[3 + k, j] = gb_normal[row, cl, k]
+            j += 1
         covered = int(0)
         j = int(0)
         while j < wp.static(lanes):
-            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
+            v = lane_column_of(p, wp.vec3(gx[0, j], gx[1, j], gx[2, j]), wp.vec3(gx[3, j], gx[4, j], gx[5, j]))
             for k in range(MAP_ROWS):
                 st[k, j] = v[k]
             covered += wp.where(v[MD] > 0.0, 1, 0)

@@ -18,7 +18,7 @@ from ..raster import GBuffer, pixel_albedo
 from ...settings import Settings
 from ...sh import sh_basis
 from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix,
+                     cached_table, derive_params, lane_column_of, lane_inputs_type, lane_state_type, lane_views, light_matrix,
                      mapped_occluded, pattern_row, sample_rows)
 
 OX, OY, OZ, DX, DY, DZ, C = range(7)  # rows of the SSDO pattern table
@@ -35,6 +35,7 @@ def _make_sampler(lanes: int, bands: int):
     nb = bands * bands
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Pattern = wp.types.matrix(shape=(7, lanes), dtype=wp.float32)
+    Inputs = lane_inputs_type(lanes)
     State = lane_state_type(lanes, MAP_FRAME_ROWS)
 
     def sample_direct_light(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
@@ -49,10 +50,18 @@ def _make_sampler(lanes: int, bands: int):
         # the lanes' points and frames, filled here: a matrix passed to or returned from a function
         # is copied, and the copies cost more than the loop below
         st = State()
+        gx = Inputs()  # loaded apart from the arithmetic, which then runs in SIMD lanes (``lane_inputs_type``)
+        j = int(0)
+        while j < wp.static(lanes):
+            cl = wp.min(c0 + j, p.width - 1)  # past the edge: its last pixel (results never stored)
+            for k in range(3):
+                gx[k, j] = gb_position[row, cl, k]
+                gx[3 + k, j] = gb_normal[row, cl, k]
+            j += 1
         covered = int(0)
         j = int(0)
         while j < wp.static(lanes):
-            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
+            v = lane_column_of(p, wp.vec3(gx[0, j], gx[1, j], gx[2, j]), wp.vec3(gx[3, j], gx[4, j], gx[5, j]))
             for k in range(MAP_FRAME_ROWS):
                 st[k, j] = v[k]
             covered += wp.where(v[MD] > 0.0, 1, 0)

@@ -35,7 +35,7 @@ from ..raster import GBuffer
 from ...settings import Settings
 from ...sh import monomial_matrix_np, rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
 from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     block_table, cached_table, derive_params, lane_column, lane_state_type, lane_views, light_matrix,
+                     block_table, cached_table, derive_params, lane_column_of, lane_inputs_type, lane_state_type, lane_views, light_matrix,
                      mapped_occluded, pattern_row, pattern_table, sample_rows)
 
 OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of ``sshao_rows``: the offsets, then from MOMENTS the moments
@@ -70,6 +70,7 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
     Offsets = wp.types.matrix(shape=(MOMENTS, lanes), dtype=wp.float32)
     BlockVec = wp.types.vector(length=block, dtype=wp.float32)
     nblk = lanes // block
+    Inputs = lane_inputs_type(lanes)
     State = lane_state_type(lanes, MAP_FRAME_ROWS)
 
     def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
@@ -84,10 +85,18 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
         # the lanes' points and frames, filled here: a matrix passed to or returned from a function
         # is copied, and the copies cost more than the loop below
         st = State()
+        gx = Inputs()  # loaded apart from the arithmetic, which then runs in SIMD lanes (``lane_inputs_type``)
+        j = int(0)
+        while j < wp.static(lanes):
+            cl = wp.min(c0 + j, p.width - 1)  # past the edge: its last pixel (results never stored)
+            for k in range(3):
+                gx[k, j] = gb_position[row, cl, k]
+                gx[3 + k, j] = gb_normal[row, cl, k]
+            j += 1
         covered = int(0)
         j = int(0)
         while j < wp.static(lanes):
-            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
+            v = lane_column_of(p, wp.vec3(gx[0, j], gx[1, j], gx[2, j]), wp.vec3(gx[3, j], gx[4, j], gx[5, j]))
             for k in range(MAP_FRAME_ROWS):
                 st[k, j] = v[k]
             covered += wp.where(v[MD] > 0.0, 1, 0)
