@@ -273,10 +273,12 @@ _BAR = re.compile(r"^\S+: +\d+%\|")
 
 
 def _messages(stderr: str) -> list[str]:
-    """stderr without the progress bars a render shows when it runs over a second (on a cold kernel
-    cache it does, while compiling) and without blank lines."""
+    """stderr without the progress bars a render shows when it runs over a second and the note that
+    kernels are compiling (both on a cold kernel cache), and without blank lines."""
+    from warp_sshao.cli.options import COMPILE_NOTE
+
     lines = (seg.rsplit("\r", 1)[-1].strip() for seg in stderr.split("\n"))
-    return [line for line in lines if line and not _BAR.match(line)]
+    return [line for line in lines if line and not _BAR.match(line) and line != COMPILE_NOTE]
 
 
 @pytest.mark.parametrize("case", ["behind-camera", "empty-view", "inside-geometry"])

@@ -367,9 +367,10 @@ def init_warp(device: str | None, threads: int | None, quiet: bool = False):
     check_threads(threads)
     import warp as wp
 
-    from ..runtime.parallel import quiet_warp
+    from ..runtime.parallel import cpu_lanes, quiet_warp
 
     quiet_warp()  # the CLI owns the terminal
+    cpu_lanes()  # a bad WARP_SSHAO_LANES fails here, before any work
     announce_compilation(quiet)
     captured = _init_capturing_stderr(wp)
     wants_cuda = device is not None and str(device).startswith("cuda")

@@ -377,12 +377,15 @@ def make_report(rows, claims, plots, images, width, height, gt_rays, device) -> 
 
 
 def summary_markdown(rows, claims, width, height, gt_rays, out: Path) -> str:
-    cols = ["scene", "method", "samples", "fetches", "filter", "ao_psnr", "ao_rmse", "sht_rel_l2", "rgb_rmse", "ssim",
-            "flip", "sample_ms"]
+    """The README's section: the claims, and each estimator at the default budget (16 samples or 16
+    depth fetches, filters on) with the band-limiting error of the 3-band truth."""
+    cols = ["scene", "method", "samples", "fetches", "ao_psnr", "ao_rmse", "rgb_rmse", "ssim", "flip", "sample_ms"]
+    budget = [r for r in summary_rows(rows) if r["method"] == "gt3" or
+              (r["filter"] == "on" and 16 in (r["samples"], r["fetches"]))]
     return "\n".join([
         f"Produced by `warp-sshao validate {' '.join(sorted({r['scene'] for r in rows}))} --out {out} --readme README.md` "
-        f"({width}x{height}, truth {gt_rays} rays per pixel, 3 bands; full tables in `{out}/report.md`).\n",
-        _table(claims, ["claim", "measured", "holds"]), "", _table(summary_rows(rows), cols)])
+        f"({width}x{height}, truth {gt_rays} rays per pixel, 3 bands; every row in `{out}/report.md`).\n",
+        _table(claims, ["claim", "measured", "holds"]), "", _table(budget, cols)])
 
 
 def check_readme(path, begin: str = README_BEGIN, end: str = README_END) -> Path:

@@ -30,16 +30,16 @@ import numpy as np
 import warp as wp
 
 from ...runtime import buffers
-from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
+from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes, register_block
 from ..raster import GBuffer
 from .horizon import slice_occlusion
 from ...settings import Settings
 from ...sh import rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
 from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     cached_table, derive_params, fused_light_matrix, lane_column, lane_state_type, lane_views, light_matrix,
+                     block_table, cached_table, derive_params, fused_light_matrix, lane_column_of, lane_inputs_type, lane_state_type, lane_views, light_matrix,
                      mapped_occluded, pattern_row, pattern_table, sample_rows)
 
-OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of the SSSHO pattern table; MOMENTS: first moment row
+OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of ``sshao_rows``: the offsets, then from MOMENTS the moments
 MASK_BITS = wp.constant(32)  # samples per chunk: one bit each in a uint32 per lane
 
 
@@ -63,15 +63,21 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
     compile time: the moment pass is the only per-sample cost beyond SSAO's."""
     nb = bands * bands
     Acc = wp.types.matrix(shape=(nb, lanes), dtype=wp.float32)
+    block = register_block(lanes)
+    Block = wp.types.matrix(shape=(nb, block), dtype=wp.float32)
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Mask = wp.types.vector(length=lanes, dtype=wp.uint32)  # bit i: sample i0 + i occluded
     Lit = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # (irradiance RGB, ao) per lane
-    Pattern = wp.types.matrix(shape=(MOMENTS + nb * (2 if want_shv else 1), lanes), dtype=wp.float32)
+    Offsets = wp.types.matrix(shape=(MOMENTS, lanes), dtype=wp.float32)
+    BlockVec = wp.types.vector(length=block, dtype=wp.float32)
+    nblk = lanes // block
+    Inputs = lane_inputs_type(lanes)
     State = lane_state_type(lanes, MAP_FRAME_ROWS)
 
     def sample_sh_occlusion(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
                             gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
-                            pattern: wp.array2d(dtype=Pattern), light: wp.array(dtype=LightMatrix),
+                            offsets: wp.array2d(dtype=Offsets), moments: wp.array3d(dtype=BlockVec),
+                            light: wp.array(dtype=LightMatrix),
                             out_ao: wp.array2d(dtype=float), out_shv: wp.array2d(dtype=vec16),
                             out_sht: wp.array2d(dtype=vec16), out_lit: wp.array2d(dtype=wp.vec4)):
         r, group = wp.tid()
@@ -80,10 +86,18 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
         # the lanes' points and frames, filled here: a matrix passed to or returned from a function
         # is copied, and the copies cost more than the loop below
         st = State()
+        gx = Inputs()  # loaded apart from the arithmetic, which then runs in SIMD lanes (``lane_inputs_type``)
+        j = int(0)
+        while j < wp.static(lanes):
+            cl = wp.min(c0 + j, p.width - 1)  # past the edge: its last pixel (results never stored)
+            for k in range(3):
+                gx[k, j] = gb_position[row, cl, k]
+                gx[3 + k, j] = gb_normal[row, cl, k]
+            j += 1
         covered = int(0)
         j = int(0)
         while j < wp.static(lanes):
-            v = lane_column(p, gb_position, gb_normal, row, c0 + j)
+            v = lane_column_of(p, wp.vec3(gx[0, j], gx[1, j], gx[2, j]), wp.vec3(gx[3, j], gx[4, j], gx[5, j]))
             for k in range(MAP_FRAME_ROWS):
                 st[k, j] = v[k]
             covered += wp.where(v[MD] > 0.0, 1, 0)
@@ -100,7 +114,7 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
             bit = wp.uint32(1)
             i = int(0)
             while i < nc:
-                pt = pattern[q, i0 + i]
+                pt = offsets[q, i0 + i]
                 j = int(0)
                 while j < wp.static(lanes):  # across pixels: SIMD lanes on CPU
                     h = mapped_occluded(p, planes, wp.vec4(st[MU, j], st[MU + 1, j], st[MU + 2, j], st[MU + 3, j]),
@@ -111,32 +125,53 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
                     j += 1
                 bit = bit << wp.uint32(1)
                 i += 1
-            hits = wp.uint32(0)  # the samples occluded in some lane
-            j = int(0)
-            while j < wp.static(lanes):
-                hits = hits | mask[j]
-                j += 1
-            # moment pass over those samples only, lowest bit first (the order of the dense sum).
-            # Chunk sums of their own: the chunk loop's accumulators then stay out of the test
-            # pass's registers (with them there, clang spilled the screen map)
-            part_t = Acc()
-            part_v = Acc()
-            while hits != wp.uint32(0):
-                rest = hits & (hits - wp.uint32(1))
-                low = hits ^ rest
-                hits = rest
-                pt = pattern[q, i0 + wp.bit_count(low - wp.uint32(1))]
+            # moment pass, one register's width of lanes at a time (``parallel.register_block``: the 9
+            # sums x 16 lanes of bands 3 would take 18 of AVX2's 16 registers and spill), over the
+            # samples occluded in some lane of the block only, lowest bit first (the order of the dense
+            # sum). Block sums of their own, added to the frame's once per chunk: the accumulators stay
+            # out of the test pass's registers (with them there, clang spilled the screen map)
+            b0 = int(0)
+            bi = int(0)  # b0 / block
+            while b0 < wp.static(lanes):
+                blk_t = Block()
+                blk_v = Block()
+                todo = wp.uint32(0)
                 j = int(0)
-                while j < wp.static(lanes):
-                    h = wp.where((mask[j] & low) != wp.uint32(0), 1.0, 0.0)
-                    for k in range(wp.static(nb)):
-                        part_t[k, j] += h * pt[MOMENTS + k, j]
-                        if wp.static(want_shv):
-                            part_v[k, j] += h * pt[MOMENTS + nb + k, j]
+                while j < wp.static(block):
+                    todo = todo | mask[b0 + j]
                     j += 1
-            occ_t += part_t
-            if wp.static(want_shv):
-                occ_v += part_v
+                while todo != wp.uint32(0):
+                    rest = todo & (todo - wp.uint32(1))
+                    low = todo ^ rest
+                    todo = rest
+                    s = i0 + wp.bit_count(low - wp.uint32(1))
+                    hm = BlockVec()
+                    j = int(0)
+                    while j < wp.static(block):
+                        hm[j] = wp.where((mask[b0 + j] & low) != wp.uint32(0), 1.0, 0.0)
+                        j += 1
+                    # one vector load per moment, outside the lane loops (a load inside one kept it scalar)
+                    for k in range(wp.static(nb)):
+                        mt = moments[q, s, k * wp.static(nblk) + bi]
+                        j = int(0)
+                        while j < wp.static(block):
+                            blk_t[k, j] += hm[j] * mt[j]
+                            j += 1
+                        if wp.static(want_shv):
+                            mv = moments[q, s, (nb + k) * wp.static(nblk) + bi]
+                            j = int(0)
+                            while j < wp.static(block):
+                                blk_v[k, j] += hm[j] * mv[j]
+                                j += 1
+                j = int(0)
+                while j < wp.static(block):
+                    for k in range(wp.static(nb)):
+                        occ_t[k, b0 + j] += blk_t[k, j]
+                        if wp.static(want_shv):
+                            occ_v[k, b0 + j] += blk_v[k, j]
+                    j += 1
+                b0 += wp.static(block)
+                bi += 1
             i0 += MASK_BITS
         # per pixel: open minus occluded moments, rotated to camera space; the stores follow in a
         # loop of their own so that this one stays in SIMD lanes
@@ -236,11 +271,16 @@ def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarra
     fused = frame.fused_light is not None
     bands, want_shv = settings.bands, frame.want_shv and not fused
     params = derive_params(settings, frame, lanes)
+    block = register_block(lanes)
+    # the offsets for the test pass, the moments in register-wide blocks for the moment pass
     if pattern is None:
-        table = cached_table(("sshao", bands, want_shv), settings, lanes, device,
-                             lambda pat: sshao_rows(pat, bands, want_shv))
+        offsets = cached_table(("sshao_offsets",), settings, lanes, device, lambda pat: sshao_rows(pat, 1, False)[:MOMENTS])
+        moments = cached_table(("sshao", bands, want_shv), settings, lanes, device,
+                               lambda pat: sshao_rows(pat, bands, want_shv)[MOMENTS:], block)
     else:
-        table = pattern_table(sshao_rows(pattern, bands, want_shv), settings.interleave, lanes, device)
+        rows = sshao_rows(pattern, bands, want_shv)
+        offsets = pattern_table(rows[:MOMENTS], settings.interleave, lanes, device)
+        moments = block_table(rows[MOMENTS:], settings.interleave, lanes, block, device)
     shape = gbuffer.shape
     one = (1, 1)  # placeholder for an output this mode does not write
     res = OcclusionResult(ao=buffers.empty(one if fused else shape, float, device), bands=bands,
@@ -250,7 +290,7 @@ def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarra
     light = fused_light_matrix(frame.fused_light, bands) if fused else np.zeros((0, 3))
     t0 = time.perf_counter()
     launch_rows(samplers(lanes)[bands, want_shv, fused], shape,
-                [params, *lane_views(gbuffer), gbuffer.plane, table, light_matrix(light, device),
+                [params, *lane_views(gbuffer), gbuffer.plane, offsets, moments, light_matrix(light, device),
                  res.ao, res.shV, res.shT, res.lit], device, lanes)
     if fused:
         res.ao = res.shT = None
