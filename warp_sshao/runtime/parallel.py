@@ -238,7 +238,8 @@ def ensure_loaded(module_name: str, device) -> None:
 # vector ISA. AVX-512: one register of float32 (figure1 1280x720, 16 samples, against SIMD across 8
 # samples of one pixel: SSAO kernel 31 -> 13.4 ms, SSSHO 48 -> 16.8 ms; 32 lanes: 15.2 and 24.7 ms).
 # AVX2: two registers, the per-sample work (pattern loads, loop control) shared by twice the pixels
-# (one thread, A/B: SSAO kernel 16 lanes 0.70x the time of 8, SSSHO 0.74x). SSE and NEON: two
+# (one thread, interleaved A/B: 8 lanes take 1.07x the time of 16 for SSAO's kernel, 1.05x for
+# SSSHO's; docs/performance.md). SSE and NEON: two
 # 128-bit registers likewise (not measured). Kernels whose per-lane sums outnumber the registers run
 # them in blocks of one register (``register_block``).
 ISA_LANES = {"avx512": 16, "avx2": 16, "sse": 8, "neon": 8, "generic": 4}
