@@ -9,4 +9,4 @@ warp-sshao inspect figure1 --pixel 160,200 250,150 --lobe-scale 2.5 --visibility
 warp-sshao validate figure1 corner --out out/val --readme README.md
 cp out/val/error_cost_figure1.png out/val/grid_figure1.png docs/
 warp-sshao bench --json docs/bench.json --readme README.md | tee docs/bench.txt
-python tools/settings_table.py README.md
+python tools/settings_table.py docs/settings.md

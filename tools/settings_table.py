@@ -1,6 +1,6 @@
-"""Regenerate the README's settings table from the Settings dataclass's field docstrings.
+"""Regenerate the settings table (docs/settings.md) from the Settings dataclass's field docstrings.
 
-    python tools/settings_table.py README.md
+    python tools/settings_table.py docs/settings.md
 """
 from __future__ import annotations
 
@@ -48,4 +48,4 @@ def main(path: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "README.md")
+    main(sys.argv[1] if len(sys.argv) > 1 else "docs/settings.md")
