@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from warp_sshao.scene.camera import Camera
 from warp_sshao.render.occlusion import Frame
 from warp_sshao.render.raster import rasterize, resolve_gbuffer, upload_scene
+from warp_sshao.scene.camera import Camera
 
 
 def quad_grid(origin, u, v, n):

@@ -130,7 +130,8 @@ CASES = [
      ["s.toml", "samples", "whole number"]),
     ("scene-missing-mesh-file", lambda t: [_write(t, "s.toml", _scene('[[mesh]]\nfile = "gone.ply"'))],
      ["scene file 's.toml'", "'mesh[0].file'", "gone.ply", "does not exist"]),
-    ("scene-bad-referenced-mesh", lambda t: (_write(t, "e.obj", b""), [_write(t, "s.toml", _scene('[[mesh]]\nfile = "e.obj"'))])[1],
+    ("scene-bad-referenced-mesh",
+     lambda t: (_write(t, "e.obj", b""), [_write(t, "s.toml", _scene('[[mesh]]\nfile = "e.obj"'))])[1],
      ["scene file 's.toml'", "mesh[0].file", "e.obj", "empty"]),
     ("scene-toml-syntax", lambda t: [_write(t, "s.toml", _scene('[[mesh]\nshape = "box"'))],
      ["scene file 's.toml'", "not valid TOML"]),
@@ -147,7 +148,7 @@ CASES = [
     ("scene-scale-huge", lambda t: [_write(t, "s.toml", _scene('[[mesh]]\nshape = "box"\nscale = 1e30'))],
      ["scene file 's.toml'", "'mesh[0]'", "5e+29"]),  # used to segfault
     ("scene-scale-tiny", lambda t: [_write(t, "s.toml", _scene('[[mesh]]\nshape = "box"\nscale = 1e-30'))],
-     ["scene file 's.toml'", "'mesh[0]'", "spans 1.73e-30", "at least 1e-09"]),  # used to say "transform [[0.0, ...]] is singular"
+     ["scene file 's.toml'", "'mesh[0]'", "spans 1.73e-30", "at least 1e-09"]),  # not "transform ... is singular"
     # --- camera files -------------------------------------------------------------------------------
     ("camera-missing-file", lambda t: ["figure1", "--camera", "nocam.json"], ["camera file 'nocam.json'", "does not exist"]),
     ("camera-missing-key", lambda t: _camera_args(t, fov_y_deg=_DROP), ["cam.json", "missing camera key 'fov_y_deg'"]),

@@ -1,8 +1,8 @@
 """The command line's own surface: --version, the top-level help."""
-import tomllib
 from pathlib import Path
 
 import pytest
+import tomllib
 
 import warp_sshao
 from warp_sshao.cli.main import COMMANDS, main
@@ -197,7 +197,8 @@ def test_tone_map_keeps_mid_grey_and_exposure_is_in_stops():
     assert to_display(np.full((1, 1, 3), 0.5, np.float32))[0, 0].tolist() == [188, 188, 188]  # sRGB(0.5)
     below = x <= TONE_KNEE
     assert np.array_equal(y[below], x[below])  # identity up to the knee
-    assert (np.diff(y) >= 0).all() and y.max() <= 1.0 and tonemap(np.float32(4.0)) < 1.0 and np.isclose(tonemap(np.float32(2.0)), 0.975, atol=1e-3)
+    assert (np.diff(y) >= 0).all() and y.max() <= 1.0 and tonemap(np.float32(4.0)) < 1.0
+    assert np.isclose(tonemap(np.float32(2.0)), 0.975, atol=1e-3)
     slope = np.diff(y) / np.diff(x)
     assert np.abs(np.diff(slope)).max() < 1e-2  # C1 at the knee: no visible band
     assert tonemap(np.float32(0.25), exposure=1.0) == np.float32(0.5)

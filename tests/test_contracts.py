@@ -2,10 +2,10 @@
 channels, the image size limit."""
 import dataclasses
 import re
-import tomllib
 from pathlib import Path
 
 import pytest
+import tomllib
 
 from warp_sshao.cli.main import _build_parser, main
 from warp_sshao.settings import CHOICES, MAX_SIDE, METHODS, Settings

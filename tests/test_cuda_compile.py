@@ -6,7 +6,8 @@ import importlib
 import pytest
 import warp as wp
 
-KERNEL_MODULES = ["warp_sshao.render.raster", "warp_sshao.render.filtering", "warp_sshao.render.shading", "warp_sshao.study.peers",
+KERNEL_MODULES = ["warp_sshao.render.raster", "warp_sshao.render.filtering", "warp_sshao.render.shading",
+                  "warp_sshao.study.peers",
                   "warp_sshao.render.occlusion.ssao.lanes1", "warp_sshao.render.occlusion.sshao.lanes1",
                   "warp_sshao.render.occlusion.ssdo.lanes1", "warp_sshao.render.occlusion.raytraced"]
 

@@ -4,12 +4,11 @@ shading against the blur followed by the shading stage."""
 import numpy as np
 import pytest
 import warp as wp
-
 from occ_util import corner_scene, gbuffer_for
-from warp_sshao.render import filtering
-from warp_sshao.runtime import parallel
+
 from warp_sshao import sh
-from warp_sshao.render import shading
+from warp_sshao.render import filtering, shading
+from warp_sshao.runtime import parallel
 from warp_sshao.scene.camera import Camera
 from warp_sshao.sh import vec16
 

@@ -5,8 +5,8 @@ import math
 
 import numpy as np
 import pytest
-
 from occ_util import frame_for, gbuffer_for, merge, plane_scene, quad_grid
+
 from warp_sshao import sh
 from warp_sshao.render.occlusion import METHODS
 from warp_sshao.render.occlusion.horizon import j_np, q_exponents
@@ -119,6 +119,7 @@ def test_pixel_lanes_equal_one_pixel_per_thread(monkeypatch, method, visibility,
     """The CPU build (16 pixel lanes) and the one-lane build CUDA runs, on this CPU: an image width (37)
     with a partial lane group and background in a corner (``test_occlusion``'s twin)."""
     from occ_util import corner_scene
+
     from warp_sshao.runtime import parallel
     v, f = corner_scene()
     cam = Camera(eye=(2.2, 1.8, 2.2), target=(0.6, 0.3, 0.6), fov_y_deg=60, width=37, height=23)

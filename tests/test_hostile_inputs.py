@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from test_cli_errors import GOOD_CAMERA, TRI, _listing, _obj, _ply_ascii, _write
 
 OLD = b"the previous output"
@@ -318,9 +317,9 @@ def test_signal_handler_removes_temp_files(tmp_path):
 def test_sigterm_sighup_leave_nothing(tmp_path, sig, out):
     """SIGTERM without --out (out/ was created for the render: removed again) and SIGHUP with one:
     exit 128 + signal, one line, no file and no folder left."""
-    from test_interrupt import _Reader
-
     import time
+
+    from test_interrupt import _Reader
 
     args = ["render", "figure1", "--method", "sshao", "--visibility", "points", "--samples", "4096", "--width", "1600",
             "--height", "1200",

@@ -7,10 +7,10 @@ import pytest
 pv = pytest.importorskip("pyvista")
 
 from warp_sshao.cli import main as cli  # noqa: E402
-from warp_sshao.viz import inspect as ic  # noqa: E402
 from warp_sshao.errors import InputError  # noqa: E402
 from warp_sshao.scene.files import load_scene  # noqa: E402
 from warp_sshao.settings import Settings  # noqa: E402
+from warp_sshao.viz import inspect as ic  # noqa: E402
 
 pv.OFF_SCREEN = True
 WINDOW = (400, 300)

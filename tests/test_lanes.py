@@ -2,8 +2,8 @@
 bad WARP_SSHAO_LANES is one line on stderr with exit 2."""
 import numpy as np
 import pytest
-
 from occ_util import corner_scene, frame_for, gbuffer_for
+
 from warp_sshao.cli.main import main
 from warp_sshao.render.occlusion import METHODS
 from warp_sshao.runtime import parallel

@@ -7,8 +7,8 @@ import pytest
 
 from warp_sshao import sh
 from warp_sshao.errors import InputError
-from warp_sshao.scene.lights import DistantLight, Environment, Lighting
 from warp_sshao.sampling import square_to_uniform_cone_np, tangent_frame_np
+from warp_sshao.scene.lights import DistantLight, Environment, Lighting
 
 M0 = [0, 2, 6, 12]
 

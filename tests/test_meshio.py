@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from warp_sshao.scene import meshio
 from warp_sshao.errors import InputError
+from warp_sshao.scene import meshio
 
 
 def _angle_deg(a, b):
@@ -135,6 +135,7 @@ def test_usd_fan_triangulation_transform_and_normals(tmp_path):
 def test_warp_bunny_usd():
     pytest.importorskip("pxr")
     import os
+
     import warp
 
     path = os.path.join(os.path.dirname(warp.__file__), "examples", "assets", "bunny.usd")
@@ -333,7 +334,7 @@ def test_procedural_geometry():
 
 
 def test_usd_z_up_stage_is_turned_to_y_up(tmp_path):
-    pxr = pytest.importorskip("pxr")
+    pytest.importorskip("pxr")
     from pxr import Usd, UsdGeom
 
     from warp_sshao.scene.meshio import load_mesh

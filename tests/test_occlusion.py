@@ -3,13 +3,13 @@ import math
 
 import numpy as np
 import pytest
-
 from occ_util import CORNER_CAMERA, corner_scene, frame_for, gbuffer_for, plane_scene
+
 from warp_sshao import sh
-from warp_sshao.scene.camera import Camera
 from warp_sshao.render.occlusion import METHODS
 from warp_sshao.render.occlusion.sshao import sshao
 from warp_sshao.sampling import interleaved_pattern
+from warp_sshao.scene.camera import Camera
 from warp_sshao.settings import Settings
 
 
@@ -144,8 +144,8 @@ def test_ssdo_open_plane_matches_sh_shading():
 def test_warp_kernel_equals_numpy_twin(bands, range_check, samples):
     """The kernel (16 pixel lanes on CPU, 64 pixels wide: 4 full lane groups) against the per-pixel
     numpy twin; 5 samples, an odd count; 40, two chunks of the sample mask (``sshao.MASK_BITS``)."""
-    from twins.sshao_numpy import sshao_numpy
     from occ_util import merge, quad_grid
+    from twins.sshao_numpy import sshao_numpy
 
     v, f = merge([*[(vv, ff) for vv, ff in [corner_scene()]],
                   quad_grid((0.5, 0.3, 0.5), (0.4, 0, 0), (0, 0.2, 0.3), 2)])

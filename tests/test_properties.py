@@ -8,13 +8,15 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings as hsettings, strategies as st
-
+from hypothesis import HealthCheck, assume, given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
 from raycast import compare_with_raycast
-from warp_sshao.scene import meshio
-from warp_sshao.scene.camera import Camera
+
 from warp_sshao.errors import InputError
 from warp_sshao.render.raster import rasterize, resolve_gbuffer, upload_scene
+from warp_sshao.scene import meshio
+from warp_sshao.scene.camera import Camera
 from warp_sshao.scene.files import DEFAULT_LIGHTING, Mesh, Scene
 from warp_sshao.settings import Settings
 

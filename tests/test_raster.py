@@ -2,11 +2,18 @@
 import numpy as np
 import pytest
 import warp as wp
-
 from raycast import compare_with_raycast
+
+from warp_sshao.render.raster import (
+    EMPTY_KEY,
+    camera_vertices,
+    raster_params,
+    rasterize,
+    rasterize_triangles,
+    resolve_gbuffer,
+    upload_scene,
+)
 from warp_sshao.scene.camera import Camera
-from warp_sshao.render.raster import (EMPTY_KEY, camera_vertices, rasterize, rasterize_triangles, raster_params, resolve_gbuffer,
-                               upload_scene)
 
 
 def gbuffer_of(vertices, faces, camera, normals=None, albedo=None):

@@ -22,14 +22,13 @@ import pytest
 import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-from warp_sshao.runtime import parallel
-
 from warp_sshao import sh
-from warp_sshao.scene.camera import Camera
-from warp_sshao.scene.lights import DistantLight, Environment, Lighting
 from warp_sshao.render.occlusion import METHODS, Frame
 from warp_sshao.render.occlusion import raytraced as RT
 from warp_sshao.render.raster import rasterize, resolve_gbuffer, upload_scene
+from warp_sshao.runtime import parallel
+from warp_sshao.scene.camera import Camera
+from warp_sshao.scene.lights import DistantLight, Environment, Lighting
 from warp_sshao.settings import Settings
 
 ALBEDO = np.array([0.8, 0.6, 0.4], np.float32)
@@ -433,7 +432,8 @@ def test_mesh_cache_follows_camera_and_contents():
     v2 = v + np.float32(0.5)
     ds2 = upload_scene(v2, f, np.zeros((3 * len(f), 3), np.float32), np.zeros((len(f), 3), np.float32), device="cpu")
     m3 = RT.camera_mesh(ds2, SPHERE_CAM)
-    np.testing.assert_allclose(m3.points.numpy()[0], SPHERE_CAM.view_matrix()[:3, :3] @ v2[0] + SPHERE_CAM.view_matrix()[:3, 3], atol=1e-5)
+    view = SPHERE_CAM.view_matrix()
+    np.testing.assert_allclose(m3.points.numpy()[0], view[:3, :3] @ v2[0] + view[:3, 3], atol=1e-5)
 
 
 class FakeBar:

@@ -101,8 +101,8 @@ def test_animated_mesh_moves_its_shadow():
 
 def test_prim_index_names_the_files_triangles_when_degenerate_ones_are_skipped(tmp_path):
     import trimesh
-
     from raycast import raycast_camera
+
     from warp_sshao.scene.camera import load_camera
 
     # a box whose face list starts and ends with degenerate triangles
@@ -114,7 +114,8 @@ def test_prim_index_names_the_files_triangles_when_degenerate_ones_are_skipped(t
     cam_file.write_text(json.dumps({"eye": [1.6, 1.3, 2.2], "target": [0, 0, 0], "up": [0, 1, 0], "fov_y_deg": 40,
                                     "width": 40, "height": 30}))
     out = tmp_path / "b.exr"
-    assert run("render", str(path), "--camera", str(cam_file), "--method", "gbuffer", "--no-ground", "--out", str(out), "--quiet") == 0
+    assert run("render", str(path), "--camera", str(cam_file), "--method", "gbuffer", "--no-ground", "--out", str(out),
+               "--quiet") == 0
     ch, _ = read_exr(out)
     ref, _ = raycast_camera(box.vertices, faces, load_camera(cam_file))
     prim = ch["prim_index"].astype(int)

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import trimesh
 
+from warp_sshao.errors import InputError
 from warp_sshao.scene import meshio
 from warp_sshao.scene.camera import Camera
-from warp_sshao.errors import InputError
+from warp_sshao.scene.files import DEFAULT_LIGHTING, Animation, Mesh, Scene, list_scenes, load_scene
 from warp_sshao.scene.lights import DistantLight, Lighting
-from warp_sshao.scene.files import (DEFAULT_LIGHTING, Animation, Mesh, Scene, list_scenes, load_scene)
 
 BUILTINS = ["figure1", "corner", "spheres", "bunny", "stress", "dynamic", "thin", "stairs", "terrain"]
 

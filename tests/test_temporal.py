@@ -3,22 +3,19 @@ point by point, the blend against its numpy twin (disocclusion, SH rotation, cla
 convergence of a still view, the per-frame pattern, and the render CLI's orbit outputs."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
+from twins.temporal_numpy import blend_np
 
 from warp_sshao import sh
 from warp_sshao.cli.main import main
 from warp_sshao.io import read_exr
 from warp_sshao.render import temporal
 from warp_sshao.render.pipeline import render
-from warp_sshao.render.raster import upload_scene
 from warp_sshao.render.temporal import History, motion_vectors
 from warp_sshao.scene.camera import orbit_camera
 from warp_sshao.scene.files import load_scene
 from warp_sshao.settings import Settings
-from twins.temporal_numpy import blend_np
 
 W, H = 32, 24
 

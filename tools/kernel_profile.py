@@ -41,6 +41,8 @@ def main():
     ap.add_argument("--seconds", type=float, default=10.0)
     a = ap.parse_args()
 
+    import importlib
+
     from warp_sshao.render.filtering import lowpass_vector
     from warp_sshao.render.occlusion import METHODS, Frame
     from warp_sshao.render.pipeline import camera_light_sh, render_gbuffer, scene_radius
@@ -48,7 +50,6 @@ def main():
     from warp_sshao.runtime import parallel
     from warp_sshao.scene.files import load_scene
     from warp_sshao.settings import Settings
-    import importlib
 
     parallel.quiet_warp()
     wp.init()
@@ -113,7 +114,8 @@ def main():
         key = min(holding, key=lambda lp: lp[1] - lp[0]) if holding else None
         counts[key] = counts.get(key, 0) + 1
     for key, c in sorted(counts.items(), key=lambda kv: -kv[1]):
-        where = "outside any loop" if key is None else f"loop {key[0]:#x}-{key[1]:#x} ({addr.index(key[1]) - addr.index(key[0]) + 1} instructions)"
+        span = None if key is None else addr.index(key[1]) - addr.index(key[0]) + 1
+        where = "outside any loop" if key is None else f"loop {key[0]:#x}-{key[1]:#x} ({span} instructions)"
         print(f"  {100.0 * c / len(inside):5.1f}%  {where}")
 
 

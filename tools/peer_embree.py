@@ -6,12 +6,12 @@ import argparse
 
 import numpy as np
 
-from warp_sshao.runtime.parallel import quiet_warp, tile_count
-from warp_sshao.study.peers import camera_space_triangles, embree_trace, hemisphere_rays, warp_trace
 from warp_sshao.render.pipeline import render_gbuffer, scene_radius
 from warp_sshao.render.raster import upload_scene
+from warp_sshao.runtime.parallel import quiet_warp, tile_count
 from warp_sshao.scene.files import load_scene
 from warp_sshao.settings import Settings
+from warp_sshao.study.peers import camera_space_triangles, embree_trace, hemisphere_rays, warp_trace
 
 
 def main():

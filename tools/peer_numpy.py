@@ -12,11 +12,12 @@ import warp as wp
 
 from warp_sshao.render.occlusion import Frame
 from warp_sshao.render.occlusion.sshao import sshao
-from warp_sshao.runtime.parallel import quiet_warp
 from warp_sshao.render.pipeline import render_gbuffer, scene_radius
+from warp_sshao.runtime.parallel import quiet_warp
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 from twins.sshao_numpy import sshao_numpy  # noqa: E402  (the test twin)
+
 from warp_sshao.render.raster import upload_scene
 from warp_sshao.sampling import interleaved_pattern
 from warp_sshao.scene.files import load_scene

@@ -9,8 +9,8 @@ import time
 import numpy as np
 import warp as wp
 
-from warp_sshao.runtime.parallel import quiet_warp
 from warp_sshao.render.raster import rasterize, resolve_gbuffer, upload_scene
+from warp_sshao.runtime.parallel import quiet_warp
 from warp_sshao.scene.files import load_scene
 
 

@@ -79,7 +79,8 @@ class Settings:
     """4x4 interleaved pattern: each pixel of a 4x4 block takes its own set of N directions (16N
     directions per block). Off: every pixel uses set 0 (structured but noise-free banding). Cost: 0."""
     deinterleave: bool = True
-    """Geometry-aware 4x4 blur that merges the 16 sets (paper step 3). Cost: a 5-tap horizontal and a 5-tap vertical pass (ends at half weight: centred)."""
+    """Geometry-aware 4x4 blur that merges the 16 sets (paper step 3). Cost: a 5-tap horizontal and a
+    5-tap vertical pass (ends at half weight: centred)."""
     lowpass_sigma_deg: float = 8.0
     """Angular std. dev. (degrees, 0..90) of the SH-domain Gaussian low-pass; 0 switches it off.
     Band l is scaled by exp(-l(l+1) sigma^2 / 2). Default from a sweep against the ray-traced truth

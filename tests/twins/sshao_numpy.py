@@ -8,8 +8,8 @@ import math
 
 import numpy as np
 
-from warp_sshao.sh import band_of, clamped_cosine_zonal, hemisphere_zonal, sh_basis_np
 from warp_sshao.render.occlusion.common import DEPTH_BIAS
+from warp_sshao.sh import band_of, clamped_cosine_zonal, hemisphere_zonal, sh_basis_np
 
 
 def sshao_numpy(position, sh_normal, geo_normal, camera, radius: float, pattern, samples: int, bands: int,

@@ -2,11 +2,12 @@
 that matter, printed as a table and written as JSON. Benchmarks are commands, never timed tests."""
 from __future__ import annotations
 
-from . import options
-
 import math
 import sys
 from pathlib import Path
+
+from . import options
+
 
 def add_arguments(p) -> None:
     p.add_argument("scene", nargs="?", default="figure1", help="scene to time (default figure1)")
@@ -38,20 +39,27 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..study.bench import (_format_table, _write_json, engine_frame, host_scaling, median_time,
-                               median_times_interleaved, thread_speedup)
     import numpy as np
     import warp as wp
 
-    from ..runtime import parallel
     from ..errors import InputError
     from ..render.filtering import deinterleave, lowpass_vector
     from ..render.occlusion import METHODS, Frame
     from ..render.pipeline import camera_light_sh, render_gbuffer, scene_radius
     from ..render.raster import rasterize, resolve_gbuffer, upload_scene
+    from ..render.shading import shade_fused
+    from ..runtime import parallel
     from ..scene.files import load_scene
     from ..settings import Settings
-    from ..render.shading import shade_fused
+    from ..study.bench import (
+        _format_table,
+        _write_json,
+        engine_frame,
+        host_scaling,
+        median_time,
+        median_times_interleaved,
+        thread_speedup,
+    )
 
     if not 1 <= args.repeat <= 1000:
         raise InputError(f"--repeat: expected 1..1000, got {args.repeat}")
@@ -181,7 +189,8 @@ def run(args) -> int:
         "settings": {"width": args.width, "height": args.height, "samples": args.samples, "bands": args.bands,
                      "repeat": rep, "radius": radius, "gt_rays_per_pixel": settings.gt_rays},
         "stages_ms": ms,
-        "ratios": {"sshao_over_ssao": ms["sshao"] / ms["ssao"], "frame_sshao_over_frame_ssao": ms["frame_sshao"] / ms["frame_ssao"],
+        "ratios": {"sshao_over_ssao": ms["sshao"] / ms["ssao"],
+                   "frame_sshao_over_frame_ssao": ms["frame_sshao"] / ms["frame_ssao"],
                    "ssdo_over_sshao": ms["ssdo"] / ms["sshao"],
                    "sshao_sh_buffers_over_ssao": ms["sshao_sh_buffers"] / ms["ssao"],
                    "frame_temporal_over_frame_sshao": ms["frame_sshao_temporal"] / ms["frame_sshao"],

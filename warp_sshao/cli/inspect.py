@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from . import options
 
+
 def add_arguments(p) -> None:
     options.add_scene_args(p)
     options.add_settings_args(p)
@@ -52,12 +53,12 @@ def _window_size(text: str) -> tuple[int, int]:
 # command
 # ----------------------------------------------------------------------------------------------
 def run(args) -> int:
-    from ..errors import InputError
-    from ..viz.inspect import build_plotter, check_pixels, inspect_data, screenshot
     import math
     from pathlib import Path
 
+    from ..errors import InputError
     from ..io import check_output_path
+    from ..viz.inspect import build_plotter, check_pixels, inspect_data, screenshot
 
     if not (math.isfinite(args.lobe_scale) and args.lobe_scale > 0):
         raise InputError(f"--lobe-scale: expected a positive number, got {args.lobe_scale}")

@@ -3,9 +3,9 @@ any work, the memory guard and Warp's start-up."""
 from __future__ import annotations
 
 import argparse
-from dataclasses import fields
 import os
 import sys
+from dataclasses import fields
 
 from ..errors import InputError
 from ..settings import DISTANCES, MAX_SIDE, METHODS, VISIBILITIES, Settings

@@ -1,12 +1,12 @@
 """``warp-sshao validate``: arguments and the run; the study itself is ``study.validate``."""
 from __future__ import annotations
 
-from ..study.validate import ESTIMATORS, README_BEGIN, README_END
-from . import options
-
 import contextlib
 import sys
 from pathlib import Path
+
+from ..study.validate import ESTIMATORS, README_BEGIN, README_END
+from . import options
 
 
 def add_arguments(p) -> None:
@@ -57,18 +57,32 @@ def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
 
 
 def run(args) -> int:
-    from ..io import check_output_folder
-    from ..study.validate import (FILTERS, SLICE_WALKS, band_limit_row, check_fetches, check_readme, evaluate_claims,
-                                  evaluate_row,
-                                  make_pareto_plots, make_plots, make_report, slice_split, summary_markdown,
-                                  trace_truth, update_readme, write_csv, write_grid)
-    from ..runtime.parallel import tile_count
     from tqdm import tqdm
 
-    from ..scene.camera import load_camera
     from ..errors import InputError
+    from ..io import check_output_folder
+    from ..runtime.parallel import tile_count
+    from ..scene.camera import load_camera
     from ..scene.files import load_scene
     from ..settings import Settings
+    from ..study.validate import (
+        FILTERS,
+        SLICE_WALKS,
+        band_limit_row,
+        check_fetches,
+        check_readme,
+        evaluate_claims,
+        evaluate_row,
+        make_pareto_plots,
+        make_plots,
+        make_report,
+        slice_split,
+        summary_markdown,
+        trace_truth,
+        update_readme,
+        write_csv,
+        write_grid,
+    )
 
     options.require("study", "warp-sshao validate")
     samples = _int_list(args.samples, "samples", 1, 4096)

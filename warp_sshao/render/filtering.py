@@ -23,9 +23,9 @@ import warp as wp
 
 from ..runtime import buffers
 from ..runtime.parallel import FMA_OPTIONS, SIMD_OPTIONS, ensure_loaded, lane_module, launch_rows, pixel_lanes
+from ..sh import lowpass_factors, vec16
 from .raster import GBuffer
 from .shading import Quadric, exit_radiance, quadric_channel, quadric_irradiance
-from ..sh import lowpass_factors, vec16
 
 wp.set_module_options(FMA_OPTIONS)
 

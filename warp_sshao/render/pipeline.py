@@ -16,10 +16,10 @@ import warp as wp
 from .. import __version__, sh
 from ..io import EXR_CHANNELS, split_channels
 from ..scene.camera import Camera
+from ..settings import Settings, resolve_radius
 from .filtering import deinterleave, deinterleave_shade, deinterleave_shade_ao, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
 from .raster import DeviceScene, GBuffer, rasterize, resolve_gbuffer, upload_scene
-from ..settings import Settings, resolve_radius
 from .shading import bent_normals, irradiance_quadric, shade_ambient_occlusion, shade_fused, shade_transfer
 
 

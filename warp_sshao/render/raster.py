@@ -24,8 +24,8 @@ import numpy as np
 import warp as wp
 
 from ..runtime import buffers
-from ..scene.camera import Camera
 from ..runtime.parallel import SIMD_OPTIONS, ensure_loaded, lane_module, launch_rows, pixel_lanes, run_tiles, tile_count
+from ..scene.camera import Camera
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
 

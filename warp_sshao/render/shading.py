@@ -7,10 +7,10 @@ import numpy as np
 import warp as wp
 
 from ..runtime import buffers
-from .occlusion.common import K0_INV, light_vectors, zonal_vec4
 from ..runtime.parallel import ensure_loaded, launch_rows
-from .raster import GBuffer, pixel_albedo
 from ..sh import band_of, clamped_cosine_zonal, fibonacci_sphere, sh_basis_np, sh_dot, sh_zonal_rotate, vec16
+from .occlusion.common import K0_INV, light_vectors, zonal_vec4
+from .raster import GBuffer, pixel_albedo
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels: half the compile time
 

@@ -45,25 +45,25 @@ TOML scene files (strict: an unknown key anywhere, a wrong type or a missing ref
 The mesh transform is: scale, then rotate_deg (XYZ Euler: about X, then Y, then Z; all about the
 origin), then translate. Ranges: translate, pivot and velocity within +-1e8 (meshio.MAX_COORD),
 rotate_deg and degrees_per_second within +-1e6; every mesh, placed, must lie within +-1e8 and span
-at least 16 float32 steps where it lies (``meshio.check_resolvable``). A scene file without any of [[light]], [sky], [environment] gets
-``DEFAULT_LIGHTING``; otherwise exactly the lighting it lists.
+at least 16 float32 steps where it lies (``meshio.check_resolvable``). A scene file without any of
+[[light]], [sky], [environment] gets ``DEFAULT_LIGHTING``; otherwise exactly the lighting it lists.
 """
 from __future__ import annotations
 
 import math
 import os
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import tomllib
 
-from . import meshio
-from .camera import CAMERA_KEYS, Camera, camera_from_dict, frame_bounds
 from ..errors import InputError
 from ..io import require_file
 from ..settings import FIELD_NAMES
+from . import meshio
+from .camera import CAMERA_KEYS, Camera, camera_from_dict, frame_bounds
 from .lights import MAX_RADIANCE, MIN_ANGULAR_RADIUS_DEG, DistantLight, Environment, Lighting
 
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from ..sh import cap_zonal, sh_basis_np, zonal_rotate_np, _check_bands
+from ..sh import _check_bands, cap_zonal, sh_basis_np, zonal_rotate_np
 
 SQRT_4PI = math.sqrt(4.0 * math.pi)
 # Linear RGB colours (a light's irradiance, sky radiance, an environment's scale and scaled texels):

@@ -747,7 +747,8 @@ def _read_usd(p: Path, src: str) -> list[_Part]:
             idx = np.asarray(idx, np.int64)
             where = f"{src}, prim {prim.GetPath()}"
             if counts.min() < 0 or counts.sum() != len(idx):
-                raise InputError(f"{where}: faceVertexCounts sum to {int(counts.sum())} but there are {len(idx)} faceVertexIndices")
+                raise InputError(f"{where}: faceVertexCounts sum to {int(counts.sum())} but there are {len(idx)} "
+                                 f"faceVertexIndices")
             # fan triangulation in face-vertex ("corner") index space
             starts = np.cumsum(counts) - counts
             ntri = np.maximum(counts - 2, 0)

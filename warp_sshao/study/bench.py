@@ -6,7 +6,6 @@ import json
 import time
 from pathlib import Path
 
-
 # SSSHO's sampling kernel and frame within this factor of SSAO's at equal samples: the cost claim
 # that bench prints and validate decides
 COST_RATIO_TARGET = 1.15

@@ -86,7 +86,6 @@ def moved_masks(scene, poses, prims, device) -> list:
 def run_study(scene, cam, samples: int, frames: int, fps: float, gt_rays: int, device, progress: bool,
               history_default: int) -> tuple[list[dict], dict]:
     """Rows (one per run and frame) and the summary figures of both experiments."""
-    import numpy as np
     from tqdm import tqdm
 
     from ..render.pipeline import render

@@ -75,9 +75,9 @@ def trace_truth(scene, cam, gt_rays: int, device, progress: bool) -> dict:
 def evaluate_row(scene, cam, settings, truth, device, repeat: int):
     """Errors of one render with its SH buffers against the truth, and the stage times of the frame
     bench times (``study.bench.frame_stage_medians``: the same images, without the SH buffers)."""
+    from ..render.pipeline import render
     from .bench import frame_stage_medians
     from .metrics import compare
-    from ..render.pipeline import render
 
     res = render(scene, settings, cam, device=device, dscene=truth["dscene"])
     times = frame_stage_medians(scene, settings, cam, device, truth["dscene"], repeat)
@@ -385,7 +385,13 @@ def summary_markdown(rows, claims, width, height, gt_rays, out: Path) -> str:
     return "\n".join([
         f"Produced by `warp-sshao validate {' '.join(sorted({r['scene'] for r in rows}))} --out {out} --readme README.md` "
         f"({width}x{height}, truth {gt_rays} rays per pixel, 3 bands; every row in `{out}/report.md`).\n",
-        _table(claims, ["claim", "measured", "holds"]), "", _table(budget, cols)])
+        _table([{**c, "measured": _clip(c["measured"])} for c in claims], ["claim", "measured", "holds"]), "",
+        _table(budget, cols)])
+
+
+def _clip(text: str, limit: int = 110) -> str:
+    """A claim's measurement shortened for the README (report.md keeps it whole)."""
+    return text if len(text) <= limit else text[:limit].rsplit(";", 1)[0] + "; ..."
 
 
 def check_readme(path, begin: str = README_BEGIN, end: str = README_END) -> Path:

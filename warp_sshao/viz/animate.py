@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..scene.camera import orbit_camera  # noqa: F401  (re-exported: the orbit's camera)
 from ..io import to_display, write_animation, write_exr, write_png
+from ..scene.camera import orbit_camera  # noqa: F401  (re-exported: the orbit's camera)
 
 
 def is_frame_pattern(out) -> bool:

@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from ...scene.camera import Camera
 from ...sampling import PATTERN_SETS, interleaved_pattern, tangent_frame
+from ...scene.camera import Camera
 from ...settings import Settings
 from ...sh import monomial_matrix_np, vec16
 

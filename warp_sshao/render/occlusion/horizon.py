@@ -60,11 +60,20 @@ from ...runtime import buffers
 from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ...sampling import PATTERN_SETS, tangent_frame
 from ...settings import Settings, thickness_world
-from ...sh import (clamped_cosine_zonal, hemisphere_zonal, rotated_monomials, sh_from_monomials, sh_zonal_rotate,
-                   vec16)
+from ...sh import clamped_cosine_zonal, hemisphere_zonal, rotated_monomials, sh_from_monomials, sh_zonal_rotate, vec16
 from ..raster import GBuffer
-from .common import (Frame, LightMatrix, OcclusionParams, OcclusionResult, derive_params, fused_light_matrix,
-                     light_matrix, pattern_row, pattern_table, zonal_vec4)
+from .common import (
+    Frame,
+    LightMatrix,
+    OcclusionParams,
+    OcclusionResult,
+    derive_params,
+    fused_light_matrix,
+    light_matrix,
+    pattern_row,
+    pattern_table,
+    zonal_vec4,
+)
 
 SECTORS = 32
 HALF_PI = wp.constant(0.5 * math.pi)

@@ -75,7 +75,6 @@ import numpy as np
 import warp as wp
 
 from ...runtime.parallel import ensure_loaded, run_items, tile_count
-from ..raster import GBuffer, raster_params, to_camera
 from ...sampling import (
     coarse_grid,
     square_to_uniform_cone,
@@ -90,6 +89,7 @@ from ...sh import (
     sh_zonal_rotate,
     vec16,
 )
+from ..raster import GBuffer, raster_params, to_camera
 from .common import K0_INV, Frame, OcclusionResult, zonal_vec4
 
 EPS_REL = 1.0e-5  # ray-origin offset per unit of coordinate magnitude (see module docstring)

@@ -9,10 +9,27 @@ import warp as wp
 
 from ...runtime import buffers
 from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
-from ..raster import GBuffer
 from ...settings import Settings
-from .common import (MAP_ROWS, MD, MNEAR, MU, MV, Frame, OcclusionParams, OcclusionResult, cached_table, derive_params,
-                     lane_column_of, lane_inputs_type, lane_state_type, lane_views, mapped_occluded, pattern_row, sample_rows)
+from ..raster import GBuffer
+from .common import (
+    MAP_ROWS,
+    MD,
+    MNEAR,
+    MU,
+    MV,
+    Frame,
+    OcclusionParams,
+    OcclusionResult,
+    cached_table,
+    derive_params,
+    lane_column_of,
+    lane_inputs_type,
+    lane_state_type,
+    lane_views,
+    mapped_occluded,
+    pattern_row,
+    sample_rows,
+)
 
 OX, OY, OZ, C = 0, 1, 2, 3  # rows of the SSAO pattern table
 

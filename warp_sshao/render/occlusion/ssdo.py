@@ -14,12 +14,31 @@ import warp as wp
 
 from ...runtime import buffers
 from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
-from ..raster import GBuffer, pixel_albedo
 from ...settings import Settings
 from ...sh import sh_basis
-from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     cached_table, derive_params, lane_column_of, lane_inputs_type, lane_state_type, lane_views, light_matrix,
-                     mapped_occluded, pattern_row, sample_rows)
+from ..raster import GBuffer, pixel_albedo
+from .common import (
+    MAP_FRAME_ROWS,
+    MD,
+    MF,
+    MNEAR,
+    MU,
+    MV,
+    Frame,
+    LightMatrix,
+    OcclusionParams,
+    OcclusionResult,
+    cached_table,
+    derive_params,
+    lane_column_of,
+    lane_inputs_type,
+    lane_state_type,
+    lane_views,
+    light_matrix,
+    mapped_occluded,
+    pattern_row,
+    sample_rows,
+)
 
 OX, OY, OZ, DX, DY, DZ, C = range(7)  # rows of the SSDO pattern table
 

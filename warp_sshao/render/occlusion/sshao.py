@@ -22,8 +22,8 @@ for N <= 32. Against that loop the sampling kernel went from 1.21 to 1.12 times 
 in-process A/B, 31 interleaved repetitions); a scene where every sample is occluded somewhere pays
 the dense loop's moment work plus the mask tests (~3 operations per sample).
 """
-import math
 import functools
+import math
 import time
 
 import numpy as np
@@ -31,13 +31,35 @@ import warp as wp
 
 from ...runtime import buffers
 from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes, register_block
-from ..raster import GBuffer
-from .horizon import slice_occlusion
 from ...settings import Settings
 from ...sh import rotated_monomials, sh_from_monomials, tangent_moments_np, vec16
-from .common import (MAP_FRAME_ROWS, MD, MF, MNEAR, MU, MV, Frame, LightMatrix, OcclusionParams, OcclusionResult,
-                     block_table, cached_table, derive_params, fused_light_matrix, lane_column_of, lane_inputs_type, lane_state_type, lane_views, light_matrix,
-                     mapped_occluded, pattern_row, pattern_table, sample_rows)
+from ..raster import GBuffer
+from .common import (
+    MAP_FRAME_ROWS,
+    MD,
+    MF,
+    MNEAR,
+    MU,
+    MV,
+    Frame,
+    LightMatrix,
+    OcclusionParams,
+    OcclusionResult,
+    block_table,
+    cached_table,
+    derive_params,
+    fused_light_matrix,
+    lane_column_of,
+    lane_inputs_type,
+    lane_state_type,
+    lane_views,
+    light_matrix,
+    mapped_occluded,
+    pattern_row,
+    pattern_table,
+    sample_rows,
+)
+from .horizon import slice_occlusion
 
 OX, OY, OZ, MOMENTS = 0, 1, 2, 3  # rows of ``sshao_rows``: the offsets, then from MOMENTS the moments
 MASK_BITS = wp.constant(32)  # samples per chunk: one bit each in a uint32 per lane
