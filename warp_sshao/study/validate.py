@@ -225,7 +225,8 @@ def horizon_claims(rows: list[dict]) -> list[dict]:
     if eq:
         claims.append({"claim": "equal time: the best sshao_bitmask row whose sampling time is at most ssao-16's is "
                                 ">= 3 dB AO PSNR above it on every scene",
-                       "measured": "; ".join(f"{sc} {d:+.2f} dB ({f} fetches)" for sc, d, f in eq),
+                       "measured": "; ".join(f"{sc} {d:+.2f} dB ({f} fetches)" if f != "-" else
+                                             f"{sc}: no sshao_bitmask budget as fast as ssao-16" for sc, d, f in eq),
                        "holds": all(d >= 3.0 for _, d, _ in eq)})
     return claims
 
