@@ -314,3 +314,12 @@ def label_image(img: np.ndarray, text: str) -> np.ndarray:
     d.rectangle((box[0] - 3, box[1] - 2, box[2] + 3, box[3] + 2), fill=(0, 0, 0))
     d.text((4, 3), text, fill=(255, 255, 255))
     return np.asarray(im)
+
+
+def save_figure(fig, path: str | Path, dpi: int = 110) -> None:
+    """Write a matplotlib figure as PNG through ``atomic_output``, then close it."""
+    import matplotlib.pyplot as plt
+
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    plt.close(fig)

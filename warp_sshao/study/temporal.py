@@ -200,7 +200,7 @@ def make_plot(rows: list[dict], out: Path, scene: str) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..io import atomic_output
+    from ..io import save_figure
 
     fig, ax = plt.subplots(1, 3, figsize=(15, 4))
     for run in sorted({r["run"] for r in rows if r["case"] == "orbit"}):
@@ -224,9 +224,7 @@ def make_plot(rows: list[dict], out: Path, scene: str) -> str:
         a.legend(fontsize=7)
     fig.tight_layout()
     name = f"temporal_{scene}.png"
-    with atomic_output(out / name) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
+    save_figure(fig, out / name, dpi=100)
     return name
 
 

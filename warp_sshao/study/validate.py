@@ -237,7 +237,7 @@ def make_plots(rows: list[dict], out: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..io import atomic_output
+    from ..io import save_figure
     from ..settings import Settings
 
     d = Settings().distances
@@ -265,9 +265,7 @@ def make_plots(rows: list[dict], out: Path) -> list[str]:
         fig.suptitle(f"{scene}: error versus cost")
         fig.tight_layout()
         name = f"error_cost_{scene}.png"
-        with atomic_output(out / name) as tmp:
-            fig.savefig(tmp, dpi=110, format="png")
-        plt.close(fig)
+        save_figure(fig, out / name)
         names.append(name)
     return names
 
@@ -281,7 +279,7 @@ def make_pareto_plots(rows: list[dict], out: Path, threads: int) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..io import atomic_output
+    from ..io import save_figure
     from ..settings import Settings
 
     at = dict(bands=3, filter="on", distances=Settings().distances, range_check=True)
@@ -315,9 +313,7 @@ def make_pareto_plots(rows: list[dict], out: Path, threads: int) -> list[str]:
         fig.suptitle(f"{scene}: error versus time (labels: depth fetches per pixel)")
         fig.tight_layout()
         name = f"pareto_{scene}.png"
-        with atomic_output(out / name) as tmp:
-            fig.savefig(tmp, dpi=110, format="png")
-        plt.close(fig)
+        save_figure(fig, out / name)
         names.append(name)
     return names
 
