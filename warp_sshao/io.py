@@ -36,6 +36,8 @@ EXR_CHANNELS = {
     "shV": ("shV.{k}",),
     "shT": ("shT.{k}",),
     "bent_normal": ("bent_normal.X", "bent_normal.Y", "bent_normal.Z"),  # camera space
+    "direct": ("direct.R", "direct.G", "direct.B"),        # with indirect on: the direct light alone
+    "indirect": ("indirect.R", "indirect.G", "indirect.B"),  # with indirect on: the one bounce alone
     "motion": ("motion.X", "motion.Y"),         # previous position minus this one, pixels (+x right, +y down)
 }
 

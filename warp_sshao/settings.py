@@ -13,6 +13,11 @@ from .errors import InputError
 
 DISTANCES = ("volume", "sphere")
 VISIBILITIES = ("points", "horizon", "bitmask")
+# One bounce of indirect light (docs/method.md, "Indirect light"): off; on; onscreen = the ray-traced
+# truth with only the senders the camera sees (the best any screen-space bounce can do).
+INDIRECTS = ("off", "on", "onscreen")
+INDIRECT_METHODS = ("ssdo", "sshao", "vbao", "gt", "reference")  # the methods with a bounce
+RAY_TRACED = ("gt", "reference")
 # The one list of method names (``--method``, scene files, validation), each with its one-line
 # description; ``render.occlusion.METHODS`` implements every name but "gbuffer" and checks that it does.
 METHODS = {
@@ -25,7 +30,8 @@ METHODS = {
     "gt": "ray-traced SH truth",
     "reference": "ray-traced, lighting not band-limited",
 }
-CHOICES = {"method": tuple(METHODS), "distances": DISTANCES, "visibility": VISIBILITIES}  # the string settings' allowed values
+# the string settings' allowed values
+CHOICES = {"method": tuple(METHODS), "distances": DISTANCES, "visibility": VISIBILITIES, "indirect": INDIRECTS}
 MAX_RADIUS = 1e30  # finite radii stay far inside float32
 # The largest image width or height anywhere (cameras, --width/--height of every command): pixel
 # indices and per-pixel seeds stay far inside int32; whether an image fits in memory is the memory
@@ -114,6 +120,11 @@ class Settings:
     0 is the hard cut at R that the ray-traced truth uses. Cost: 0."""
     gt_rays: int = 256
     """Rays per pixel of the ray-traced truth (1..65536), stratified. Cost: linear."""
+    indirect: str = "off"
+    """One bounce of indirect light (ssdo, sshao, vbao, gt, reference): "off", "on" (light leaving the
+    surfaces within R, their albedo times their own direct light, gathered with the receiver's cosine)
+    or "onscreen" (gt and reference only: only senders the camera sees count, the best a screen-space
+    bounce can do). R,G,B are then direct + indirect; the EXR adds direct.* and indirect.*."""
 
     def __post_init__(self):
         validate(self)
@@ -178,6 +189,16 @@ def validate(s: Settings) -> None:
     if not 0.0 <= sig <= 90.0:
         raise InputError(f"setting 'lowpass_sigma_deg': expected degrees in [0, 90], got {s.lowpass_sigma_deg!r}")
     object.__setattr__(s, "lowpass_sigma_deg", sig)
+    if isinstance(s.indirect, bool):  # scene files may say indirect = true
+        object.__setattr__(s, "indirect", "on" if s.indirect else "off")
+    if s.indirect not in INDIRECTS:
+        raise InputError(f"setting 'indirect': expected one of {', '.join(INDIRECTS)}, got {s.indirect!r}")
+    if s.indirect != "off" and s.method not in INDIRECT_METHODS:
+        raise InputError(f"setting 'indirect': method {s.method!r} has no indirect bounce "
+                         f"(expected one of {', '.join(INDIRECT_METHODS)})")
+    if s.indirect == "onscreen" and s.method not in RAY_TRACED:
+        raise InputError(f"setting 'indirect': 'onscreen' (on-screen senders only) is for the ray-traced "
+                         f"{' and '.join(RAY_TRACED)}; a screen-space bounce sees only on-screen senders anyway")
 
 
 def _thickness(v) -> float | str:

@@ -119,6 +119,12 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
                    help=f"SH Gaussian low-pass std. dev. in degrees, 0..90, 0 = off (default {d.lowpass_sigma_deg})")
     p.add_argument("--gt-rays", dest="gt_rays", type=int,
                    help=f"rays per pixel of the ray-traced truth, 1..65536 (default {d.gt_rays})")
+    p.add_argument("--indirect", dest="indirect", action="store_const", const="on", default=None,
+                   help="add one bounce of indirect light (ssdo, sshao, vbao, gt, reference); the EXR gets "
+                        "direct.* and indirect.* beside R,G,B = their sum")
+    p.add_argument("--onscreen-emitters", dest="onscreen_emitters", action="store_true",
+                   help="with --indirect and --method gt or reference: only senders the camera sees count "
+                        "(the best any screen-space bounce can do)")
     p.add_argument("--visibility", choices=VISIBILITIES,
                    help=f"SSSHO's visibility: point samples (the paper), per-slice horizons or a 32-sector bitmask "
                         f"per slice (default {d.visibility})")
@@ -140,6 +146,10 @@ def check_side(key: str, v: int | None) -> None:
 def settings_from_args(args, base: Settings) -> Settings:
     """`base` with every setting given on the command line (each flag's dest is its field's name)."""
     changes = {f.name: getattr(args, f.name) for f in fields(Settings) if getattr(args, f.name, None) is not None}
+    if getattr(args, "onscreen_emitters", False):
+        if changes.get("indirect", base.indirect) == "off":
+            raise InputError("--onscreen-emitters: needs --indirect (or indirect on in the scene's [render])")
+        changes["indirect"] = "onscreen"
     return base.with_(**changes)
 
 
@@ -154,7 +164,9 @@ def load_inputs(args, frames: int = 1):
     for key in ("width", "height"):
         check_side(key, getattr(args, key, None))
     camera = load_camera(args.camera) if getattr(args, "camera", None) is not None else None
-    settings_from_args(args, Settings())  # the command line's own settings, before the scene loads
+    # the command line's own settings, before the scene loads (which may name the method and the bounce)
+    early = Settings(method="gt", indirect="on") if getattr(args, "onscreen_emitters", False) else Settings()
+    settings_from_args(args, early)
     size = (args.width or (camera.width if camera else None), args.height or (camera.height if camera else None))
     check_scene_memory(args.scene, size, frames)
     scene = load_scene(args.scene, up=getattr(args, "up", None), ground=getattr(args, "ground", None))

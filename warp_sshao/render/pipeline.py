@@ -32,6 +32,9 @@ class RenderResult:
     occlusion: OcclusionResult | None
     rgb: wp.array | None  # (H, W) vec3 linear radiance; None for the G-buffer method
     bent_normal: wp.array | None = None
+    # with Settings.indirect on: (H, W) vec3 the direct light alone and the one bounce alone; rgb is their sum
+    direct: wp.array | None = None
+    indirect: wp.array | None = None
     timings: dict = field(default_factory=dict)  # stage -> seconds
     prim_map: np.ndarray | None = None  # flattened triangle -> the scene files' triangle index (Scene.source_face_index)
 
@@ -44,7 +47,7 @@ class RenderResult:
         g["prim_index"] = prim.astype(np.float32)
         occ = self.occlusion
         layers = {"rgb": self.rgb, **g, "ao": None, "shV": None, "shT": None, "bent_normal": self.bent_normal,
-                  "motion": self.gbuffer.motion}
+                  "direct": self.direct, "indirect": self.indirect, "motion": self.gbuffer.motion}
         if occ is not None:
             layers.update(ao=occ.ao, shV=occ.shV, shT=occ.shT)
         nb = occ.bands * occ.bands if occ is not None else 0
