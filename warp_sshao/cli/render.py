@@ -188,8 +188,8 @@ def _render(args, scene, camera, settings, device, methods, out: Path, history: 
         t_start = time.perf_counter()
         staged = not args.quiet and settings.method not in ("gt", "reference")
         try:
-            with tqdm(total=1 if settings.method == "gbuffer" else 4, desc=settings.method, delay=1.0,
-                      disable=not staged, leave=False) as bar:
+            stages = 1 if settings.method == "gbuffer" else 4 + (settings.indirect == "on")
+            with tqdm(total=stages, desc=settings.method, delay=1.0, disable=not staged, leave=False) as bar:
                 result = render(scene, settings, camera, device=device, dscene=dscene, progress=not args.quiet,
                                 want_sh=want_sh, on_stage=lambda _stage: bar.update(1))
         except KeyboardInterrupt:

@@ -1,7 +1,7 @@
 """``render()`` composes the stages and records per-stage times; it owns no algorithm itself.
 
     upload_scene -> rasterize -> resolve_gbuffer -> METHODS[method] -> deinterleave -> sh_lowpass
-    [-> temporal.History.accumulate] -> shade
+    [-> temporal.History.accumulate] -> shade [-> indirect.gather -> deinterleave -> indirect.add_indirect]
 """
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from .. import __version__, sh
 from ..io import EXR_CHANNELS, split_channels
 from ..scene.camera import Camera
 from ..settings import Settings, resolve_radius
+from . import indirect as bounce
 from .filtering import deinterleave, deinterleave_shade, deinterleave_shade_ao, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
 from .raster import DeviceScene, GBuffer, rasterize, resolve_gbuffer, upload_scene
@@ -162,7 +163,8 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     time is then 0). Blur, low-pass and the SH dot product are linear, so the image equals the
     SH-buffer path's (tested); only the stored shT is missing. SSAO's second blur pass always shades
     (``deinterleave_shade_ao``), as an engine would run it.
-    `on_stage(name)` is called after each stage ("gbuffer", "sample", "filter", "shade"), e.g. to
+    `on_stage(name)` is called after each stage ("gbuffer", "sample", "filter", "shade", and with the
+    screen-space bounce "indirect"), e.g. to
     drive a progress bar. `history` (``temporal.History``, screen-space methods): this frame takes
     the history's per-frame pattern, its filtered outputs are blended with the history (timed as
     "temporal") and become the next frame's; the filters then never shade in their last pass."""
@@ -260,4 +262,15 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     _sync(device)
     timings["shade"] = time.perf_counter() - t0
     done("shade")
+    if settings.indirect == "on" and screen_space:
+        # the one bounce: gathered from this frame's direct image, blurred like the direct terms
+        t0 = time.perf_counter()
+        e = bounce.gather(g, frame, settings, result.rgb)
+        if settings.deinterleave:
+            e = deinterleave(e, g, radius)
+        result.direct = result.rgb
+        result.indirect, result.rgb = bounce.add_indirect(e, g, result.direct)
+        _sync(device)
+        timings["indirect"] = time.perf_counter() - t0
+        done("indirect")
     return result

@@ -1,0 +1,305 @@
+"""The screen-space one bounce (``Settings.indirect`` "on" for ssdo, sshao and vbao; docs/method.md,
+"Indirect light").
+
+Definition (the one the ray-traced truth integrates): indirect(x) = albedo(x) / pi x the integral, over
+the directions w whose first hit y lies within R, of Lo(y) max(0, n.w) dw, with Lo(y) the direct exit
+radiance leaving y (Lambertian, so the same towards every x).
+
+The gather re-runs the frame's own visibility estimate (the same pattern, occlusion test and depth
+planes) and, wherever it finds a direction occluded, reads Lo at the G-buffer pixel that occludes it
+from the frame's direct image (albedo x its direct shading). Each occluded piece of the hemisphere
+carries the same cosine weight that it takes off ao, so with Lo = 1 on every sender the gathered
+e = (1/pi) int Lo cos equals 1 - ao exactly (tested):
+  points  (ssdo, sshao --visibility points): e = sum over occluded samples i of c_i Lo(y_i),
+          c_i = cos_i / sum_j cos_j (``common``'s normalised weights);
+  horizon (sshao --visibility horizon): per slice and side, a step that raises the horizon covers the
+          arc between the old and the new horizon and gives it its Lo;
+  bitmask (sshao --visibility bitmask, vbao): a step gives its Lo to the sectors it newly covers (the
+          visibility bitmask's indirect term).
+  Slice arcs [a, b] weigh (1/S) (G(b) - G(a)), G(th) = int_0^th (n.w) |sin t| dt (``arc_weight``): the
+  slice measure of ``horizon``, in which (1/pi) int f dw is (1/S) sum over slices of int f |sin th| dth.
+A sender whose shading normal faces away from x (n_y . (x - y) <= 0) shows x its unlit back: its
+piece stays occluded and adds nothing.
+
+e is RGB (three floats per pixel), not SH radiance: the receiver is Lambertian and shaded with the
+normal the gather used, so SH would only be dotted back with the same clamped cosine (9 x 3 floats
+through the blur for the same image). e is blurred by the geometry-aware ``filtering.deinterleave``
+and multiplied by the receiver's albedo after the blur (``shade_indirect``), so albedo edges stay sharp.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from ..runtime import buffers
+from ..runtime.parallel import FMA_OPTIONS, ensure_loaded, launch_rows
+from ..sampling import tangent_frame
+from ..settings import Settings
+from .occlusion.common import Frame, OcclusionParams, derive_params, near_limit, occluded_at, sample_rows, seeded_pattern
+from .occlusion.horizon import HorizonParams, fast_atan2, horizon_params, horizon_rows
+from .raster import GBuffer, pixel_albedo
+
+wp.set_module_options(FMA_OPTIONS)
+
+PI = wp.constant(math.pi)
+HALF_PI = wp.constant(0.5 * math.pi)
+FSECTORS = wp.constant(32.0)
+ONES = wp.constant(wp.uint32(0xFFFFFFFF))
+Sectors = wp.types.vector(length=32, dtype=wp.float32)
+
+
+@wp.func
+def pixel_of(p: OcclusionParams, fc: float, fr: float) -> int:
+    """Flat index of the pixel holding screen position (fc, fr), clamped as ``occluded_at`` reads it."""
+    ic = int(wp.min(wp.where(fc > 0.0, fc, 0.0), p.fwidth - 1.0))
+    ir = int(wp.min(wp.where(fr > 0.0, fr, 0.0), p.fheight - 1.0))
+    return ir * p.width + ic
+
+
+@wp.func
+def sender_radiance(x: wp.vec3, k: int, gb_position: wp.array(dtype=wp.vec3), gb_normal: wp.array(dtype=wp.vec3),
+                    direct: wp.array(dtype=wp.vec3)) -> wp.vec3:
+    """Lo of the G-buffer pixel k towards x: its direct exit radiance, 0 where its normal faces away from x."""
+    y = gb_position[k]
+    return wp.where(wp.dot(gb_normal[k], x - y) > 0.0, direct[k], wp.vec3(0.0))
+
+
+@wp.func
+def arc_weight(th: float, nv: float, nd: float) -> float:
+    """G(th) = int_0^th (nv cos t + nd sin t) |sin t| dt, th clamped to [-pi, pi] (where G meets itself)."""
+    t = wp.clamp(th, -PI, PI)
+    s = wp.sin(t)
+    c = wp.cos(t)
+    return wp.sign(t) * (0.5 * nv * s * s + nd * (0.5 * t - 0.5 * s * c))
+
+
+@wp.kernel
+def gather_points(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
+                  gb_normal: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=float),
+                  flat_position: wp.array(dtype=wp.vec3), flat_normal: wp.array(dtype=wp.vec3),
+                  direct: wp.array(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec4), interleave: int,
+                  out_e: wp.array2d(dtype=wp.vec3)):
+    r, col = wp.tid()
+    row = row0 + r
+    x = gb_position[row, col]
+    e = wp.vec3(0.0)
+    if x[2] < 0.0:
+        f = tangent_frame(gb_normal[row, col])
+        s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
+        lim = near_limit(p, x)
+        for i in range(p.samples):
+            q = pattern[s, i]
+            sp = x + f * wp.vec3(q[0], q[1], q[2]) * p.radius
+            ds = -sp[2]
+            fc = p.sx * sp[0] / ds + p.half_width
+            fr = p.half_height - p.sy * sp[1] / ds
+            if occluded_at(p, planes, fc, fr, ds, lim) > 0.0:
+                e += q[3] * sender_radiance(x, pixel_of(p, fc, fr), flat_position, flat_normal, direct)
+    out_e[row, col] = e
+
+
+@wp.kernel
+def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, bitmask: int,
+                  gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
+                  planes: wp.array2d(dtype=float), flat_position: wp.array(dtype=wp.vec3),
+                  flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
+                  pattern: wp.array2d(dtype=wp.vec3), interleave: int, out_e: wp.array2d(dtype=wp.vec3)):
+    """``horizon``'s slice walk, one pixel per thread; pattern[set, slice * steps + step] = (cos phi,
+    sin phi, step fraction)."""
+    r, col = wp.tid()
+    row = row0 + r
+    x = gb_position[row, col]
+    e = wp.vec3(0.0)
+    if x[2] < 0.0:
+        n = gb_normal[row, col]
+        xn = wp.max(wp.length(x), 1.0e-30)
+        ax = x / xn
+        fv = tangent_frame(-ax)
+        e1 = wp.vec3(fv[0, 0], fv[1, 0], fv[2, 0])
+        e2 = wp.vec3(fv[0, 1], fv[1, 1], fv[2, 1])
+        rr = p.radius / xn
+        tmax = wp.where(rr < 1.0, wp.min(rr / wp.sqrt(wp.max(1.0 - rr * rr, 1.0e-12)), h.t_cap), h.t_cap)
+        r2 = p.radius * p.radius
+        s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
+        for sl in range(h.slices):
+            pt0 = pattern[s, sl * h.steps]
+            d = pt0[0] * e1 + pt0[1] * e2
+            d0 = -ax[2]
+            d1 = -d[2]
+            u0 = p.sx * ax[0] + p.half_width * d0
+            u1 = p.sx * d[0] + p.half_width * d1
+            v0 = p.half_height * d0 - p.sy * ax[1]
+            v1 = p.half_height * d1 - p.sy * d[1]
+            nv = -wp.dot(n, ax)
+            nd = wp.dot(n, d)
+            npl = wp.max(wp.sqrt(nv * nv + nd * nd), 1.0e-30)
+            # each side walks to R or to where its screen line leaves the image, as ``horizon`` does
+            tp = tmax
+            tm = tmax
+            for b in range(5):
+                num = float(0.0)
+                den = float(1.0)
+                if b < 2:
+                    num = float(b) * p.fwidth * d0 - u0
+                    den = u1 - float(b) * p.fwidth * d1
+                elif b < 4:
+                    num = float(b - 2) * p.fheight * d0 - v0
+                    den = v1 - float(b - 2) * p.fheight * d1
+                else:
+                    num = -d0
+                    den = d1
+                tb = num / wp.where(den != 0.0, den, 1.0e-30)
+                tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
+                tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
+            # bitmask: the weight of each sector of the normal's half circle [g - pi/2, g + pi/2]
+            base = fast_atan2(nd, nv) - HALF_PI
+            wsec = Sectors()
+            if bitmask != 0:
+                g_lo = arc_weight(base, nv, nd)
+                for i in range(32):
+                    g_hi = arc_weight(base + float(i + 1) * (PI / FSECTORS), nv, nd)
+                    wsec[i] = g_hi - g_lo
+                    g_lo = g_hi
+            mask = wp.uint32(0)
+            # horizon: the horizon cosines of the two sides, starting at the tangent plane
+            hor0 = -nd / npl
+            hor1 = nd / npl
+            for k in range(h.steps):
+                frac = pattern[s, sl * h.steps + k][2]
+                for side in range(2):
+                    sgn = float(1 - 2 * side)
+                    t = sgn * wp.where(side == 0, tp, tm) * frac
+                    de = d0 + d1 * t
+                    fc = (u0 + u1 * t) / de
+                    fr = (v0 + v1 * t) / de
+                    on_screen = de > 0.0 and fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight
+                    kk = pixel_of(p, fc, fr)
+                    ic = kk % p.width
+                    ir = kk // p.width
+                    inv0 = planes[kk, 0]
+                    ig = inv0 + planes[kk, 1] * (fc - float(ic) - 0.5) + planes[kk, 2] * (fr - float(ir) - 0.5)
+                    ig = wp.where(ig > 0.0, ig, inv0)
+                    ok = on_screen and inv0 > 0.0
+                    qs = wp.where(ok, ig * de, 1.0)
+                    u = 1.0 + p.bias * ig
+                    fa = xn * qs - u
+                    fb = t * u
+                    rho2 = fa * fa + fb * fb
+                    w = float(0.0)
+                    if bitmask != 0:
+                        ub = u + h.thickness * ig
+                        w2 = 1.0 + t * t
+                        disc = r2 * w2 - t * t * xn * xn
+                        sq = wp.sqrt(wp.max(disc, 0.0))
+                        lf = wp.max(u * w2, qs * (xn - sq))
+                        lb = wp.min(ub * w2, qs * (xn + sq))
+                        ok = ok and disc > 0.0 and lf < lb
+                        xq = xn * qs * w2
+                        th_f = fast_atan2(t * lf, xq - lf)
+                        th_b = fast_atan2(t * lb, xq - lb)
+                        a0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
+                        a1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
+                        first = int(wp.ceil(wp.clamp(a0, 0.0, FSECTORS) - 0.5))
+                        last = int(wp.floor(wp.clamp(a1, 0.0, FSECTORS) - 0.5))
+                        b_lo = wp.uint32(wp.clamp(first, 0, 31))
+                        b_hi = wp.uint32(wp.clamp(last, 0, 31))
+                        bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
+                        if ok and last >= first and last >= 0 and first <= 31:
+                            fresh = bits & ~mask
+                            mask = mask | bits
+                            while fresh != wp.uint32(0):
+                                rest = fresh & (fresh - wp.uint32(1))
+                                w += wsec[int(wp.bit_count((fresh ^ rest) - wp.uint32(1)))]
+                                fresh = rest
+                    else:
+                        ok = ok and rho2 < r2 * qs * qs
+                        hc = fa / wp.sqrt(wp.max(rho2, 1.0e-30))
+                        lim = wp.where(side == 0, -nd / npl, nd / npl)
+                        if h.inv_falloff > 0.0:
+                            wgt = wp.clamp((p.radius * qs - wp.sqrt(wp.max(rho2, 1.0e-30))) * h.inv_falloff / qs, 0.0, 1.0)
+                            hc = lim + (hc - lim) * wgt
+                        cur = wp.where(side == 0, hor0, hor1)
+                        if ok and hc > cur:
+                            # the arc between the old and the new horizon, on this side's half (th of sign sgn)
+                            th_old = sgn * fast_atan2(wp.sqrt(wp.max(1.0 - cur * cur, 0.0)), cur)
+                            th_new = sgn * fast_atan2(wp.sqrt(wp.max(1.0 - hc * hc, 0.0)), hc)
+                            w = sgn * (arc_weight(th_old, nv, nd) - arc_weight(th_new, nv, nd))
+                            if side == 0:
+                                hor0 = hc
+                            else:
+                                hor1 = hc
+                    if w != 0.0:
+                        e += (w * h.inv_slices) * sender_radiance(x, kk, flat_position, flat_normal, direct)
+    out_e[row, col] = e
+
+
+@wp.kernel
+def shade_indirect(row0: int, e: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
+                   face_albedo: wp.array(dtype=wp.vec3), direct: wp.array2d(dtype=wp.vec3),
+                   out_indirect: wp.array2d(dtype=wp.vec3), out_rgb: wp.array2d(dtype=wp.vec3)):
+    """indirect = albedo x max(e, 0) (the blurred gather), rgb = direct + indirect."""
+    r, col = wp.tid()
+    row = row0 + r
+    ind = wp.cw_mul(pixel_albedo(gb_prim[row, col], face_albedo), wp.max(e[row, col], wp.vec3(0.0)))
+    out_indirect[row, col] = ind
+    out_rgb[row, col] = direct[row, col] + ind
+
+
+def visibility_of(settings: Settings) -> str:
+    """The gather's visibility: the one the method's direct pass estimates with."""
+    if settings.method == "ssdo":
+        return "points"
+    if settings.method == "vbao":
+        return "bitmask"
+    return settings.visibility
+
+
+def point_table(settings: Settings, device) -> wp.array:
+    """(sets, N) vec4 (tangent-frame offset in units of R, normalised cosine weight c_i): the direct
+    pass's seeded pattern (one set without interleave)."""
+    rows = sample_rows(seeded_pattern(settings))
+    tab = np.stack([rows["ox"], rows["oy"], rows["oz"], rows["c"]], -1)
+    return wp.array(np.ascontiguousarray(tab if settings.interleave else tab[:1], np.float32), dtype=wp.vec4,
+                    device=device)
+
+
+def slice_table(settings: Settings, device) -> wp.array:
+    rows = horizon_rows(settings)  # (3, 16, S K)
+    tab = np.moveaxis(rows, 0, -1)
+    return wp.array(np.ascontiguousarray(tab if settings.interleave else tab[:1], np.float32), dtype=wp.vec3,
+                    device=device)
+
+
+def gather(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp.array) -> wp.array:
+    """(H, W) vec3 e = (1/pi) int over occluded directions of Lo cos, Lo read from `direct` (the frame's
+    direct exit radiance), before the blur and the receiver's albedo. A new array; inputs untouched."""
+    device = gbuffer.device
+    ensure_loaded(__name__, device)
+    params = derive_params(settings, frame)
+    shape = gbuffer.shape
+    out = buffers.empty(shape, wp.vec3, device)
+    n = shape[0] * shape[1]
+    flat = [gbuffer.position.reshape(n), gbuffer.sh_normal.reshape(n), direct.reshape(n)]
+    common = [gbuffer.position, gbuffer.sh_normal, gbuffer.plane, *flat]
+    visibility = visibility_of(settings)
+    if visibility == "points":
+        launch_rows(gather_points, shape, [params, *common, point_table(settings, device), int(settings.interleave), out],
+                    device)
+    else:
+        hp = horizon_params(settings, frame, params)
+        launch_rows(gather_slices, shape, [params, hp, int(visibility == "bitmask"), *common,
+                                           slice_table(settings, device), int(settings.interleave), out], device)
+    return out
+
+
+def add_indirect(e: wp.array, gbuffer: GBuffer, direct: wp.array) -> tuple[wp.array, wp.array]:
+    """(indirect, rgb): the receiver's albedo times the (filtered) gather, and direct + indirect."""
+    device = e.device
+    ensure_loaded(__name__, device)
+    indirect = buffers.empty(gbuffer.shape, wp.vec3, device)
+    rgb = buffers.empty(gbuffer.shape, wp.vec3, device)
+    launch_rows(shade_indirect, gbuffer.shape, [e, gbuffer.prim_index, gbuffer.face_albedo, direct, indirect, rgb], device)
+    return indirect, rgb
+
