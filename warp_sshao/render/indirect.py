@@ -37,8 +37,17 @@ from ..runtime import buffers
 from ..runtime.parallel import FMA_OPTIONS, ensure_loaded, launch_rows
 from ..sampling import tangent_frame
 from ..settings import Settings
-from .occlusion.common import Frame, OcclusionParams, derive_params, near_limit, occluded_at, sample_rows, seeded_pattern
-from .occlusion.horizon import HorizonParams, fast_atan2, horizon_params, horizon_rows
+from .occlusion.common import (
+    Frame,
+    OcclusionParams,
+    OcclusionResult,
+    derive_params,
+    near_limit,
+    occluded_at,
+    sample_rows,
+    seeded_pattern,
+)
+from .occlusion.horizon import SECTOR_COS, SECTOR_SIN, HorizonParams, fast_atan2, horizon_params, horizon_rows
 from .raster import GBuffer, pixel_albedo
 
 wp.set_module_options(FMA_OPTIONS)
@@ -47,7 +56,6 @@ PI = wp.constant(math.pi)
 HALF_PI = wp.constant(0.5 * math.pi)
 FSECTORS = wp.constant(32.0)
 ONES = wp.constant(wp.uint32(0xFFFFFFFF))
-Sectors = wp.types.vector(length=32, dtype=wp.float32)
 
 
 @wp.func
@@ -67,12 +75,22 @@ def sender_radiance(x: wp.vec3, k: int, gb_position: wp.array(dtype=wp.vec3), gb
 
 
 @wp.func
-def arc_weight(th: float, nv: float, nd: float) -> float:
-    """G(th) = int_0^th (nv cos t + nd sin t) |sin t| dt, th clamped to [-pi, pi] (where G meets itself)."""
-    t = wp.clamp(th, -PI, PI)
-    s = wp.sin(t)
-    c = wp.cos(t)
-    return wp.sign(t) * (0.5 * nv * s * s + nd * (0.5 * t - 0.5 * s * c))
+def arc_weight(th: float, c: float, s: float, nv: float, nd: float) -> float:
+    """G(th) = int_0^th (nv cos t + nd sin t) |sin t| dt for th in [-pi, pi], c and s its cosine and
+    sine; beyond +-pi G is held at its value there (where it meets itself): no weight behind the eye."""
+    out = wp.abs(th) > PI
+    t = wp.where(out, wp.sign(th) * PI, th)
+    cc = wp.where(out, -1.0, c)
+    ss = wp.where(out, 0.0, s)
+    return wp.sign(t) * (0.5 * nv * ss * ss + nd * (0.5 * t - 0.5 * ss * cc))
+
+
+@wp.func
+def sector_edge_weight(i: int, base: float, cb: float, sb: float, nv: float, nd: float) -> float:
+    """G at the start of sector i (angle base + i pi / 32; cb, sb the cosine and sine of base)."""
+    c = cb * SECTOR_COS[i] - sb * SECTOR_SIN[i]
+    s = sb * SECTOR_COS[i] + cb * SECTOR_SIN[i]
+    return arc_weight(base + float(i) * (PI / FSECTORS), c, s, nv, nd)
 
 
 @wp.kernel
@@ -80,12 +98,14 @@ def gather_points(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=w
                   gb_normal: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=float),
                   flat_position: wp.array(dtype=wp.vec3), flat_normal: wp.array(dtype=wp.vec3),
                   direct: wp.array(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec4), interleave: int,
-                  out_e: wp.array2d(dtype=wp.vec3)):
+                  open_ao: wp.array3d(dtype=float), open_ch: int, checker: int,
+                  out_e: wp.array2d(dtype=wp.vec4)):
     r, col = wp.tid()
     row = row0 + r
     x = gb_position[row, col]
     e = wp.vec3(0.0)
-    if x[2] < 0.0:
+    here = x[2] < 0.0 and (checker == 0 or (row + col) % 2 == 0)
+    if here and open_ao[row, col, open_ch] < 1.0:
         f = tangent_frame(gb_normal[row, col])
         s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
         lim = near_limit(p, x)
@@ -97,152 +117,160 @@ def gather_points(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=w
             fr = p.half_height - p.sy * sp[1] / ds
             if occluded_at(p, planes, fc, fr, ds, lim) > 0.0:
                 e += q[3] * sender_radiance(x, pixel_of(p, fc, fr), flat_position, flat_normal, direct)
-    out_e[row, col] = e
+    out_e[row, col] = wp.where(here, wp.vec4(e[0], e[1], e[2], 1.0), wp.vec4(0.0))
 
 
-@wp.kernel
-def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, bitmask: int,
-                  gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
-                  planes: wp.array2d(dtype=float), flat_position: wp.array(dtype=wp.vec3),
-                  flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
-                  pattern: wp.array2d(dtype=wp.vec3), interleave: int, out_e: wp.array2d(dtype=wp.vec3)):
-    """``horizon``'s slice walk, one pixel per thread; pattern[set, slice * steps + step] = (cos phi,
-    sin phi, step fraction)."""
-    r, col = wp.tid()
-    row = row0 + r
-    x = gb_position[row, col]
-    e = wp.vec3(0.0)
-    if x[2] < 0.0:
-        n = gb_normal[row, col]
-        xn = wp.max(wp.length(x), 1.0e-30)
-        ax = x / xn
-        fv = tangent_frame(-ax)
-        e1 = wp.vec3(fv[0, 0], fv[1, 0], fv[2, 0])
-        e2 = wp.vec3(fv[0, 1], fv[1, 1], fv[2, 1])
-        rr = p.radius / xn
-        tmax = wp.where(rr < 1.0, wp.min(rr / wp.sqrt(wp.max(1.0 - rr * rr, 1.0e-12)), h.t_cap), h.t_cap)
-        r2 = p.radius * p.radius
-        s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
-        for sl in range(h.slices):
-            pt0 = pattern[s, sl * h.steps]
-            d = pt0[0] * e1 + pt0[1] * e2
-            d0 = -ax[2]
-            d1 = -d[2]
-            u0 = p.sx * ax[0] + p.half_width * d0
-            u1 = p.sx * d[0] + p.half_width * d1
-            v0 = p.half_height * d0 - p.sy * ax[1]
-            v1 = p.half_height * d1 - p.sy * d[1]
-            nv = -wp.dot(n, ax)
-            nd = wp.dot(n, d)
-            npl = wp.max(wp.sqrt(nv * nv + nd * nd), 1.0e-30)
-            # each side walks to R or to where its screen line leaves the image, as ``horizon`` does
-            tp = tmax
-            tm = tmax
-            for b in range(5):
-                num = float(0.0)
-                den = float(1.0)
-                if b < 2:
-                    num = float(b) * p.fwidth * d0 - u0
-                    den = u1 - float(b) * p.fwidth * d1
-                elif b < 4:
-                    num = float(b - 2) * p.fheight * d0 - v0
-                    den = v1 - float(b - 2) * p.fheight * d1
-                else:
-                    num = -d0
-                    den = d1
-                tb = num / wp.where(den != 0.0, den, 1.0e-30)
-                tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
-                tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
-            # bitmask: the weight of each sector of the normal's half circle [g - pi/2, g + pi/2]
-            base = fast_atan2(nd, nv) - HALF_PI
-            wsec = Sectors()
-            if bitmask != 0:
-                g_lo = arc_weight(base, nv, nd)
-                for i in range(32):
-                    g_hi = arc_weight(base + float(i + 1) * (PI / FSECTORS), nv, nd)
-                    wsec[i] = g_hi - g_lo
-                    g_lo = g_hi
-            mask = wp.uint32(0)
-            # horizon: the horizon cosines of the two sides, starting at the tangent plane
-            hor0 = -nd / npl
-            hor1 = nd / npl
-            for k in range(h.steps):
-                frac = pattern[s, sl * h.steps + k][2]
-                for side in range(2):
-                    sgn = float(1 - 2 * side)
-                    t = sgn * wp.where(side == 0, tp, tm) * frac
-                    de = d0 + d1 * t
-                    fc = (u0 + u1 * t) / de
-                    fr = (v0 + v1 * t) / de
-                    on_screen = de > 0.0 and fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight
-                    kk = pixel_of(p, fc, fr)
-                    ic = kk % p.width
-                    ir = kk // p.width
-                    inv0 = planes[kk, 0]
-                    ig = inv0 + planes[kk, 1] * (fc - float(ic) - 0.5) + planes[kk, 2] * (fr - float(ir) - 0.5)
-                    ig = wp.where(ig > 0.0, ig, inv0)
-                    ok = on_screen and inv0 > 0.0
-                    qs = wp.where(ok, ig * de, 1.0)
-                    u = 1.0 + p.bias * ig
-                    fa = xn * qs - u
-                    fb = t * u
-                    rho2 = fa * fa + fb * fb
-                    w = float(0.0)
-                    if bitmask != 0:
-                        ub = u + h.thickness * ig
-                        w2 = 1.0 + t * t
-                        disc = r2 * w2 - t * t * xn * xn
-                        sq = wp.sqrt(wp.max(disc, 0.0))
-                        lf = wp.max(u * w2, qs * (xn - sq))
-                        lb = wp.min(ub * w2, qs * (xn + sq))
-                        ok = ok and disc > 0.0 and lf < lb
-                        xq = xn * qs * w2
-                        th_f = fast_atan2(t * lf, xq - lf)
-                        th_b = fast_atan2(t * lb, xq - lb)
-                        a0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
-                        a1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
-                        first = int(wp.ceil(wp.clamp(a0, 0.0, FSECTORS) - 0.5))
-                        last = int(wp.floor(wp.clamp(a1, 0.0, FSECTORS) - 0.5))
-                        b_lo = wp.uint32(wp.clamp(first, 0, 31))
-                        b_hi = wp.uint32(wp.clamp(last, 0, 31))
-                        bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
-                        if ok and last >= first and last >= 0 and first <= 31:
-                            fresh = bits & ~mask
-                            mask = mask | bits
-                            while fresh != wp.uint32(0):
-                                rest = fresh & (fresh - wp.uint32(1))
-                                w += wsec[int(wp.bit_count((fresh ^ rest) - wp.uint32(1)))]
-                                fresh = rest
+def _make_gather_slices(bitmask: bool) -> wp.Kernel:
+    """``horizon``'s slice walk gathering Lo, one pixel per thread, for bitmask or horizon visibility."""
+
+    def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, gb_position: wp.array2d(dtype=wp.vec3),
+                      gb_normal: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=float),
+                      flat_position: wp.array(dtype=wp.vec3), flat_normal: wp.array(dtype=wp.vec3),
+                      direct: wp.array(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec3), interleave: int,
+                      open_ao: wp.array3d(dtype=float), open_ch: int, checker: int, out_e: wp.array2d(dtype=wp.vec4)):
+        """pattern[set, slice * steps + step] = (cos phi, sin phi, step fraction)."""
+        r, col = wp.tid()
+        row = row0 + r
+        x = gb_position[row, col]
+        e = wp.vec3(0.0)
+        here = x[2] < 0.0 and (checker == 0 or (row + col) % 2 == 0)
+        if here and open_ao[row, col, open_ch] < 1.0:
+            n = gb_normal[row, col]
+            xn = wp.max(wp.length(x), 1.0e-30)
+            ax = x / xn
+            fv = tangent_frame(-ax)
+            e1 = wp.vec3(fv[0, 0], fv[1, 0], fv[2, 0])
+            e2 = wp.vec3(fv[0, 1], fv[1, 1], fv[2, 1])
+            rr = p.radius / xn
+            tmax = wp.where(rr < 1.0, wp.min(rr / wp.sqrt(wp.max(1.0 - rr * rr, 1.0e-12)), h.t_cap), h.t_cap)
+            r2 = p.radius * p.radius
+            s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
+            for sl in range(h.slices):
+                pt0 = pattern[s, sl * h.steps]
+                d = pt0[0] * e1 + pt0[1] * e2
+                d0 = -ax[2]
+                d1 = -d[2]
+                u0 = p.sx * ax[0] + p.half_width * d0
+                u1 = p.sx * d[0] + p.half_width * d1
+                v0 = p.half_height * d0 - p.sy * ax[1]
+                v1 = p.half_height * d1 - p.sy * d[1]
+                nv = -wp.dot(n, ax)
+                nd = wp.dot(n, d)
+                npl = wp.max(wp.sqrt(nv * nv + nd * nd), 1.0e-30)
+                # each side walks to R or to where its screen line leaves the image, as ``horizon`` does
+                tp = tmax
+                tm = tmax
+                for b in range(5):
+                    num = float(0.0)
+                    den = float(1.0)
+                    if b < 2:
+                        num = float(b) * p.fwidth * d0 - u0
+                        den = u1 - float(b) * p.fwidth * d1
+                    elif b < 4:
+                        num = float(b - 2) * p.fheight * d0 - v0
+                        den = v1 - float(b - 2) * p.fheight * d1
                     else:
-                        ok = ok and rho2 < r2 * qs * qs
-                        hc = fa / wp.sqrt(wp.max(rho2, 1.0e-30))
-                        lim = wp.where(side == 0, -nd / npl, nd / npl)
-                        if h.inv_falloff > 0.0:
-                            wgt = wp.clamp((p.radius * qs - wp.sqrt(wp.max(rho2, 1.0e-30))) * h.inv_falloff / qs, 0.0, 1.0)
-                            hc = lim + (hc - lim) * wgt
-                        cur = wp.where(side == 0, hor0, hor1)
-                        if ok and hc > cur:
-                            # the arc between the old and the new horizon, on this side's half (th of sign sgn)
-                            th_old = sgn * fast_atan2(wp.sqrt(wp.max(1.0 - cur * cur, 0.0)), cur)
-                            th_new = sgn * fast_atan2(wp.sqrt(wp.max(1.0 - hc * hc, 0.0)), hc)
-                            w = sgn * (arc_weight(th_old, nv, nd) - arc_weight(th_new, nv, nd))
-                            if side == 0:
-                                hor0 = hc
-                            else:
-                                hor1 = hc
-                    if w != 0.0:
-                        e += (w * h.inv_slices) * sender_radiance(x, kk, flat_position, flat_normal, direct)
-    out_e[row, col] = e
+                        num = -d0
+                        den = d1
+                    tb = num / wp.where(den != 0.0, den, 1.0e-30)
+                    tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
+                    tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
+                # bitmask: sector 0 starts at g - pi/2 (g the angle of the normal in the slice)
+                base = fast_atan2(nd, nv) - HALF_PI
+                cb = nd / npl
+                sb = -nv / npl
+                mask = wp.uint32(0)
+                # horizon: the horizon cosines of the two sides, starting at the tangent plane
+                hor0 = -nd / npl
+                hor1 = nd / npl
+                for k in range(h.steps):
+                    frac = pattern[s, sl * h.steps + k][2]
+                    for side in range(2):
+                        sgn = float(1 - 2 * side)
+                        t = sgn * wp.where(side == 0, tp, tm) * frac
+                        de = d0 + d1 * t
+                        fc = (u0 + u1 * t) / de
+                        fr = (v0 + v1 * t) / de
+                        on_screen = de > 0.0 and fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight
+                        kk = pixel_of(p, fc, fr)
+                        ic = kk % p.width
+                        ir = kk // p.width
+                        inv0 = planes[kk, 0]
+                        ig = inv0 + planes[kk, 1] * (fc - float(ic) - 0.5) + planes[kk, 2] * (fr - float(ir) - 0.5)
+                        ig = wp.where(ig > 0.0, ig, inv0)
+                        ok = on_screen and inv0 > 0.0
+                        qs = wp.where(ok, ig * de, 1.0)
+                        u = 1.0 + p.bias * ig
+                        fa = xn * qs - u
+                        fb = t * u
+                        rho2 = fa * fa + fb * fb
+                        w = float(0.0)
+                        if wp.static(bitmask):
+                            ub = u + h.thickness * ig
+                            w2 = 1.0 + t * t
+                            disc = r2 * w2 - t * t * xn * xn
+                            sq = wp.sqrt(wp.max(disc, 0.0))
+                            lf = wp.max(u * w2, qs * (xn - sq))
+                            lb = wp.min(ub * w2, qs * (xn + sq))
+                            ok = ok and disc > 0.0 and lf < lb
+                            xq = xn * qs * w2
+                            th_f = fast_atan2(t * lf, xq - lf)
+                            th_b = fast_atan2(t * lb, xq - lb)
+                            a0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
+                            a1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
+                            first = int(wp.ceil(wp.clamp(a0, 0.0, FSECTORS) - 0.5))
+                            last = int(wp.floor(wp.clamp(a1, 0.0, FSECTORS) - 0.5))
+                            b_lo = wp.uint32(wp.clamp(first, 0, 31))
+                            b_hi = wp.uint32(wp.clamp(last, 0, 31))
+                            bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
+                            if ok and last >= first and last >= 0 and first <= 31:
+                                fresh = bits & ~mask
+                                mask = mask | bits
+                                while fresh != wp.uint32(0):
+                                    rest = fresh & (fresh - wp.uint32(1))
+                                    i = int(wp.bit_count((fresh ^ rest) - wp.uint32(1)))
+                                    w += (sector_edge_weight(i + 1, base, cb, sb, nv, nd)
+                                          - sector_edge_weight(i, base, cb, sb, nv, nd))
+                                    fresh = rest
+                        else:
+                            ok = ok and rho2 < r2 * qs * qs
+                            hc = fa / wp.sqrt(wp.max(rho2, 1.0e-30))
+                            lim = wp.where(side == 0, -nd / npl, nd / npl)
+                            if h.inv_falloff > 0.0:
+                                wgt = wp.clamp((p.radius * qs - wp.sqrt(wp.max(rho2, 1.0e-30))) * h.inv_falloff / qs, 0.0, 1.0)
+                                hc = lim + (hc - lim) * wgt
+                            cur = wp.where(side == 0, hor0, hor1)
+                            if ok and hc > cur:
+                                # the arc between the old and the new horizon, on this side's half (th of sign sgn)
+                                s_old = sgn * wp.sqrt(wp.max(1.0 - cur * cur, 0.0))
+                                s_new = sgn * wp.sqrt(wp.max(1.0 - hc * hc, 0.0))
+                                w = sgn * (arc_weight(fast_atan2(s_old, cur), cur, s_old, nv, nd)
+                                           - arc_weight(fast_atan2(s_new, hc), hc, s_new, nv, nd))
+                                if side == 0:
+                                    hor0 = hc
+                                else:
+                                    hor1 = hc
+                        if w != 0.0:
+                            e += (w * h.inv_slices) * sender_radiance(x, kk, flat_position, flat_normal, direct)
+        out_e[row, col] = wp.where(here, wp.vec4(e[0], e[1], e[2], 1.0), wp.vec4(0.0))
+
+    return wp.Kernel(gather_slices, key=f"gather_slices_{'bitmask' if bitmask else 'horizon'}")
+
+
+GATHER_SLICES = {True: _make_gather_slices(True), False: _make_gather_slices(False)}
 
 
 @wp.kernel
-def shade_indirect(row0: int, e: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
+def shade_indirect(row0: int, e: wp.array2d(dtype=wp.vec4), gb_prim: wp.array2d(dtype=wp.int32),
                    face_albedo: wp.array(dtype=wp.vec3), direct: wp.array2d(dtype=wp.vec3),
                    out_indirect: wp.array2d(dtype=wp.vec3), out_rgb: wp.array2d(dtype=wp.vec3)):
-    """indirect = albedo x max(e, 0) (the blurred gather), rgb = direct + indirect."""
+    """indirect = albedo x max(e, 0), e the (blurred) gather over the (blurred) share of pixels that
+    gathered, rgb = direct + indirect."""
     r, col = wp.tid()
     row = row0 + r
-    ind = wp.cw_mul(pixel_albedo(gb_prim[row, col], face_albedo), wp.max(e[row, col], wp.vec3(0.0)))
+    g = e[row, col]
+    m = wp.where(g[3] > 0.0, 1.0 / g[3], 0.0)
+    ind = wp.cw_mul(pixel_albedo(gb_prim[row, col], face_albedo), wp.max(wp.vec3(g[0], g[1], g[2]) * m, wp.vec3(0.0)))
     out_indirect[row, col] = ind
     out_rgb[row, col] = direct[row, col] + ind
 
@@ -272,30 +300,41 @@ def slice_table(settings: Settings, device) -> wp.array:
                     device=device)
 
 
-def gather(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp.array) -> wp.array:
-    """(H, W) vec3 e = (1/pi) int over occluded directions of Lo cos, Lo read from `direct` (the frame's
-    direct exit radiance), before the blur and the receiver's albedo. A new array; inputs untouched."""
+def gather(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp.array, sampled: OcclusionResult,
+           checker: bool = False) -> wp.array:
+    """(H, W) vec4 (e, 1) with e = (1/pi) int over occluded directions of Lo cos, Lo read from `direct`
+    (the frame's direct exit radiance), before the blur and the receiver's albedo; (0, 0) where no
+    geometry is. `sampled`: the direct pass's unfiltered result with these settings; a pixel it found
+    open (ao 1: no occluded sample, arc or sector) gathers nothing and is skipped (most pixels of most
+    frames). `checker`: only pixels with row + col even gather, the others hold (0, 0), for a blur to
+    fill in (``add_indirect`` divides by the blurred 4th channel). A new array; inputs untouched."""
     device = gbuffer.device
     ensure_loaded(__name__, device)
     params = derive_params(settings, frame)
     shape = gbuffer.shape
-    out = buffers.empty(shape, wp.vec3, device)
+    out = buffers.empty(shape, wp.vec4, device)
     n = shape[0] * shape[1]
     flat = [gbuffer.position.reshape(n), gbuffer.sh_normal.reshape(n), direct.reshape(n)]
     common = [gbuffer.position, gbuffer.sh_normal, gbuffer.plane, *flat]
+    # the unfiltered ao: its own buffer, or the fused frame's 4th channel of lit
+    if sampled.ao is not None:
+        open_ao, channel = sampled.ao.reshape((*shape, 1)), 0
+    else:
+        open_ao, channel = sampled.lit.view(float), 3
+    tail = [int(settings.interleave), open_ao, channel, int(checker), out]
     visibility = visibility_of(settings)
     if visibility == "points":
-        launch_rows(gather_points, shape, [params, *common, point_table(settings, device), int(settings.interleave), out],
-                    device)
+        launch_rows(gather_points, shape, [params, *common, point_table(settings, device), *tail], device)
     else:
         hp = horizon_params(settings, frame, params)
-        launch_rows(gather_slices, shape, [params, hp, int(visibility == "bitmask"), *common,
-                                           slice_table(settings, device), int(settings.interleave), out], device)
+        launch_rows(GATHER_SLICES[visibility == "bitmask"], shape, [params, hp, *common,
+                                           slice_table(settings, device), *tail], device)
     return out
 
 
 def add_indirect(e: wp.array, gbuffer: GBuffer, direct: wp.array) -> tuple[wp.array, wp.array]:
-    """(indirect, rgb): the receiver's albedo times the (filtered) gather, and direct + indirect."""
+    """(indirect, rgb): the receiver's albedo times the (filtered) gather (``gather``'s (e, share)),
+    and direct + indirect."""
     device = e.device
     ensure_loaded(__name__, device)
     indirect = buffers.empty(gbuffer.shape, wp.vec3, device)

@@ -198,7 +198,8 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     frame = Frame(camera=camera, radius=radius, light_sh=light_sh, scene=dscene, lighting=scene.lighting,
                   world_to_camera=camera.view_rotation(), progress=progress, scene_extent=diag, want_shv=want_sh,
                   fused_light=fused)
-    occ = METHODS[settings.method](g, frame, history.frame_settings(settings) if history else settings)
+    sample_settings = history.frame_settings(settings) if history else settings
+    occ = sampled = METHODS[settings.method](g, frame, sample_settings)
     _sync(device)
     timings["sample"] = time.perf_counter() - t0
     done("sample")
@@ -265,7 +266,8 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     if settings.indirect == "on" and screen_space:
         # the one bounce: gathered from this frame's direct image, blurred like the direct terms
         t0 = time.perf_counter()
-        e = bounce.gather(g, frame, settings, result.rgb)
+        # with the blur, half the pixels gather (a checkerboard) and the blur fills in the others
+        e = bounce.gather(g, frame, sample_settings, result.rgb, sampled, checker=settings.deinterleave)
         if settings.deinterleave:
             e = deinterleave(e, g, radius)
         result.direct = result.rgb
