@@ -20,7 +20,14 @@ from ..settings import Settings, resolve_radius
 from .filtering import deinterleave, deinterleave_shade, deinterleave_shade_ao, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
 from .raster import DeviceScene, GBuffer, rasterize, resolve_gbuffer, upload_scene
-from .shading import bent_normals, irradiance_quadric, shade_ambient_occlusion, shade_fused, shade_transfer
+from .shading import (
+    bent_normals,
+    irradiance_quadric,
+    shade_ambient_occlusion,
+    shade_fused,
+    shade_transfer,
+    with_bounce,
+)
 
 
 @dataclass
@@ -255,6 +262,9 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
         result.rgb, occ.ao = shade_transfer(occ.shT, g, light_sh, occ.bands)
     else:
         result.rgb = shade_ambient_occlusion(occ.ao, g, light_sh, settings.bands)
+    if occ.indirect is not None:  # the ray-traced bounce: rgb = direct + indirect
+        result.direct, result.indirect = result.rgb, occ.indirect
+        result.rgb = with_bounce(result.direct, result.indirect)
     if occ.shV is not None:
         result.bent_normal = bent_normals(occ.shV, g)
     _sync(device)

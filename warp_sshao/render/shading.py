@@ -165,3 +165,20 @@ def bent_normals(shv: wp.array, gbuffer: GBuffer) -> wp.array:
     out = buffers.empty(gbuffer.shape, wp.vec3, device)
     launch_rows(bent_normal_from_sh, gbuffer.shape, [shv, gbuffer.sh_normal, out], device)
     return out
+
+
+@wp.kernel
+def add_radiance(row0: int, direct: wp.array2d(dtype=wp.vec3), indirect: wp.array2d(dtype=wp.vec3),
+                 out_rgb: wp.array2d(dtype=wp.vec3)):
+    r, col = wp.tid()
+    row = row0 + r
+    out_rgb[row, col] = direct[row, col] + indirect[row, col]
+
+
+def with_bounce(direct: wp.array, indirect: wp.array) -> wp.array:
+    """R,G,B with one bounce on: the direct light plus the bounce alone (new buffer)."""
+    device = direct.device
+    ensure_loaded(__name__, device)
+    out = buffers.empty(direct.shape, wp.vec3, device)
+    launch_rows(add_radiance, direct.shape, [direct, indirect, out], device)
+    return out

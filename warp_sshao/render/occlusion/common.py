@@ -84,6 +84,8 @@ class OcclusionResult:
     shV, shT  vec16    SH of V and of the transfer T = V max(0, n.w)/pi; entries >= bands^2 are 0
     radiance  vec3     set by methods that shade per sample (ssdo, reference); else None
     lit       vec4     SSSHO with ``Frame.fused_light``: (shT . L as RGB, shT_0 / Y0), unclamped; else None
+    indirect  vec3     the one bounce alone (``Settings.indirect`` on; docs/method.md, "Indirect light");
+                       ``render`` adds it to the direct light; else None
     """
     ao: wp.array | None
     bands: int
@@ -91,6 +93,7 @@ class OcclusionResult:
     shT: wp.array | None = None
     radiance: wp.array | None = None
     lit: wp.array | None = None
+    indirect: wp.array | None = None
     timings: dict = field(default_factory=dict)
 
 

@@ -59,6 +59,12 @@ same V (within R, upper hemisphere of n):
     convention, after rotating w back to world space).
 The result also carries ao / shV / shT of the same hemisphere rays (bit-identical to ``gt``).
 
+One bounce (``Settings.indirect`` "on" / "onscreen"; the definition, estimator and on-screen test
+are docs/method.md's "Indirect light"): an occluded hemisphere ray also takes its closest hit y
+(``wp.mesh_query_ray``), y's direct exit radiance is estimated with one cosine-distributed ray (plus,
+for the reference, one shadow ray per light), and ``OcclusionResult.indirect`` = albedo(x) *
+sum_i c_i Lo(y_i), from a random stream of its own (the direct outputs do not change with it).
+
 Work is tiled over blocks of rows (at most 16 rows and about 2^19 rays per launch on CPU; a row
 with more rays is split into column spans) pulled by the ``parallel`` pool's workers, so every core
 traces; a tqdm bar (frame.progress) advances per launch, and an interrupt (KeyboardInterrupt in the
@@ -77,6 +83,7 @@ import warp as wp
 from ...runtime.parallel import ensure_loaded, run_items, tile_count
 from ...sampling import (
     coarse_grid,
+    square_to_cosine_hemisphere,
     square_to_uniform_cone,
     square_to_uniform_hemisphere,
     tangent_frame,
@@ -86,6 +93,7 @@ from ...sh import (
     clamped_cosine_zonal,
     hemisphere_zonal,
     sh_basis,
+    sh_dot,
     sh_zonal_rotate,
     vec16,
 )
@@ -100,6 +108,7 @@ RAYS_PER_LAUNCH_CPU = 1 << 19  # ... and at most about this many rays (~0.1-0.3 
 # interrupt is honoured within one such launch; a row with more rays is split into column spans
 RAYS_PER_LAUNCH_CUDA = 1 << 27  # CUDA: big launches, still bounded (display watchdogs)
 MAX_RECORD = 1 << 24  # at most this many rays in a recorded (debug) trace
+ONSCREEN_DEPTH_TOL = 1.0e-3  # relative depth difference (beside one pixel's) within which a sender is the G-buffer's surface
 
 _PI = wp.constant(math.pi)
 _TWO_PI = wp.constant(2.0 * math.pi)
@@ -133,6 +142,18 @@ class TraceParams:
     cam_to_world: wp.mat33
     record: int  # 1: write every ray's direction and visibility (tests, debugging)
     want_shv: int  # 0: shV is not wanted (frame.want_shv) and not written
+    indirect: int  # 0 off, 1 every sender, 2 on-screen senders only
+    sec_lights: int  # distant lights a sender samples itself (reference; gt's are in its SH lighting)
+    sh_r: vec16  # gt: camera-space lighting SH per colour, the senders' band-limited light
+    sh_g: vec16
+    sh_b: vec16
+    height: int
+    near: float
+    tan_x: float
+    tan_y: float
+    pix_x: float  # a pixel's size on the plane z = -1 (raster_params)
+    pix_y: float
+    depth_tol: float
 
 
 @wp.kernel
@@ -173,6 +194,129 @@ def abs_max(v: wp.vec3) -> float:
     return wp.max(wp.abs(v[0]), wp.max(wp.abs(v[1]), wp.abs(v[2])))
 
 
+@wp.func
+def triangle_extent(points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=wp.int32), tri: int, x: wp.vec3) -> float:
+    """Largest absolute coordinate of x and of triangle tri's vertices (the ray-origin offset's scale)."""
+    m = abs_max(x)
+    m = wp.max(m, abs_max(points[indices[3 * tri]]))
+    m = wp.max(m, abs_max(points[indices[3 * tri + 1]]))
+    return wp.max(m, abs_max(points[indices[3 * tri + 2]]))
+
+
+@wp.func
+def on_screen(p: TraceParams, gb_prim: wp.array2d(dtype=wp.int32), gb_plane: wp.array2d(dtype=float),
+              y: wp.vec3, ng: wp.vec3) -> bool:
+    """Whether the camera sees sender y on the side ng (the side the bounce ray hit): y is in front
+    of the near plane, projects inside the image, that side faces the camera, and the pixel's visible
+    triangle, its inverse-depth plane read at y's exact screen position, lies at y's inverse depth
+    within depth_tol (relative) plus one pixel's change of both planes' inverse depth: y is the
+    G-buffer's surface there, up to the pixel's resolution (a sender within a pixel of a crease or an
+    edge, where the pixel centre shows the adjoining surface, counts)."""
+    d = -y[2]
+    npd = wp.dot(ng, y)
+    if d <= p.near or npd >= 0.0:
+        return False
+    fc = (y[0] / d + p.tan_x) / p.pix_x  # continuous pixel coordinates: pixel (i, j) spans [i, i + 1)
+    fr = (p.tan_y - y[1] / d) / p.pix_y
+    if fc < 0.0 or fr < 0.0 or fc >= float(p.width) or fr >= float(p.height):
+        return False
+    col = int(fc)
+    row = int(fr)
+    if gb_prim[row, col] < 0:
+        return False
+    pix = row * p.width + col
+    sc = gb_plane[pix, 1]
+    sr = gb_plane[pix, 2]
+    inv = gb_plane[pix, 0] + sc * (fc - float(col) - 0.5) + sr * (fr - float(row) - 0.5)
+    # the sender's own plane's slopes (raster.depth_plane); npd < 0 here
+    tol = p.depth_tol / d + wp.abs(sc) + wp.abs(sr) + (wp.abs(ng[0]) * p.pix_x + wp.abs(ng[1]) * p.pix_y) / (-npd)
+    return wp.abs(inv - 1.0 / d) <= tol
+
+
+@wp.func
+def sender_light(p: TraceParams, origin: wp.vec3, n: wp.vec3, xi: wp.vec2, state: wp.uint32,
+                 light_dir: wp.array(dtype=wp.vec3), light_cap: wp.array(dtype=wp.vec3),
+                 light_radiance: wp.array(dtype=wp.vec3), env: wp.array2d(dtype=wp.vec3)) -> wp.vec3:
+    """One-sample estimate of a sender's incident-light integral int V L max(0, n.w) dw / pi (its
+    direct light before the albedo): one cosine-distributed ray, V within R, carrying gt's SH lighting
+    or (reference) the sky and environment, plus (reference) one shadow ray per distant light drawn
+    uniformly in its cap (pdf 1 / Omega)."""
+    w = tangent_frame(n) * square_to_cosine_hemisphere(xi)
+    e = wp.vec3(0.0)
+    if not wp.mesh_query_ray_anyhit(p.mesh, origin, w, p.max_t):
+        if p.shade != 0:
+            e = env_radiance(p, env, w)
+        else:
+            y = sh_basis(w, p.bands)
+            nb = p.bands * p.bands
+            e = wp.vec3(sh_dot(p.sh_r, y, nb), sh_dot(p.sh_g, y, nb), sh_dot(p.sh_b, y, nb))
+    for l in range(p.sec_lights):
+        cap = light_cap[l]
+        u = wp.vec2(wp.min(wp.randf(state), _ONE_MINUS_ULP), wp.randf(state))
+        wl = tangent_frame(light_dir[l]) * square_to_uniform_cone(u, cap[0])
+        c = wp.dot(n, wl)
+        if c > 0.0:
+            if not wp.mesh_query_ray_anyhit(p.mesh, origin, wl, p.max_t):
+                e += light_radiance[l] * (c * 2.0 * cap[1])  # Omega c / pi, Omega = 2 pi (1 - cos a)
+    return e
+
+
+@wp.func
+def bounce(p: TraceParams, origin: wp.vec3, w: wp.vec3, state: wp.uint32, points: wp.array(dtype=wp.vec3),
+           indices: wp.array(dtype=wp.int32), corner_normals: wp.array(dtype=wp.vec3),
+           face_albedo: wp.array(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
+           gb_plane: wp.array2d(dtype=float), light_dir: wp.array(dtype=wp.vec3),
+           light_cap: wp.array(dtype=wp.vec3), light_radiance: wp.array(dtype=wp.vec3),
+           env: wp.array2d(dtype=wp.vec3)) -> wp.vec3:
+    """Direct exit radiance Lo(y) of the closest surface y that the ray (origin, w) hits within R
+    (0 when none, when y turns its back on the ray, or, on-screen only, when the camera does not see
+    y). Surfaces are two-sided as in the G-buffer: y's geometric normal is turned towards the ray,
+    its shading normal to that side (resolve_gbuffer's rule). `state` is this ray's own stream, so
+    "on" and "onscreen" trace the same senders."""
+    xi = wp.vec2(wp.min(wp.randf(state), _ONE_MINUS_ULP), wp.randf(state))
+    q = wp.mesh_query_ray(p.mesh, origin, w, p.max_t)
+    if not q.result:
+        return wp.vec3(0.0)
+    tri = q.face
+    a = points[indices[3 * tri]]
+    b = points[indices[3 * tri + 1]]
+    c = points[indices[3 * tri + 2]]
+    y = origin + w * q.t
+    e1 = b - a
+    e2 = c - a
+    raw = wp.cross(e1, e2)
+    ng = wp.normalize(raw)
+    if wp.dot(ng, w) > 0.0:
+        ng = -ng
+    # barycentrics of y from the same ray (Moller-Trumbore), clamped like the G-buffer's
+    pv = wp.cross(w, e2)
+    det = wp.dot(e1, pv)
+    u = float(0.0)
+    v = float(0.0)
+    if det != 0.0:
+        s = origin - a
+        u = wp.dot(s, pv) / det
+        v = wp.dot(w, wp.cross(s, e1)) / det
+    u = wp.clamp(u, 0.0, 1.0)
+    v = wp.clamp(v, 0.0, 1.0 - u)
+    rot = wp.transpose(p.cam_to_world)
+    ns = rot * (corner_normals[3 * tri] * (1.0 - u - v) + corner_normals[3 * tri + 1] * u + corner_normals[3 * tri + 2] * v)
+    if wp.dot(ng, raw) < 0.0:
+        ns = -ns
+    if wp.length(ns) > 1.0e-12:
+        ns = wp.normalize(ns)
+    else:
+        ns = ng
+    visible = wp.dot(ns, w) < 0.0  # a sender whose shading normal faces away from x sends nothing
+    if visible and p.indirect == 2:
+        visible = on_screen(p, gb_prim, gb_plane, y, ng)
+    if not visible:
+        return wp.vec3(0.0)
+    o = y + ng * (p.eps_rel * triangle_extent(points, indices, tri, y) + p.eps_abs)
+    e = sender_light(p, o, ns, xi, state, light_dir, light_cap, light_radiance, env)
+    return wp.cw_mul(face_albedo[tri], e)
+
+
 @wp.kernel
 def trace_pixels(row0: int, col0: int, p: TraceParams, gb_position: wp.array2d(dtype=wp.vec3),
                  gb_normal: wp.array2d(dtype=wp.vec3), gb_geo_normal: wp.array2d(dtype=wp.vec3),
@@ -180,10 +324,12 @@ def trace_pixels(row0: int, col0: int, p: TraceParams, gb_position: wp.array2d(d
                  points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=wp.int32),
                  light_dir: wp.array(dtype=wp.vec3), light_cap: wp.array(dtype=wp.vec3),
                  light_radiance: wp.array(dtype=wp.vec3), env: wp.array2d(dtype=wp.vec3),
+                 corner_normals: wp.array(dtype=wp.vec3), face_albedo: wp.array(dtype=wp.vec3),
+                 gb_plane: wp.array2d(dtype=float),
                  out_ao: wp.array2d(dtype=float), out_shv: wp.array2d(dtype=vec16),
                  out_sht: wp.array2d(dtype=vec16), out_radiance: wp.array2d(dtype=wp.vec3),
-                 rec_origin: wp.array2d(dtype=wp.vec3), rec_dir: wp.array3d(dtype=wp.vec3),
-                 rec_vis: wp.array3d(dtype=float)):
+                 out_indirect: wp.array2d(dtype=wp.vec3), rec_origin: wp.array2d(dtype=wp.vec3),
+                 rec_dir: wp.array3d(dtype=wp.vec3), rec_vis: wp.array3d(dtype=float)):
     r, c0 = wp.tid()
     row = row0 + r
     col = col0 + c0
@@ -195,19 +341,20 @@ def trace_pixels(row0: int, col0: int, p: TraceParams, gb_position: wp.array2d(d
         out_sht[row, col] = vec16()
         if p.shade != 0:
             out_radiance[row, col] = wp.vec3(0.0)
+        if p.indirect != 0:
+            out_indirect[row, col] = wp.vec3(0.0)
         return
     n = gb_normal[row, col]
     ng = gb_geo_normal[row, col]
     tri = int(gb_prim[row, col])
-    m = abs_max(x)
-    m = wp.max(m, abs_max(points[indices[3 * tri]]))
-    m = wp.max(m, abs_max(points[indices[3 * tri + 1]]))
-    m = wp.max(m, abs_max(points[indices[3 * tri + 2]]))
-    origin = x + ng * (p.eps_rel * m + p.eps_abs)
+    origin = x + ng * (p.eps_rel * triangle_extent(points, indices, tri, x) + p.eps_abs)
     if p.record != 0:
         rec_origin[row, col] = origin
     frame = tangent_frame(n)
     state = wp.rand_init(p.seed, row * p.width + col)
+    # the bounce's own stream (offset past every pixel's): the direct term is the same with it on or off
+    bstate = wp.rand_init(p.seed, (p.height + row) * p.width + col)
+    gathered = wp.vec3(0.0)  # sum_i cos_i Lo(y_i) over the hits y_i
 
     occ_v = vec16()
     occ_t = vec16()
@@ -226,6 +373,10 @@ def trace_pixels(row0: int, col0: int, p: TraceParams, gb_position: wp.array2d(d
             if p.want_shv != 0:
                 occ_v += y
             occ_t += y * c
+            if p.indirect != 0:
+                rs = wp.rand_init(int(wp.randi(bstate)), i)
+                gathered += bounce(p, origin, w, rs, points, indices, corner_normals, face_albedo, gb_prim,
+                                   gb_plane, light_dir, light_cap, light_radiance, env) * c
         elif p.shade != 0:
             lit += env_radiance(p, env, w) * c
         if p.record != 0:
@@ -237,6 +388,8 @@ def trace_pixels(row0: int, col0: int, p: TraceParams, gb_position: wp.array2d(d
     sht = sh_zonal_rotate(p.open_t, n, p.bands) - occ_t * inv_cos
     out_sht[row, col] = sht
     out_ao[row, col] = wp.clamp(sht[0] * K0_INV, 0.0, 1.0)
+    if p.indirect != 0:  # albedo(x) / pi int Lo cos dw, with the self-normalised cosine weights
+        out_indirect[row, col] = wp.cw_mul(gb_albedo[row, col], gathered * inv_cos)
 
     if p.shade != 0:
         e = lit * inv_cos
@@ -408,11 +561,13 @@ def _trace(gbuffer: GBuffer, frame: Frame, settings: Settings, shade: bool, reco
     bands = int(settings.bands)
     timings: dict = {}
     want_shv = bool(getattr(frame, "want_shv", True)) or record
+    indirect = {"off": 0, "on": 1, "onscreen": 2}[settings.indirect]
 
     res = OcclusionResult(ao=wp.zeros(shape, dtype=float, device=device), bands=bands,
                           shV=wp.zeros(shape if want_shv else (1, 1), dtype=vec16, device=device),
                           shT=wp.zeros(shape, dtype=vec16, device=device),
-                          radiance=wp.zeros(shape, dtype=wp.vec3, device=device) if shade else None)
+                          radiance=wp.zeros(shape, dtype=wp.vec3, device=device) if shade else None,
+                          indirect=wp.zeros(shape, dtype=wp.vec3, device=device) if indirect else None)
     rec_shape = (height, width, k) if record else (1, 1, 1)
     if record and height * width * k > MAX_RECORD:
         raise ValueError(f"recording {height * width * k} rays exceeds {MAX_RECORD}")
@@ -464,13 +619,19 @@ def _trace(gbuffer: GBuffer, frame: Frame, settings: Settings, shade: bool, reco
     if env is None:
         env = wp.zeros((1, 1), dtype=wp.vec3, device=device)
     radiance = res.radiance if shade else wp.zeros((1, 1), dtype=wp.vec3, device=device)
+    _bounce_params(p, indirect, shade, frame, camera_params=raster_params(frame.camera))
+    out_indirect = res.indirect if indirect else wp.zeros((1, 1), dtype=wp.vec3, device=device)
+    plane = gbuffer.plane if indirect == 2 else wp.zeros((1, 3), dtype=float, device=device)
 
     inputs = [p, gbuffer.position, gbuffer.sh_normal, gbuffer.geo_normal, gbuffer.albedo, gbuffer.prim_index,
-              cm.points, cm.indices, l_dir, l_cap, l_rad, env, res.ao, res.shV, res.shT, radiance,
-              rec_origin, rec_dir, rec_vis]
+              cm.points, cm.indices, l_dir, l_cap, l_rad, env, frame.scene.corner_normals, frame.scene.face_albedo,
+              plane, res.ao, res.shV, res.shT, radiance, out_indirect, rec_origin, rec_dir, rec_vis]
     t0 = time.perf_counter()
-    desc = f"{'reference' if shade else 'gt'} {k} rays/px"
-    _launch_blocks(shape, inputs, device, k * (1 + p.n_lights), bool(frame.progress), desc)
+    # rays per pixel, at most: the K hemisphere rays and M = K per light; with the bounce, per hit a
+    # closest-hit query, the sender's sky ray and (reference) one shadow ray per light
+    rays = k * (1 + p.n_lights) + (k * (2 + p.sec_lights) if indirect else 0)
+    desc = f"{'reference' if shade else 'gt'}{'+indirect' if indirect else ''} {rays} rays/px"
+    _launch_blocks(shape, inputs, device, rays, bool(frame.progress), desc)
     wp.synchronize_device(device)
     timings["trace"] = time.perf_counter() - t0
     res.timings.update(timings)
@@ -479,15 +640,34 @@ def _trace(gbuffer: GBuffer, frame: Frame, settings: Settings, shade: bool, reco
     return res, (rec_origin, rec_dir, rec_vis)
 
 
+def _bounce_params(p: TraceParams, indirect: int, shade: bool, frame: Frame, camera_params) -> None:
+    """The bounce's fields of TraceParams: the senders' lighting (reference: the actual lights and
+    sky, which p already holds; gt: the frame's camera-space SH lighting) and the camera's
+    projection for the on-screen test."""
+    p.indirect = indirect
+    p.sec_lights = p.n_lights if (indirect and shade) else 0
+    nb = int(p.bands) ** 2
+    sh_l = np.zeros((3, 16), np.float32)
+    if indirect and not shade:
+        sh_l[:, :nb] = np.asarray(frame.light_sh, np.float32)[:nb].T
+    p.sh_r, p.sh_g, p.sh_b = (vec16(*sh_l[c]) for c in range(3))
+    p.height = int(frame.camera.height)
+    p.near = float(frame.camera.near)
+    p.tan_x, p.tan_y = camera_params.tan_x, camera_params.tan_y
+    p.pix_x, p.pix_y = camera_params.pix_x, camera_params.pix_y
+    p.depth_tol = ONSCREEN_DEPTH_TOL
+
+
 def gt(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
     """Ray-traced ao / shV / shT (radiance None: the pipeline shades shT with the SH lighting);
-    shV is None when frame.want_shv is False."""
+    shV is None when frame.want_shv is False; indirect (the bounce lit by the SH lighting) with
+    settings.indirect on."""
     return _trace(gbuffer, frame, settings, shade=False)[0]
 
 
 def reference(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
     """Ray-traced exit radiance with the actual (not band-limited) lights, albedo applied, plus the
-    ao / shV / shT of ``gt``."""
+    ao / shV / shT of ``gt``; with settings.indirect on, indirect lit by the same lights."""
     return _trace(gbuffer, frame, settings, shade=True)[0]
 
 
