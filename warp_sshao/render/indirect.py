@@ -5,11 +5,13 @@ Definition (the one the ray-traced truth integrates): indirect(x) = albedo(x) / 
 the directions w whose first hit y lies within R, of Lo(y) max(0, n.w) dw, with Lo(y) the direct exit
 radiance leaving y (Lambertian, so the same towards every x).
 
-The gather re-runs the frame's own visibility estimate (the same pattern, occlusion test and depth
-planes) and, wherever it finds a direction occluded, reads Lo at the G-buffer pixel that occludes it
-from the frame's direct image (albedo x its direct shading). Each occluded piece of the hemisphere
-carries the same cosine weight that it takes off ao, so with Lo = 1 on every sender the gathered
-e = (1/pi) int Lo cos equals 1 - ao exactly (tested):
+Two passes. The direct pass (the method's own sampling kernel, with ``Frame.record_steps``) marks, per
+pixel, the samples or slice-walk steps that found occlusion (``OcclusionResult.steps``: one bit each,
+one uint32 per pixel at the defaults). After the direct image is shaded, the gather replays only
+the marked ones (the same pattern, so the same sample points and walk), reads Lo at the G-buffer
+pixel each lands on from that direct image (albedo x its direct shading), and adds it with the
+cosine weight that the sample or step takes off ao, so with Lo = 1 on every sender the gathered
+e = (1/pi) int Lo cos is 1 - ao (tested):
   points  (ssdo, sshao --visibility points): e = sum over occluded samples i of c_i Lo(y_i),
           c_i = cos_i / sum_j cos_j (``common``'s normalised weights);
   horizon (sshao --visibility horizon): per slice and side, a step that raises the horizon covers the
@@ -18,6 +20,8 @@ e = (1/pi) int Lo cos equals 1 - ao exactly (tested):
           visibility bitmask's indirect term).
   Slice arcs [a, b] weigh (1/S) (G(b) - G(a)), G(th) = int_0^th (n.w) |sin t| dt (``arc_weight``): the
   slice measure of ``horizon``, in which (1/pi) int f dw is (1/S) sum over slices of int f |sin th| dth.
+  A step that raises no horizon or covers no new sector changes neither, so replaying the marked
+  steps alone, in walk order, rebuilds the horizons and masks each of them saw.
 A sender whose shading normal faces away from x (n_y . (x - y) <= 0) shows x its unlit back: its
 piece stays occluded and adds nothing.
 
@@ -42,8 +46,6 @@ from .occlusion.common import (
     OcclusionParams,
     OcclusionResult,
     derive_params,
-    near_limit,
-    occluded_at,
     sample_rows,
     seeded_pattern,
 )
@@ -95,46 +97,47 @@ def sector_edge_weight(i: int, base: float, cb: float, sb: float, nv: float, nd:
 
 @wp.kernel
 def gather_points(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
-                  gb_normal: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=float),
-                  flat_position: wp.array(dtype=wp.vec3), flat_normal: wp.array(dtype=wp.vec3),
-                  direct: wp.array(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec4), interleave: int,
-                  open_ao: wp.array3d(dtype=float), open_ch: int, checker: int,
-                  out_e: wp.array2d(dtype=wp.vec4)):
+                  gb_normal: wp.array2d(dtype=wp.vec3), flat_position: wp.array(dtype=wp.vec3),
+                  flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
+                  pattern: wp.array2d(dtype=wp.vec4), interleave: int, steps: wp.array3d(dtype=wp.uint32),
+                  out_e: wp.array2d(dtype=wp.vec3)):
+    """pattern[set, i] = (tangent-frame offset of sample i in units of R, c_i); steps: its occluded bits."""
     r, col = wp.tid()
     row = row0 + r
     x = gb_position[row, col]
     e = wp.vec3(0.0)
-    here = x[2] < 0.0 and (checker == 0 or (row + col) % 2 == 0)
-    if here and open_ao[row, col, open_ch] < 1.0:
+    if x[2] < 0.0:
         f = tangent_frame(gb_normal[row, col])
         s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
-        lim = near_limit(p, x)
-        for i in range(p.samples):
-            q = pattern[s, i]
-            sp = x + f * wp.vec3(q[0], q[1], q[2]) * p.radius
-            ds = -sp[2]
-            fc = p.sx * sp[0] / ds + p.half_width
-            fr = p.half_height - p.sy * sp[1] / ds
-            if occluded_at(p, planes, fc, fr, ds, lim) > 0.0:
-                e += q[3] * sender_radiance(x, pixel_of(p, fc, fr), flat_position, flat_normal, direct)
-    out_e[row, col] = wp.where(here, wp.vec4(e[0], e[1], e[2], 1.0), wp.vec4(0.0))
+        for wd in range(steps.shape[2]):
+            m = steps[row, col, wd]
+            while m != wp.uint32(0):
+                rest = m & (m - wp.uint32(1))
+                q = pattern[s, wd * 32 + int(wp.bit_count((m ^ rest) - wp.uint32(1)))]
+                m = rest
+                sp = x + f * wp.vec3(q[0], q[1], q[2]) * p.radius
+                ds = -sp[2]
+                k = pixel_of(p, p.sx * sp[0] / ds + p.half_width, p.half_height - p.sy * sp[1] / ds)
+                e += q[3] * sender_radiance(x, k, flat_position, flat_normal, direct)
+    out_e[row, col] = e
 
 
 def _make_gather_slices(bitmask: bool) -> wp.Kernel:
-    """``horizon``'s slice walk gathering Lo, one pixel per thread, for bitmask or horizon visibility."""
+    """``horizon``'s slice walk replayed at its marked steps, one pixel per thread, for bitmask or
+    horizon visibility."""
 
     def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, gb_position: wp.array2d(dtype=wp.vec3),
                       gb_normal: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=float),
                       flat_position: wp.array(dtype=wp.vec3), flat_normal: wp.array(dtype=wp.vec3),
                       direct: wp.array(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec3), interleave: int,
-                      open_ao: wp.array3d(dtype=float), open_ch: int, checker: int, out_e: wp.array2d(dtype=wp.vec4)):
-        """pattern[set, slice * steps + step] = (cos phi, sin phi, step fraction)."""
+                      steps: wp.array3d(dtype=wp.uint32), out_e: wp.array2d(dtype=wp.vec3)):
+        """pattern[set, slice * steps + step] = (cos phi, sin phi, step fraction); steps: the marked
+        steps, bit (slice * steps + step) * 2 + side."""
         r, col = wp.tid()
         row = row0 + r
         x = gb_position[row, col]
         e = wp.vec3(0.0)
-        here = x[2] < 0.0 and (checker == 0 or (row + col) % 2 == 0)
-        if here and open_ao[row, col, open_ch] < 1.0:
+        if x[2] < 0.0:
             n = gb_normal[row, col]
             xn = wp.max(wp.length(x), 1.0e-30)
             ax = x / xn
@@ -145,114 +148,136 @@ def _make_gather_slices(bitmask: bool) -> wp.Kernel:
             tmax = wp.where(rr < 1.0, wp.min(rr / wp.sqrt(wp.max(1.0 - rr * rr, 1.0e-12)), h.t_cap), h.t_cap)
             r2 = p.radius * p.radius
             s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
-            for sl in range(h.slices):
-                pt0 = pattern[s, sl * h.steps]
-                d = pt0[0] * e1 + pt0[1] * e2
-                d0 = -ax[2]
-                d1 = -d[2]
-                u0 = p.sx * ax[0] + p.half_width * d0
-                u1 = p.sx * d[0] + p.half_width * d1
-                v0 = p.half_height * d0 - p.sy * ax[1]
-                v1 = p.half_height * d1 - p.sy * d[1]
-                nv = -wp.dot(n, ax)
-                nd = wp.dot(n, d)
-                npl = wp.max(wp.sqrt(nv * nv + nd * nd), 1.0e-30)
-                # each side walks to R or to where its screen line leaves the image, as ``horizon`` does
-                tp = tmax
-                tm = tmax
-                for b in range(5):
-                    num = float(0.0)
-                    den = float(1.0)
-                    if b < 2:
-                        num = float(b) * p.fwidth * d0 - u0
-                        den = u1 - float(b) * p.fwidth * d1
-                    elif b < 4:
-                        num = float(b - 2) * p.fheight * d0 - v0
-                        den = v1 - float(b - 2) * p.fheight * d1
+            # the current slice's walk (``horizon``): screen map, normal in the slice, walk lengths
+            cur_sl = int(-1)
+            d0 = float(0.0)
+            d1 = float(0.0)
+            u0 = float(0.0)
+            u1 = float(0.0)
+            v0 = float(0.0)
+            v1 = float(0.0)
+            nv = float(0.0)
+            nd = float(0.0)
+            npl = float(1.0)
+            tp = float(0.0)
+            tm = float(0.0)
+            base = float(0.0)  # bitmask: sector 0 starts at g - pi/2, g the normal's angle in the slice
+            cb = float(0.0)
+            sb = float(0.0)
+            mask = wp.uint32(0)
+            hor0 = float(0.0)  # horizon: the two sides' horizon cosines
+            hor1 = float(0.0)
+            for wd in range(steps.shape[2]):
+                m = steps[row, col, wd]
+                while m != wp.uint32(0):
+                    rest = m & (m - wp.uint32(1))
+                    b = wd * 32 + int(wp.bit_count((m ^ rest) - wp.uint32(1)))
+                    m = rest
+                    sl = b // (2 * h.steps)
+                    k = (b // 2) % h.steps
+                    side = b % 2
+                    if sl != cur_sl:
+                        cur_sl = sl
+                        pt0 = pattern[s, sl * h.steps]
+                        d = pt0[0] * e1 + pt0[1] * e2
+                        d0 = -ax[2]
+                        d1 = -d[2]
+                        u0 = p.sx * ax[0] + p.half_width * d0
+                        u1 = p.sx * d[0] + p.half_width * d1
+                        v0 = p.half_height * d0 - p.sy * ax[1]
+                        v1 = p.half_height * d1 - p.sy * d[1]
+                        nv = -wp.dot(n, ax)
+                        nd = wp.dot(n, d)
+                        npl = wp.max(wp.sqrt(nv * nv + nd * nd), 1.0e-30)
+                        tp = tmax
+                        tm = tmax
+                        for bd in range(5):
+                            num = float(0.0)
+                            den = float(1.0)
+                            if bd < 2:
+                                num = float(bd) * p.fwidth * d0 - u0
+                                den = u1 - float(bd) * p.fwidth * d1
+                            elif bd < 4:
+                                num = float(bd - 2) * p.fheight * d0 - v0
+                                den = v1 - float(bd - 2) * p.fheight * d1
+                            else:
+                                num = -d0
+                                den = d1
+                            tb = num / wp.where(den != 0.0, den, 1.0e-30)
+                            tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
+                            tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
+                        base = fast_atan2(nd, nv) - HALF_PI
+                        cb = nd / npl
+                        sb = -nv / npl
+                        mask = wp.uint32(0)
+                        hor0 = -nd / npl
+                        hor1 = nd / npl
+                    sgn = float(1 - 2 * side)
+                    t = sgn * wp.where(side == 0, tp, tm) * pattern[s, sl * h.steps + k][2]
+                    de = d0 + d1 * t
+                    fc = (u0 + u1 * t) / de
+                    fr = (v0 + v1 * t) / de
+                    on_screen = de > 0.0 and fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight
+                    kk = pixel_of(p, fc, fr)
+                    ic = kk % p.width
+                    ir = kk // p.width
+                    inv0 = planes[kk, 0]
+                    ig = inv0 + planes[kk, 1] * (fc - float(ic) - 0.5) + planes[kk, 2] * (fr - float(ir) - 0.5)
+                    ig = wp.where(ig > 0.0, ig, inv0)
+                    ok = on_screen and inv0 > 0.0
+                    qs = wp.where(ok, ig * de, 1.0)
+                    u = 1.0 + p.bias * ig
+                    w = float(0.0)
+                    if wp.static(bitmask):
+                        ub = u + h.thickness * ig
+                        w2 = 1.0 + t * t
+                        disc = r2 * w2 - t * t * xn * xn
+                        sq = wp.sqrt(wp.max(disc, 0.0))
+                        lf = wp.max(u * w2, qs * (xn - sq))
+                        lb = wp.min(ub * w2, qs * (xn + sq))
+                        ok = ok and disc > 0.0 and lf < lb
+                        xq = xn * qs * w2
+                        th_f = fast_atan2(t * lf, xq - lf)
+                        th_b = fast_atan2(t * lb, xq - lb)
+                        a0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
+                        a1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
+                        first = int(wp.ceil(wp.clamp(a0, 0.0, FSECTORS) - 0.5))
+                        last = int(wp.floor(wp.clamp(a1, 0.0, FSECTORS) - 0.5))
+                        b_lo = wp.uint32(wp.clamp(first, 0, 31))
+                        b_hi = wp.uint32(wp.clamp(last, 0, 31))
+                        bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
+                        if ok and last >= first and last >= 0 and first <= 31:
+                            fresh = bits & ~mask
+                            mask = mask | bits
+                            while fresh != wp.uint32(0):
+                                low = fresh & (fresh - wp.uint32(1))
+                                i = int(wp.bit_count((fresh ^ low) - wp.uint32(1)))
+                                w += (sector_edge_weight(i + 1, base, cb, sb, nv, nd)
+                                      - sector_edge_weight(i, base, cb, sb, nv, nd))
+                                fresh = low
                     else:
-                        num = -d0
-                        den = d1
-                    tb = num / wp.where(den != 0.0, den, 1.0e-30)
-                    tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
-                    tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
-                # bitmask: sector 0 starts at g - pi/2 (g the angle of the normal in the slice)
-                base = fast_atan2(nd, nv) - HALF_PI
-                cb = nd / npl
-                sb = -nv / npl
-                mask = wp.uint32(0)
-                # horizon: the horizon cosines of the two sides, starting at the tangent plane
-                hor0 = -nd / npl
-                hor1 = nd / npl
-                for k in range(h.steps):
-                    frac = pattern[s, sl * h.steps + k][2]
-                    for side in range(2):
-                        sgn = float(1 - 2 * side)
-                        t = sgn * wp.where(side == 0, tp, tm) * frac
-                        de = d0 + d1 * t
-                        fc = (u0 + u1 * t) / de
-                        fr = (v0 + v1 * t) / de
-                        on_screen = de > 0.0 and fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight
-                        kk = pixel_of(p, fc, fr)
-                        ic = kk % p.width
-                        ir = kk // p.width
-                        inv0 = planes[kk, 0]
-                        ig = inv0 + planes[kk, 1] * (fc - float(ic) - 0.5) + planes[kk, 2] * (fr - float(ir) - 0.5)
-                        ig = wp.where(ig > 0.0, ig, inv0)
-                        ok = on_screen and inv0 > 0.0
-                        qs = wp.where(ok, ig * de, 1.0)
-                        u = 1.0 + p.bias * ig
                         fa = xn * qs - u
                         fb = t * u
-                        rho2 = fa * fa + fb * fb
-                        w = float(0.0)
-                        if wp.static(bitmask):
-                            ub = u + h.thickness * ig
-                            w2 = 1.0 + t * t
-                            disc = r2 * w2 - t * t * xn * xn
-                            sq = wp.sqrt(wp.max(disc, 0.0))
-                            lf = wp.max(u * w2, qs * (xn - sq))
-                            lb = wp.min(ub * w2, qs * (xn + sq))
-                            ok = ok and disc > 0.0 and lf < lb
-                            xq = xn * qs * w2
-                            th_f = fast_atan2(t * lf, xq - lf)
-                            th_b = fast_atan2(t * lb, xq - lb)
-                            a0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
-                            a1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
-                            first = int(wp.ceil(wp.clamp(a0, 0.0, FSECTORS) - 0.5))
-                            last = int(wp.floor(wp.clamp(a1, 0.0, FSECTORS) - 0.5))
-                            b_lo = wp.uint32(wp.clamp(first, 0, 31))
-                            b_hi = wp.uint32(wp.clamp(last, 0, 31))
-                            bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
-                            if ok and last >= first and last >= 0 and first <= 31:
-                                fresh = bits & ~mask
-                                mask = mask | bits
-                                while fresh != wp.uint32(0):
-                                    rest = fresh & (fresh - wp.uint32(1))
-                                    i = int(wp.bit_count((fresh ^ rest) - wp.uint32(1)))
-                                    w += (sector_edge_weight(i + 1, base, cb, sb, nv, nd)
-                                          - sector_edge_weight(i, base, cb, sb, nv, nd))
-                                    fresh = rest
-                        else:
-                            ok = ok and rho2 < r2 * qs * qs
-                            hc = fa / wp.sqrt(wp.max(rho2, 1.0e-30))
+                        rho = wp.sqrt(wp.max(fa * fa + fb * fb, 1.0e-30))
+                        ok = ok and rho < p.radius * qs
+                        hc = fa / rho
+                        if h.inv_falloff > 0.0:
                             lim = wp.where(side == 0, -nd / npl, nd / npl)
-                            if h.inv_falloff > 0.0:
-                                wgt = wp.clamp((p.radius * qs - wp.sqrt(wp.max(rho2, 1.0e-30))) * h.inv_falloff / qs, 0.0, 1.0)
-                                hc = lim + (hc - lim) * wgt
-                            cur = wp.where(side == 0, hor0, hor1)
-                            if ok and hc > cur:
-                                # the arc between the old and the new horizon, on this side's half (th of sign sgn)
-                                s_old = sgn * wp.sqrt(wp.max(1.0 - cur * cur, 0.0))
-                                s_new = sgn * wp.sqrt(wp.max(1.0 - hc * hc, 0.0))
-                                w = sgn * (arc_weight(fast_atan2(s_old, cur), cur, s_old, nv, nd)
-                                           - arc_weight(fast_atan2(s_new, hc), hc, s_new, nv, nd))
-                                if side == 0:
-                                    hor0 = hc
-                                else:
-                                    hor1 = hc
-                        if w != 0.0:
-                            e += (w * h.inv_slices) * sender_radiance(x, kk, flat_position, flat_normal, direct)
-        out_e[row, col] = wp.where(here, wp.vec4(e[0], e[1], e[2], 1.0), wp.vec4(0.0))
+                            hc = lim + (hc - lim) * wp.clamp((p.radius * qs - rho) * h.inv_falloff / qs, 0.0, 1.0)
+                        cur = wp.where(side == 0, hor0, hor1)
+                        if ok and hc > cur:
+                            # the arc between the old and the new horizon, on this side's half (th of sign sgn)
+                            s_old = sgn * wp.sqrt(wp.max(1.0 - cur * cur, 0.0))
+                            s_new = sgn * wp.sqrt(wp.max(1.0 - hc * hc, 0.0))
+                            w = sgn * (arc_weight(fast_atan2(s_old, cur), cur, s_old, nv, nd)
+                                       - arc_weight(fast_atan2(s_new, hc), hc, s_new, nv, nd))
+                            if side == 0:
+                                hor0 = hc
+                            else:
+                                hor1 = hc
+                    if w != 0.0:
+                        e += (w * h.inv_slices) * sender_radiance(x, kk, flat_position, flat_normal, direct)
+        out_e[row, col] = e
 
     return wp.Kernel(gather_slices, key=f"gather_slices_{'bitmask' if bitmask else 'horizon'}")
 
@@ -261,16 +286,13 @@ GATHER_SLICES = {True: _make_gather_slices(True), False: _make_gather_slices(Fal
 
 
 @wp.kernel
-def shade_indirect(row0: int, e: wp.array2d(dtype=wp.vec4), gb_prim: wp.array2d(dtype=wp.int32),
+def shade_indirect(row0: int, e: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
                    face_albedo: wp.array(dtype=wp.vec3), direct: wp.array2d(dtype=wp.vec3),
                    out_indirect: wp.array2d(dtype=wp.vec3), out_rgb: wp.array2d(dtype=wp.vec3)):
-    """indirect = albedo x max(e, 0), e the (blurred) gather over the (blurred) share of pixels that
-    gathered, rgb = direct + indirect."""
+    """indirect = albedo x max(e, 0), e the (blurred) gather; rgb = direct + indirect."""
     r, col = wp.tid()
     row = row0 + r
-    g = e[row, col]
-    m = wp.where(g[3] > 0.0, 1.0 / g[3], 0.0)
-    ind = wp.cw_mul(pixel_albedo(gb_prim[row, col], face_albedo), wp.max(wp.vec3(g[0], g[1], g[2]) * m, wp.vec3(0.0)))
+    ind = wp.cw_mul(pixel_albedo(gb_prim[row, col], face_albedo), wp.max(e[row, col], wp.vec3(0.0)))
     out_indirect[row, col] = ind
     out_rgb[row, col] = direct[row, col] + ind
 
@@ -300,41 +322,34 @@ def slice_table(settings: Settings, device) -> wp.array:
                     device=device)
 
 
-def gather(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp.array, sampled: OcclusionResult,
-           checker: bool = False) -> wp.array:
-    """(H, W) vec4 (e, 1) with e = (1/pi) int over occluded directions of Lo cos, Lo read from `direct`
-    (the frame's direct exit radiance), before the blur and the receiver's albedo; (0, 0) where no
-    geometry is. `sampled`: the direct pass's unfiltered result with these settings; a pixel it found
-    open (ao 1: no occluded sample, arc or sector) gathers nothing and is skipped (most pixels of most
-    frames). `checker`: only pixels with row + col even gather, the others hold (0, 0), for a blur to
-    fill in (``add_indirect`` divides by the blurred 4th channel). A new array; inputs untouched."""
+def gather(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp.array, sampled: OcclusionResult) -> wp.array:
+    """(H, W) vec3 e = (1/pi) int over occluded directions of Lo cos, Lo read from `direct` (the frame's
+    direct exit radiance), before the blur and the receiver's albedo. `sampled`: the direct pass's
+    result with these settings and ``Frame.record_steps`` (its ``steps``). A new array; inputs untouched."""
+    if sampled.steps is None:
+        raise ValueError("the bounce needs the direct pass's recorded steps (Frame.record_steps)")
     device = gbuffer.device
     ensure_loaded(__name__, device)
     params = derive_params(settings, frame)
     shape = gbuffer.shape
-    out = buffers.empty(shape, wp.vec4, device)
+    out = buffers.empty(shape, wp.vec3, device)
     n = shape[0] * shape[1]
     flat = [gbuffer.position.reshape(n), gbuffer.sh_normal.reshape(n), direct.reshape(n)]
-    common = [gbuffer.position, gbuffer.sh_normal, gbuffer.plane, *flat]
-    # the unfiltered ao: its own buffer, or the fused frame's 4th channel of lit
-    if sampled.ao is not None:
-        open_ao, channel = sampled.ao.reshape((*shape, 1)), 0
-    else:
-        open_ao, channel = sampled.lit.view(float), 3
-    tail = [int(settings.interleave), open_ao, channel, int(checker), out]
     visibility = visibility_of(settings)
     if visibility == "points":
-        launch_rows(gather_points, shape, [params, *common, point_table(settings, device), *tail], device)
+        launch_rows(gather_points, shape, [params, gbuffer.position, gbuffer.sh_normal, *flat,
+                                           point_table(settings, device), int(settings.interleave), sampled.steps,
+                                           out], device)
     else:
-        hp = horizon_params(settings, frame, params)
-        launch_rows(GATHER_SLICES[visibility == "bitmask"], shape, [params, hp, *common,
-                                           slice_table(settings, device), *tail], device)
+        launch_rows(GATHER_SLICES[visibility == "bitmask"], shape,
+                    [params, horizon_params(settings, frame, params), gbuffer.position, gbuffer.sh_normal,
+                     gbuffer.plane, *flat, slice_table(settings, device), int(settings.interleave), sampled.steps,
+                     out], device)
     return out
 
 
 def add_indirect(e: wp.array, gbuffer: GBuffer, direct: wp.array) -> tuple[wp.array, wp.array]:
-    """(indirect, rgb): the receiver's albedo times the (filtered) gather (``gather``'s (e, share)),
-    and direct + indirect."""
+    """(indirect, rgb): the receiver's albedo times the (filtered) gather, and direct + indirect."""
     device = e.device
     ensure_loaded(__name__, device)
     indirect = buffers.empty(gbuffer.shape, wp.vec3, device)

@@ -202,9 +202,10 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     fused = None
     if settings.method == "sshao" and not want_sh:
         fused = light_sh * (np.array(g_l)[:nb, None] if lowpass else 1.0)
+    bounce_on = settings.indirect == "on" and screen_space
     frame = Frame(camera=camera, radius=radius, light_sh=light_sh, scene=dscene, lighting=scene.lighting,
                   world_to_camera=camera.view_rotation(), progress=progress, scene_extent=diag, want_shv=want_sh,
-                  fused_light=fused)
+                  fused_light=fused, record_steps=bounce_on)
     sample_settings = history.frame_settings(settings) if history else settings
     occ = sampled = METHODS[settings.method](g, frame, sample_settings)
     _sync(device)
@@ -273,11 +274,11 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     _sync(device)
     timings["shade"] = time.perf_counter() - t0
     done("shade")
-    if settings.indirect == "on" and screen_space:
-        # the one bounce: gathered from this frame's direct image, blurred like the direct terms
+    if bounce_on:
+        # the one bounce: the direct pass's occluded samples or steps replayed on this frame's direct
+        # image, blurred like the direct terms
         t0 = time.perf_counter()
-        # with the blur, half the pixels gather (a checkerboard) and the blur fills in the others
-        e = bounce.gather(g, frame, sample_settings, result.rgb, sampled, checker=settings.deinterleave)
+        e = bounce.gather(g, frame, sample_settings, result.rgb, sampled)
         if settings.deinterleave:
             e = deinterleave(e, g, radius)
         result.direct = result.rgb

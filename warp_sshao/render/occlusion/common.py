@@ -74,6 +74,9 @@ class Frame:
     # (bands^2, 3) camera-space lighting SH with the low-pass folded in: SSSHO then shades in its
     # sampling kernel and returns `lit` instead of ao, shT and shV (frames whose SH buffers nobody reads)
     fused_light: np.ndarray | None = None
+    # the screen-space bounce (render.indirect) replays the samples or steps that found occlusion:
+    # the direct pass records which (``OcclusionResult.steps``)
+    record_steps: bool = False
 
 
 @dataclass
@@ -86,6 +89,10 @@ class OcclusionResult:
     lit       vec4     SSSHO with ``Frame.fused_light``: (shT . L as RGB, shT_0 / Y0), unclamped; else None
     indirect  vec3     the one bounce alone (``Settings.indirect`` on; docs/method.md, "Indirect light");
                        ``render`` adds it to the direct light; else None
+    steps     uint32   (H, W, words) with ``Frame.record_steps``: bit b set where sample b (points) or
+                       step b of the slice walk (bit (slice * steps + step) * 2 + side; bitmask: it
+                       covers a sector not yet covered, horizon: it raises the horizon) found
+                       occlusion, in the walk's order; else None
     """
     ao: wp.array | None
     bands: int
@@ -94,6 +101,7 @@ class OcclusionResult:
     radiance: wp.array | None = None
     lit: wp.array | None = None
     indirect: wp.array | None = None
+    steps: wp.array | None = None
     timings: dict = field(default_factory=dict)
 
 

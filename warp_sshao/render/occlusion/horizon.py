@@ -203,11 +203,13 @@ def fast_atan2(y: float, x: float) -> float:
     return wp.where(y < 0.0, -r, r)
 
 
-def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bool, ao_only: bool, falloff: bool):
+def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bool, ao_only: bool, falloff: bool,
+                  record: bool = False):
     """The slice-walk kernel for `lanes` pixel lanes: horizon or bitmask visibility, shT (and ao) to
     `bands`, shV to `bands_v` (0: none), or, fused, the shaded (irradiance, ao) (``sshao``'s modes).
     `ao_only`: GTAO and VBAO, bands 1 without shT, with bands_v 0 or 2 (the bent normal). `falloff`:
-    the horizon's falloff (a division per step, so the hard cut's kernels go without)."""
+    the horizon's falloff (a division per step, so the hard cut's kernels go without). `record`: also
+    write the step bits (``OcclusionResult.steps``) for the one bounce."""
     nb = bands * bands
     nbv = bands_v * bands_v
     degree = max(bands, bands_v - 1)
@@ -261,7 +263,7 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                       pattern: wp.array2d(dtype=Pattern), light: wp.array(dtype=LightMatrix),
                       light_open: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
                       out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16),
-                      out_lit: wp.array2d(dtype=wp.vec4)):
+                      out_lit: wp.array2d(dtype=wp.vec4), out_steps: wp.array3d(dtype=wp.uint32)):
         r, group = wp.tid()
         row = row0 + r
         c0 = group * wp.static(lanes)
@@ -290,6 +292,14 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
         nsl = wp.where(covered > 0, h.slices, 0)
         q = pattern_row(p, row, c0)
         macc = MAcc()
+        rec = Mask()  # the step bits of the word being filled
+        if wp.static(record):
+            j = int(0)
+            while j < wp.static(lanes):  # all words 0 first: a background group walks no slice
+                if c0 + j < p.width:
+                    for wd in range(out_steps.shape[2]):
+                        out_steps[row, c0 + j, wd] = wp.uint32(0)
+                j += 1
         sl = int(0)
         while sl < nsl:
             sv = Slice()
@@ -353,6 +363,8 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                 frac = pattern[q, sl * h.steps + k]
                 for side in range(2):
                     sgn = float(1 - 2 * side)
+                    b = (sl * h.steps + k) * 2 + side  # this step's bit, in walk order
+                    step_bit = wp.uint32(1) << wp.uint32(b % 32)
                     j = int(0)
                     while j < wp.static(lanes):
                         t = sgn * wp.where(side == 0, sv[15, j], sv[16, j]) * frac[FRAC, j]
@@ -403,6 +415,9 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                             b_hi = wp.uint32(wp.clamp(last, 0, 31))
                             bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
                             set_ = ok and last >= first and last >= 0 and first <= 31
+                            if wp.static(record):  # the step covers a sector not yet covered
+                                fresh = wp.where(set_, bits & ~masks[j], wp.uint32(0))
+                                rec[j] = rec[j] | wp.where(fresh != wp.uint32(0), step_bit, wp.uint32(0))
                             masks[j] = masks[j] | wp.where(set_, bits, wp.uint32(0))
                         else:
                             ok = ok and rho2 < st[17, j] * qs * qs
@@ -416,10 +431,20 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                             h0 = sv[9, j]
                             h1 = sv[10, j]
                             cur = wp.where(side == 0, h0, h1)
+                            if wp.static(record):  # the step raises the horizon
+                                rec[j] = rec[j] | wp.where(ok and hc > cur, step_bit, wp.uint32(0))
                             upd = wp.where(ok, wp.max(cur, hc), cur)
                             sv[9, j] = wp.where(side == 0, upd, h0)
                             sv[10, j] = wp.where(side == 0, h1, upd)
                         j += 1
+                    if wp.static(record):
+                        if b % 32 == 31 or b == 2 * h.slices * h.steps - 1:
+                            j = int(0)
+                            while j < wp.static(lanes):
+                                if c0 + j < p.width:
+                                    out_steps[row, c0 + j, b // 32] = rec[j]
+                                rec[j] = wp.uint32(0)
+                                j += 1
                 k += 1
             # the slice's occluded arcs -> Q: sum over their ends of +-J(th). Horizon: [g - pi/2, th_-] and
             # [th_+, g + pi/2], four ends, the limits evaluated as the horizons are so that an open
@@ -564,7 +589,7 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                         out_shv[row, col] = wp.where(shaded, o, vec16())
             j += 1
 
-    tag = variant_tag(bitmask, bands, bands_v, fused, ao_only, falloff)
+    tag = variant_tag(bitmask, bands, bands_v, fused, ao_only, falloff) + ("_rec" if record else "")
     module = lane_module(f"{__name__}.{tag}", lanes, SIMD_OPTIONS)
     key = f"sample_slices_{tag}_{lanes}"
     return wp.Kernel(sample_slices, key=key, module=wp.get_module(module))
@@ -579,8 +604,13 @@ def variant_tag(bitmask: bool, bands: int, bands_v: int, fused: bool, ao_only: b
 
 @functools.cache
 def sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bool, ao_only: bool,
-            falloff: bool = False) -> wp.Kernel:
-    return _make_sampler(lanes, bitmask, bands, bands_v, fused, ao_only, falloff and not bitmask)
+            falloff: bool = False, record: bool = False) -> wp.Kernel:
+    return _make_sampler(lanes, bitmask, bands, bands_v, fused, ao_only, falloff and not bitmask, record)
+
+
+def step_words(settings: Settings) -> int:
+    """uint32 words per pixel of the slice walk's step bits: one bit per (slice, step, side)."""
+    return -(-2 * settings.slices * settings.steps // 32)
 
 
 def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask: bool, ao_only: bool) -> OcclusionResult:
@@ -600,14 +630,16 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     res = OcclusionResult(ao=buffers.empty(one if fused else shape, float, device), bands=max(bands, bands_v),
                           shV=buffers.empty(shape if bands_v else one, vec16, device),
                           shT=buffers.empty(shape if not (fused or ao_only) else one, vec16, device),
-                          lit=buffers.empty(shape if fused else one, wp.vec4, device))
+                          lit=buffers.empty(shape if fused else one, wp.vec4, device),
+                          steps=buffers.empty((*shape, step_words(settings)) if frame.record_steps else (1, 1, 1),
+                                              wp.uint32, device))
     light = fused_light_matrix(frame.fused_light, bands) if fused else np.zeros((0, 3))
     light_open = frame.fused_light if fused else np.zeros((0, 3))
     t0 = time.perf_counter()
-    launch_rows(sampler(lanes, bitmask, bands, bands_v, fused, ao_only, settings.falloff > 0.0), shape,
-                [params, hp, gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.plane, table,
-                 light_matrix(light, device), light_matrix(light_open, device), res.ao, res.shV, res.shT, res.lit],
-                device, lanes)
+    launch_rows(sampler(lanes, bitmask, bands, bands_v, fused, ao_only, settings.falloff > 0.0, frame.record_steps),
+                shape, [params, hp, gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.plane, table,
+                        light_matrix(light, device), light_matrix(light_open, device), res.ao, res.shV, res.shT,
+                        res.lit, res.steps], device, lanes)
     if fused:
         res.ao = res.shT = None
     else:
@@ -616,6 +648,8 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
         res.shT = None
     if not bands_v:
         res.shV = None
+    if not frame.record_steps:
+        res.steps = None
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res

@@ -48,11 +48,13 @@ def ssdo_rows(pattern: np.ndarray) -> np.ndarray:
     return np.stack([r[k] for k in ("ox", "oy", "oz", "dx", "dy", "dz", "c")])
 
 
-def _make_sampler(lanes: int, bands: int):
+def _make_sampler(lanes: int, bands: int, record: bool = False):
     """The SSDO sampling kernel for `lanes` pixel lanes and one band count (the SH sums unroll at
-    compile time, which keeps the lane loop free of inner loops and in SIMD lanes on CPU)."""
+    compile time, which keeps the lane loop free of inner loops and in SIMD lanes on CPU); `record`:
+    also each pixel's occluded-sample bits (``OcclusionResult.steps``, the one bounce's)."""
     nb = bands * bands
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
+    Mask = wp.types.vector(length=lanes, dtype=wp.uint32)
     Pattern = wp.types.matrix(shape=(7, lanes), dtype=wp.float32)
     Inputs = lane_inputs_type(lanes)
     State = lane_state_type(lanes, MAP_FRAME_ROWS)
@@ -62,7 +64,7 @@ def _make_sampler(lanes: int, bands: int):
                             gb_prim: wp.array2d(dtype=wp.int32), face_albedo: wp.array(dtype=wp.vec3),
                             pattern: wp.array2d(dtype=Pattern),
                             light: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
-                            out_radiance: wp.array2d(dtype=wp.vec3)):
+                            out_radiance: wp.array2d(dtype=wp.vec3), out_steps: wp.array3d(dtype=wp.uint32)):
         r, group = wp.tid()
         row = row0 + r
         c0 = group * wp.static(lanes)
@@ -92,6 +94,14 @@ def _make_sampler(lanes: int, bands: int):
         acc_r = Lanes()
         acc_g = Lanes()
         acc_b = Lanes()
+        rec = Mask()  # occluded-sample bits of the word being filled
+        if wp.static(record):
+            j = int(0)
+            while j < wp.static(lanes):  # all words 0 first: a background group tests no sample
+                if c0 + j < p.width:
+                    for wd in range(out_steps.shape[2]):
+                        out_steps[row, c0 + j, wd] = wp.uint32(0)
+                j += 1
         i = int(0)
         while i < n:
             pt = pattern[q, i]
@@ -105,6 +115,8 @@ def _make_sampler(lanes: int, bands: int):
                                     wp.vec3(pt[OX, j], pt[OY, j], pt[OZ, j]))
                 c = pt[C, j]
                 occ[j] += c * h
+                if wp.static(record):
+                    rec[j] = rec[j] | wp.where(h > 0.0, wp.uint32(1) << wp.uint32(i % 32), wp.uint32(0))
                 y = sh_basis(f * wp.vec3(pt[DX, j], pt[DY, j], pt[DZ, j]), wp.static(bands))
                 co = c * (1.0 - h)  # open samples gather the light from their direction
                 for k in range(wp.static(nb)):
@@ -112,6 +124,14 @@ def _make_sampler(lanes: int, bands: int):
                     acc_g[j] += co * y[k] * lm[k, 1]
                     acc_b[j] += co * y[k] * lm[k, 2]
                 j += 1
+            if wp.static(record):
+                if i % 32 == 31 or i == n - 1:
+                    j = int(0)
+                    while j < wp.static(lanes):
+                        if c0 + j < p.width:
+                            out_steps[row, c0 + j, i // 32] = rec[j]
+                        rec[j] = wp.uint32(0)
+                        j += 1
             i += 1
         j = int(0)
         while j < wp.static(lanes):
@@ -124,8 +144,9 @@ def _make_sampler(lanes: int, bands: int):
                 out_radiance[row, col] = wp.where(shaded, wp.cw_mul(albedo, e), wp.vec3(0.0))
             j += 1
 
-    module = lane_module(__name__, lanes, SIMD_OPTIONS)
-    return wp.Kernel(sample_direct_light, key=f"sample_direct_light_{lanes}_{bands}", module=wp.get_module(module))
+    module = lane_module(f"{__name__}.rec" if record else __name__, lanes, SIMD_OPTIONS)
+    key = f"sample_direct_light_{lanes}_{bands}" + ("_rec" if record else "")
+    return wp.Kernel(sample_direct_light, key=key, module=wp.get_module(module))
 
 
 @functools.cache
@@ -135,17 +156,29 @@ def samplers(lanes: int) -> dict:
     return {bands: _make_sampler(lanes, bands) for bands in range(1, 5)}
 
 
+@functools.cache
+def recording_samplers(lanes: int) -> dict:
+    """``samplers`` that also record the occluded-sample bits, in a module of their own."""
+    return {bands: _make_sampler(lanes, bands, True) for bands in range(1, 5)}
+
+
 def ssdo(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
     device = gbuffer.device
     lanes = pixel_lanes(device)
     params = derive_params(settings, frame, lanes)
     pattern = cached_table(("ssdo",), settings, lanes, device, ssdo_rows)
+    words = -(-settings.samples // 32)
     res = OcclusionResult(ao=buffers.empty(gbuffer.shape, float, device), bands=settings.bands,
-                          radiance=buffers.empty(gbuffer.shape, wp.vec3, device))
+                          radiance=buffers.empty(gbuffer.shape, wp.vec3, device),
+                          steps=buffers.empty((*gbuffer.shape, words) if frame.record_steps else (1, 1, 1), wp.uint32,
+                                              device))
     t0 = time.perf_counter()
-    launch_rows(samplers(lanes)[settings.bands], gbuffer.shape,
+    kernels = recording_samplers(lanes) if frame.record_steps else samplers(lanes)
+    launch_rows(kernels[settings.bands], gbuffer.shape,
                 [params, *lane_views(gbuffer), gbuffer.plane, gbuffer.prim_index, gbuffer.face_albedo,
-                 pattern, light_matrix(frame.light_sh, device), res.ao, res.radiance], device, lanes)
+                 pattern, light_matrix(frame.light_sh, device), res.ao, res.radiance, res.steps], device, lanes)
+    if not frame.record_steps:
+        res.steps = None
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res

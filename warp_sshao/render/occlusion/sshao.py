@@ -78,9 +78,10 @@ def sshao_rows(pattern: np.ndarray, bands: int, want_shv: bool) -> np.ndarray:
     return np.concatenate(rows)
 
 
-def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
+def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool, record: bool = False):
     """The sampling kernel for `lanes` pixel lanes, one band count, with or without shV, writing
-    either (ao, shT, shV) or, fused, the shaded (irradiance, ao) (``Frame.fused_light``). The
+    either (ao, shT, shV) or, fused, the shaded (irradiance, ao) (``Frame.fused_light``); `record`:
+    also each pixel's occluded-sample bits (``OcclusionResult.steps``, the one bounce's). The
     accumulators are exactly bands^2 floats per pixel and the SH polynomial's band branches fold at
     compile time: the moment pass is the only per-sample cost beyond SSAO's."""
     nb = bands * bands
@@ -101,7 +102,8 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
                             offsets: wp.array2d(dtype=Offsets), moments: wp.array3d(dtype=BlockVec),
                             light: wp.array(dtype=LightMatrix),
                             out_ao: wp.array2d(dtype=float), out_shv: wp.array2d(dtype=vec16),
-                            out_sht: wp.array2d(dtype=vec16), out_lit: wp.array2d(dtype=wp.vec4)):
+                            out_sht: wp.array2d(dtype=vec16), out_lit: wp.array2d(dtype=wp.vec4),
+                            out_steps: wp.array3d(dtype=wp.uint32)):
         r, group = wp.tid()
         row = row0 + r
         c0 = group * wp.static(lanes)
@@ -126,6 +128,13 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
             j += 1
         n = wp.where(covered > 0, p.samples, 0)  # a group of background pixels skips the samples
         q = pattern_row(p, row, c0)
+        if wp.static(record):
+            j = int(0)
+            while j < wp.static(lanes):  # all words 0 first: a background group tests no sample
+                if c0 + j < p.width:
+                    for wd in range(out_steps.shape[2]):
+                        out_steps[row, c0 + j, wd] = wp.uint32(0)
+                j += 1
         occ_t = Acc()
         occ_v = Acc()
         i0 = int(0)
@@ -147,6 +156,12 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
                     j += 1
                 bit = bit << wp.uint32(1)
                 i += 1
+            if wp.static(record):
+                j = int(0)
+                while j < wp.static(lanes):
+                    if c0 + j < p.width:
+                        out_steps[row, c0 + j, i0 // MASK_BITS] = mask[j]
+                    j += 1
             # moment pass, one register's width of lanes at a time (``parallel.register_block``: the 9
             # sums x 16 lanes of bands 3 would take 18 of AVX2's 16 registers and spill), over the
             # samples occluded in some lane of the block only, lowest bit first (the order of the dense
@@ -265,9 +280,9 @@ def _make_sampler(lanes: int, bands: int, want_shv: bool, fused: bool):
                         out_shv[row, col] = wp.where(shaded, c, vec16())
                 j += 1
 
-    module = lane_module(__name__, lanes, SIMD_OPTIONS)
+    module = lane_module(f"{__name__}.rec" if record else __name__, lanes, SIMD_OPTIONS)
     key = f"sample_sh_occlusion_{lanes}_{bands}_{'lit' if fused else 'shtv' if want_shv else 'sht'}"
-    return wp.Kernel(sample_sh_occlusion, key=key, module=wp.get_module(module))
+    return wp.Kernel(sample_sh_occlusion, key=key + ("_rec" if record else ""), module=wp.get_module(module))
 
 
 @functools.cache
@@ -278,6 +293,19 @@ def samplers(lanes: int) -> dict:
     the methods and the lane count it runs (all of them at import took ~100 ms)."""
     return {(bands, want_shv, fused): _make_sampler(lanes, bands, want_shv, fused)
             for bands in range(1, 5) for want_shv, fused in ((False, False), (True, False), (False, True))}
+
+
+@functools.cache
+def recording_samplers(lanes: int) -> dict:
+    """``samplers`` that also record the occluded-sample bits (``Frame.record_steps``), in a module of
+    their own: frames without the bounce never build them."""
+    return {(bands, want_shv, fused): _make_sampler(lanes, bands, want_shv, fused, True)
+            for bands in range(1, 5) for want_shv, fused in ((False, False), (True, False), (False, True))}
+
+
+def sample_words(settings: Settings) -> int:
+    """uint32 words per pixel of the occluded-sample bits: one bit per sample."""
+    return -(-settings.samples // 32)
 
 
 def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarray | None = None) -> OcclusionResult:
@@ -308,18 +336,23 @@ def sshao(gbuffer: GBuffer, frame: Frame, settings: Settings, pattern: np.ndarra
     res = OcclusionResult(ao=buffers.empty(one if fused else shape, float, device), bands=bands,
                           shV=buffers.empty(shape if want_shv else one, vec16, device),
                           shT=buffers.empty(one if fused else shape, vec16, device),
-                          lit=buffers.empty(shape if fused else one, wp.vec4, device))
+                          lit=buffers.empty(shape if fused else one, wp.vec4, device),
+                          steps=buffers.empty((*shape, sample_words(settings)) if frame.record_steps else (1, 1, 1),
+                                              wp.uint32, device))
     light = fused_light_matrix(frame.fused_light, bands) if fused else np.zeros((0, 3))
     t0 = time.perf_counter()
-    launch_rows(samplers(lanes)[bands, want_shv, fused], shape,
+    kernels = recording_samplers(lanes) if frame.record_steps else samplers(lanes)
+    launch_rows(kernels[bands, want_shv, fused], shape,
                 [params, *lane_views(gbuffer), gbuffer.plane, offsets, moments, light_matrix(light, device),
-                 res.ao, res.shV, res.shT, res.lit], device, lanes)
+                 res.ao, res.shV, res.shT, res.lit, res.steps], device, lanes)
     if fused:
         res.ao = res.shT = None
     else:
         res.lit = None
     if not want_shv:
         res.shV = None
+    if not frame.record_steps:
+        res.steps = None
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res
