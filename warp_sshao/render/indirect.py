@@ -95,194 +95,234 @@ def sector_edge_weight(i: int, base: float, cb: float, sb: float, nv: float, nd:
     return arc_weight(base + float(i) * (PI / FSECTORS), c, s, nv, nd)
 
 
+@wp.func
+def points_gathered(p: OcclusionParams, row: int, col: int, gb_position: wp.array2d(dtype=wp.vec3),
+                    gb_normal: wp.array2d(dtype=wp.vec3), flat_position: wp.array(dtype=wp.vec3),
+                    flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
+                    pattern: wp.array2d(dtype=wp.vec4), interleave: int, steps: wp.array3d(dtype=wp.uint32)) -> wp.vec3:
+    """e of pixel (row, col) from its occluded samples; pattern[set, i] = (tangent-frame offset of sample
+    i in units of R, c_i)."""
+    e = wp.vec3(0.0)
+    x = gb_position[row, col]
+    f = tangent_frame(gb_normal[row, col])
+    s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
+    for wd in range(steps.shape[2]):
+        m = steps[row, col, wd]
+        while m != wp.uint32(0):
+            rest = m & (m - wp.uint32(1))
+            q = pattern[s, wd * 32 + int(wp.bit_count((m ^ rest) - wp.uint32(1)))]
+            m = rest
+            sp = x + f * wp.vec3(q[0], q[1], q[2]) * p.radius
+            ds = -sp[2]
+            k = pixel_of(p, p.sx * sp[0] / ds + p.half_width, p.half_height - p.sy * sp[1] / ds)
+            e += q[3] * sender_radiance(x, k, flat_position, flat_normal, direct)
+    return e
+
+
+@wp.func
+def slices_gathered(p: OcclusionParams, h: HorizonParams, bitmask: int, row: int, col: int,
+                    gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
+                    planes: wp.array2d(dtype=float), flat_position: wp.array(dtype=wp.vec3),
+                    flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
+                    pattern: wp.array2d(dtype=wp.vec3), interleave: int, steps: wp.array3d(dtype=wp.uint32)) -> wp.vec3:
+    """e of pixel (row, col): ``horizon``'s slice walk replayed at its marked steps (bit (slice * steps +
+    step) * 2 + side), bitmask (1) or horizon (0) visibility; pattern[set, slice * steps + step] =
+    (cos phi, sin phi, step fraction)."""
+    e = wp.vec3(0.0)
+    x = gb_position[row, col]
+    n = gb_normal[row, col]
+    xn = wp.max(wp.length(x), 1.0e-30)
+    ax = x / xn
+    fv = tangent_frame(-ax)
+    e1 = wp.vec3(fv[0, 0], fv[1, 0], fv[2, 0])
+    e2 = wp.vec3(fv[0, 1], fv[1, 1], fv[2, 1])
+    rr = p.radius / xn
+    tmax = wp.where(rr < 1.0, wp.min(rr / wp.sqrt(wp.max(1.0 - rr * rr, 1.0e-12)), h.t_cap), h.t_cap)
+    r2 = p.radius * p.radius
+    s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
+    # the current slice's walk (``horizon``): screen map, normal in the slice, walk lengths
+    cur_sl = int(-1)
+    d0 = float(0.0)
+    d1 = float(0.0)
+    u0 = float(0.0)
+    u1 = float(0.0)
+    v0 = float(0.0)
+    v1 = float(0.0)
+    nv = float(0.0)
+    nd = float(0.0)
+    npl = float(1.0)
+    tp = float(0.0)
+    tm = float(0.0)
+    base = float(0.0)  # bitmask: sector 0 starts at g - pi/2, g the normal's angle in the slice
+    cb = float(0.0)
+    sb = float(0.0)
+    mask = wp.uint32(0)
+    hor0 = float(0.0)  # horizon: the two sides' horizon cosines
+    hor1 = float(0.0)
+    for wd in range(steps.shape[2]):
+        m = steps[row, col, wd]
+        while m != wp.uint32(0):
+            rest = m & (m - wp.uint32(1))
+            b = wd * 32 + int(wp.bit_count((m ^ rest) - wp.uint32(1)))
+            m = rest
+            sl = b // (2 * h.steps)
+            k = (b // 2) % h.steps
+            side = b % 2
+            if sl != cur_sl:
+                cur_sl = sl
+                pt0 = pattern[s, sl * h.steps]
+                d = pt0[0] * e1 + pt0[1] * e2
+                d0 = -ax[2]
+                d1 = -d[2]
+                u0 = p.sx * ax[0] + p.half_width * d0
+                u1 = p.sx * d[0] + p.half_width * d1
+                v0 = p.half_height * d0 - p.sy * ax[1]
+                v1 = p.half_height * d1 - p.sy * d[1]
+                nv = -wp.dot(n, ax)
+                nd = wp.dot(n, d)
+                npl = wp.max(wp.sqrt(nv * nv + nd * nd), 1.0e-30)
+                tp = tmax
+                tm = tmax
+                for bd in range(5):
+                    num = float(0.0)
+                    den = float(1.0)
+                    if bd < 2:
+                        num = float(bd) * p.fwidth * d0 - u0
+                        den = u1 - float(bd) * p.fwidth * d1
+                    elif bd < 4:
+                        num = float(bd - 2) * p.fheight * d0 - v0
+                        den = v1 - float(bd - 2) * p.fheight * d1
+                    else:
+                        num = -d0
+                        den = d1
+                    tb = num / wp.where(den != 0.0, den, 1.0e-30)
+                    tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
+                    tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
+                base = fast_atan2(nd, nv) - HALF_PI
+                cb = nd / npl
+                sb = -nv / npl
+                mask = wp.uint32(0)
+                hor0 = -nd / npl
+                hor1 = nd / npl
+            sgn = float(1 - 2 * side)
+            t = sgn * wp.where(side == 0, tp, tm) * pattern[s, sl * h.steps + k][2]
+            de = d0 + d1 * t
+            fc = (u0 + u1 * t) / de
+            fr = (v0 + v1 * t) / de
+            on_screen = de > 0.0 and fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight
+            kk = pixel_of(p, fc, fr)
+            ic = kk % p.width
+            ir = kk // p.width
+            inv0 = planes[kk, 0]
+            ig = inv0 + planes[kk, 1] * (fc - float(ic) - 0.5) + planes[kk, 2] * (fr - float(ir) - 0.5)
+            ig = wp.where(ig > 0.0, ig, inv0)
+            ok = on_screen and inv0 > 0.0
+            qs = wp.where(ok, ig * de, 1.0)
+            u = 1.0 + p.bias * ig
+            w = float(0.0)
+            if bitmask != 0:
+                ub = u + h.thickness * ig
+                w2 = 1.0 + t * t
+                disc = r2 * w2 - t * t * xn * xn
+                sq = wp.sqrt(wp.max(disc, 0.0))
+                lf = wp.max(u * w2, qs * (xn - sq))
+                lb = wp.min(ub * w2, qs * (xn + sq))
+                ok = ok and disc > 0.0 and lf < lb
+                xq = xn * qs * w2
+                th_f = fast_atan2(t * lf, xq - lf)
+                th_b = fast_atan2(t * lb, xq - lb)
+                a0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
+                a1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
+                first = int(wp.ceil(wp.clamp(a0, 0.0, FSECTORS) - 0.5))
+                last = int(wp.floor(wp.clamp(a1, 0.0, FSECTORS) - 0.5))
+                b_lo = wp.uint32(wp.clamp(first, 0, 31))
+                b_hi = wp.uint32(wp.clamp(last, 0, 31))
+                bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
+                if ok and last >= first and last >= 0 and first <= 31:
+                    fresh = bits & ~mask
+                    mask = mask | bits
+                    while fresh != wp.uint32(0):  # per run of new sectors [lo, end): G(end) - G(lo)
+                        low = fresh & (~fresh + wp.uint32(1))
+                        carry = fresh + low  # the run cleared, the bit just past it set (lost past bit 31)
+                        past = carry & ~fresh
+                        lo = int(wp.bit_count(low - wp.uint32(1)))
+                        end = wp.where(past != wp.uint32(0), int(wp.bit_count(past - wp.uint32(1))), 32)
+                        w += (sector_edge_weight(end, base, cb, sb, nv, nd)
+                              - sector_edge_weight(lo, base, cb, sb, nv, nd))
+                        fresh = fresh & carry
+            else:
+                fa = xn * qs - u
+                fb = t * u
+                rho = wp.sqrt(wp.max(fa * fa + fb * fb, 1.0e-30))
+                ok = ok and rho < p.radius * qs
+                hc = fa / rho
+                if h.inv_falloff > 0.0:
+                    lim = wp.where(side == 0, -nd / npl, nd / npl)
+                    hc = lim + (hc - lim) * wp.clamp((p.radius * qs - rho) * h.inv_falloff / qs, 0.0, 1.0)
+                cur = wp.where(side == 0, hor0, hor1)
+                if ok and hc > cur:
+                    # the arc between the old and the new horizon, on this side's half (th of sign sgn)
+                    s_old = sgn * wp.sqrt(wp.max(1.0 - cur * cur, 0.0))
+                    s_new = sgn * wp.sqrt(wp.max(1.0 - hc * hc, 0.0))
+                    w = sgn * (arc_weight(fast_atan2(s_old, cur), cur, s_old, nv, nd)
+                               - arc_weight(fast_atan2(s_new, hc), hc, s_new, nv, nd))
+                    if side == 0:
+                        hor0 = hc
+                    else:
+                        hor1 = hc
+            if w != 0.0:
+                e += (w * h.inv_slices) * sender_radiance(x, kk, flat_position, flat_normal, direct)
+    return e
+
+
+@wp.func
+def marked_steps(steps: wp.array3d(dtype=wp.uint32), row: int, col: int) -> wp.uint32:
+    m = wp.uint32(0)
+    for wd in range(steps.shape[2]):
+        m = m | steps[row, col, wd]
+    return m
+
+
+# The kernels only test a pixel's step bits and call the gather for the pixels that found occlusion
+# (figure1 640x360, bitmask defaults: 40% of the covered pixels, 0.6 marked steps per covered
+# pixel); a thread takes PIXELS_PER_THREAD pixels of a row, which spreads the per-thread cost of a
+# launch (the kernel arguments are copied per thread) over them.
+PIXELS_PER_THREAD = wp.constant(8)
 @wp.kernel
 def gather_points(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
                   gb_normal: wp.array2d(dtype=wp.vec3), flat_position: wp.array(dtype=wp.vec3),
                   flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
                   pattern: wp.array2d(dtype=wp.vec4), interleave: int, steps: wp.array3d(dtype=wp.uint32),
                   out_e: wp.array2d(dtype=wp.vec3)):
-    """pattern[set, i] = (tangent-frame offset of sample i in units of R, c_i); steps: its occluded bits."""
-    r, col = wp.tid()
+    r, group = wp.tid()
     row = row0 + r
-    x = gb_position[row, col]
-    e = wp.vec3(0.0)
-    if x[2] < 0.0:
-        f = tangent_frame(gb_normal[row, col])
-        s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
-        for wd in range(steps.shape[2]):
-            m = steps[row, col, wd]
-            while m != wp.uint32(0):
-                rest = m & (m - wp.uint32(1))
-                q = pattern[s, wd * 32 + int(wp.bit_count((m ^ rest) - wp.uint32(1)))]
-                m = rest
-                sp = x + f * wp.vec3(q[0], q[1], q[2]) * p.radius
-                ds = -sp[2]
-                k = pixel_of(p, p.sx * sp[0] / ds + p.half_width, p.half_height - p.sy * sp[1] / ds)
-                e += q[3] * sender_radiance(x, k, flat_position, flat_normal, direct)
-    out_e[row, col] = e
+    for j in range(PIXELS_PER_THREAD):
+        col = group * PIXELS_PER_THREAD + j
+        if col < p.width:
+            e = wp.vec3(0.0)
+            if marked_steps(steps, row, col) != wp.uint32(0):  # else open, or background: nothing to gather
+                e = points_gathered(p, row, col, gb_position, gb_normal, flat_position, flat_normal, direct,
+                                    pattern, interleave, steps)
+            out_e[row, col] = e
 
 
-def _make_gather_slices(bitmask: bool) -> wp.Kernel:
-    """``horizon``'s slice walk replayed at its marked steps, one pixel per thread, for bitmask or
-    horizon visibility."""
-
-    def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, gb_position: wp.array2d(dtype=wp.vec3),
-                      gb_normal: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=float),
-                      flat_position: wp.array(dtype=wp.vec3), flat_normal: wp.array(dtype=wp.vec3),
-                      direct: wp.array(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec3), interleave: int,
-                      steps: wp.array3d(dtype=wp.uint32), out_e: wp.array2d(dtype=wp.vec3)):
-        """pattern[set, slice * steps + step] = (cos phi, sin phi, step fraction); steps: the marked
-        steps, bit (slice * steps + step) * 2 + side."""
-        r, col = wp.tid()
-        row = row0 + r
-        x = gb_position[row, col]
-        e = wp.vec3(0.0)
-        if x[2] < 0.0:
-            n = gb_normal[row, col]
-            xn = wp.max(wp.length(x), 1.0e-30)
-            ax = x / xn
-            fv = tangent_frame(-ax)
-            e1 = wp.vec3(fv[0, 0], fv[1, 0], fv[2, 0])
-            e2 = wp.vec3(fv[0, 1], fv[1, 1], fv[2, 1])
-            rr = p.radius / xn
-            tmax = wp.where(rr < 1.0, wp.min(rr / wp.sqrt(wp.max(1.0 - rr * rr, 1.0e-12)), h.t_cap), h.t_cap)
-            r2 = p.radius * p.radius
-            s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
-            # the current slice's walk (``horizon``): screen map, normal in the slice, walk lengths
-            cur_sl = int(-1)
-            d0 = float(0.0)
-            d1 = float(0.0)
-            u0 = float(0.0)
-            u1 = float(0.0)
-            v0 = float(0.0)
-            v1 = float(0.0)
-            nv = float(0.0)
-            nd = float(0.0)
-            npl = float(1.0)
-            tp = float(0.0)
-            tm = float(0.0)
-            base = float(0.0)  # bitmask: sector 0 starts at g - pi/2, g the normal's angle in the slice
-            cb = float(0.0)
-            sb = float(0.0)
-            mask = wp.uint32(0)
-            hor0 = float(0.0)  # horizon: the two sides' horizon cosines
-            hor1 = float(0.0)
-            for wd in range(steps.shape[2]):
-                m = steps[row, col, wd]
-                while m != wp.uint32(0):
-                    rest = m & (m - wp.uint32(1))
-                    b = wd * 32 + int(wp.bit_count((m ^ rest) - wp.uint32(1)))
-                    m = rest
-                    sl = b // (2 * h.steps)
-                    k = (b // 2) % h.steps
-                    side = b % 2
-                    if sl != cur_sl:
-                        cur_sl = sl
-                        pt0 = pattern[s, sl * h.steps]
-                        d = pt0[0] * e1 + pt0[1] * e2
-                        d0 = -ax[2]
-                        d1 = -d[2]
-                        u0 = p.sx * ax[0] + p.half_width * d0
-                        u1 = p.sx * d[0] + p.half_width * d1
-                        v0 = p.half_height * d0 - p.sy * ax[1]
-                        v1 = p.half_height * d1 - p.sy * d[1]
-                        nv = -wp.dot(n, ax)
-                        nd = wp.dot(n, d)
-                        npl = wp.max(wp.sqrt(nv * nv + nd * nd), 1.0e-30)
-                        tp = tmax
-                        tm = tmax
-                        for bd in range(5):
-                            num = float(0.0)
-                            den = float(1.0)
-                            if bd < 2:
-                                num = float(bd) * p.fwidth * d0 - u0
-                                den = u1 - float(bd) * p.fwidth * d1
-                            elif bd < 4:
-                                num = float(bd - 2) * p.fheight * d0 - v0
-                                den = v1 - float(bd - 2) * p.fheight * d1
-                            else:
-                                num = -d0
-                                den = d1
-                            tb = num / wp.where(den != 0.0, den, 1.0e-30)
-                            tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
-                            tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
-                        base = fast_atan2(nd, nv) - HALF_PI
-                        cb = nd / npl
-                        sb = -nv / npl
-                        mask = wp.uint32(0)
-                        hor0 = -nd / npl
-                        hor1 = nd / npl
-                    sgn = float(1 - 2 * side)
-                    t = sgn * wp.where(side == 0, tp, tm) * pattern[s, sl * h.steps + k][2]
-                    de = d0 + d1 * t
-                    fc = (u0 + u1 * t) / de
-                    fr = (v0 + v1 * t) / de
-                    on_screen = de > 0.0 and fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight
-                    kk = pixel_of(p, fc, fr)
-                    ic = kk % p.width
-                    ir = kk // p.width
-                    inv0 = planes[kk, 0]
-                    ig = inv0 + planes[kk, 1] * (fc - float(ic) - 0.5) + planes[kk, 2] * (fr - float(ir) - 0.5)
-                    ig = wp.where(ig > 0.0, ig, inv0)
-                    ok = on_screen and inv0 > 0.0
-                    qs = wp.where(ok, ig * de, 1.0)
-                    u = 1.0 + p.bias * ig
-                    w = float(0.0)
-                    if wp.static(bitmask):
-                        ub = u + h.thickness * ig
-                        w2 = 1.0 + t * t
-                        disc = r2 * w2 - t * t * xn * xn
-                        sq = wp.sqrt(wp.max(disc, 0.0))
-                        lf = wp.max(u * w2, qs * (xn - sq))
-                        lb = wp.min(ub * w2, qs * (xn + sq))
-                        ok = ok and disc > 0.0 and lf < lb
-                        xq = xn * qs * w2
-                        th_f = fast_atan2(t * lf, xq - lf)
-                        th_b = fast_atan2(t * lb, xq - lb)
-                        a0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
-                        a1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
-                        first = int(wp.ceil(wp.clamp(a0, 0.0, FSECTORS) - 0.5))
-                        last = int(wp.floor(wp.clamp(a1, 0.0, FSECTORS) - 0.5))
-                        b_lo = wp.uint32(wp.clamp(first, 0, 31))
-                        b_hi = wp.uint32(wp.clamp(last, 0, 31))
-                        bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
-                        if ok and last >= first and last >= 0 and first <= 31:
-                            fresh = bits & ~mask
-                            mask = mask | bits
-                            while fresh != wp.uint32(0):
-                                low = fresh & (fresh - wp.uint32(1))
-                                i = int(wp.bit_count((fresh ^ low) - wp.uint32(1)))
-                                w += (sector_edge_weight(i + 1, base, cb, sb, nv, nd)
-                                      - sector_edge_weight(i, base, cb, sb, nv, nd))
-                                fresh = low
-                    else:
-                        fa = xn * qs - u
-                        fb = t * u
-                        rho = wp.sqrt(wp.max(fa * fa + fb * fb, 1.0e-30))
-                        ok = ok and rho < p.radius * qs
-                        hc = fa / rho
-                        if h.inv_falloff > 0.0:
-                            lim = wp.where(side == 0, -nd / npl, nd / npl)
-                            hc = lim + (hc - lim) * wp.clamp((p.radius * qs - rho) * h.inv_falloff / qs, 0.0, 1.0)
-                        cur = wp.where(side == 0, hor0, hor1)
-                        if ok and hc > cur:
-                            # the arc between the old and the new horizon, on this side's half (th of sign sgn)
-                            s_old = sgn * wp.sqrt(wp.max(1.0 - cur * cur, 0.0))
-                            s_new = sgn * wp.sqrt(wp.max(1.0 - hc * hc, 0.0))
-                            w = sgn * (arc_weight(fast_atan2(s_old, cur), cur, s_old, nv, nd)
-                                       - arc_weight(fast_atan2(s_new, hc), hc, s_new, nv, nd))
-                            if side == 0:
-                                hor0 = hc
-                            else:
-                                hor1 = hc
-                    if w != 0.0:
-                        e += (w * h.inv_slices) * sender_radiance(x, kk, flat_position, flat_normal, direct)
-        out_e[row, col] = e
-
-    return wp.Kernel(gather_slices, key=f"gather_slices_{'bitmask' if bitmask else 'horizon'}")
-
-
-GATHER_SLICES = {True: _make_gather_slices(True), False: _make_gather_slices(False)}
+@wp.kernel
+def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, bitmask: int,
+                  gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
+                  planes: wp.array2d(dtype=float), flat_position: wp.array(dtype=wp.vec3),
+                  flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
+                  pattern: wp.array2d(dtype=wp.vec3), interleave: int, steps: wp.array3d(dtype=wp.uint32),
+                  out_e: wp.array2d(dtype=wp.vec3)):
+    r, group = wp.tid()
+    row = row0 + r
+    for j in range(PIXELS_PER_THREAD):
+        col = group * PIXELS_PER_THREAD + j
+        if col < p.width:
+            e = wp.vec3(0.0)
+            if marked_steps(steps, row, col) != wp.uint32(0):
+                e = slices_gathered(p, h, bitmask, row, col, gb_position, gb_normal, planes, flat_position,
+                                    flat_normal, direct, pattern, interleave, steps)
+            out_e[row, col] = e
 
 
 @wp.kernel
@@ -339,12 +379,13 @@ def gather(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp.array,
     if visibility == "points":
         launch_rows(gather_points, shape, [params, gbuffer.position, gbuffer.sh_normal, *flat,
                                            point_table(settings, device), int(settings.interleave), sampled.steps,
-                                           out], device)
+                                           out], device, PIXELS_PER_THREAD)
     else:
-        launch_rows(GATHER_SLICES[visibility == "bitmask"], shape,
-                    [params, horizon_params(settings, frame, params), gbuffer.position, gbuffer.sh_normal,
+        launch_rows(gather_slices, shape,
+                    [params, horizon_params(settings, frame, params), int(visibility == "bitmask"),
+                     gbuffer.position, gbuffer.sh_normal,
                      gbuffer.plane, *flat, slice_table(settings, device), int(settings.interleave), sampled.steps,
-                     out], device)
+                     out], device, PIXELS_PER_THREAD)
     return out
 
 
