@@ -9,7 +9,7 @@ import warp as wp
 MODULES = ["warp_sshao.render.raster", "warp_sshao.render.raster.lanes16", "warp_sshao.render.filtering",
            "warp_sshao.render.filtering.lanes16", "warp_sshao.render.shading", "warp_sshao.study.probes",
            "warp_sshao.study.peers", "warp_sshao.render.occlusion.raytraced", "warp_sshao.render.temporal",
-           "warp_sshao.study.temporal",
+           "warp_sshao.study.temporal", "warp_sshao.render.indirect",
            *[f"warp_sshao.render.occlusion.{m}.lanes{n}" for m in ("ssao", "sshao", "ssdo") for n in (1, 16)]]
 
 

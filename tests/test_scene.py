@@ -11,7 +11,7 @@ from warp_sshao.scene.camera import Camera
 from warp_sshao.scene.files import DEFAULT_LIGHTING, Animation, Mesh, Scene, list_scenes, load_scene
 from warp_sshao.scene.lights import DistantLight, Lighting
 
-BUILTINS = ["figure1", "corner", "spheres", "bunny", "stress", "dynamic", "thin", "stairs", "terrain"]
+BUILTINS = ["figure1", "corner", "spheres", "bunny", "stress", "dynamic", "thin", "stairs", "terrain", "bleed"]
 
 
 def _toml_error(tmp_path, text, *fragments, name="s.toml"):

@@ -317,6 +317,7 @@ BUILTIN_SCENES: dict[str, tuple[str, Path | Callable[[], Scene]]] = {
     "thin": ("thin occluders (plank, panel, poles, shelf) on a floor", SCENES_DIR / "thin.toml"),
     "stairs": ("six steps against a side wall", SCENES_DIR / "stairs.toml"),
     "terrain": ("rolling heightfield terrain (a 40 x 40-quad OBJ)", SCENES_DIR / "terrain.toml"),
+    "bleed": ("bright orange floor bleeding colour into a crevice between two white blocks", SCENES_DIR / "bleed.toml"),
 }
 
 
