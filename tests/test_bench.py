@@ -6,7 +6,8 @@ import pytest
 
 from warp_sshao.cli.main import main
 
-STAGES = {"raster", "resolve", "ssao", "sshao", "ssdo", "filter", "shade", "frame_ssao", "frame_sshao"}
+STAGES = {"raster", "resolve", "ssao", "sshao", "ssdo", "filter", "shade", "frame_ssao", "frame_sshao",
+          "frame_sshao_indirect", "frame_sshao_bitmask", "frame_sshao_bitmask_indirect"}
 
 
 def run(*args):
@@ -32,12 +33,13 @@ def test_bench_json_and_readme(tmp_path, capsys):
     assert STAGES <= set(d["stages_ms"]) and all(v > 0 or k == "shade" for k, v in d["stages_ms"].items())
     ms = d["stages_ms"]
     assert d["ratios"]["sshao_over_ssao"] == pytest.approx(ms["sshao"] / ms["ssao"])
+    assert d["ratios"]["frame_indirect_over_frame_sshao"] == pytest.approx(ms["frame_sshao_indirect"] / ms["frame_sshao"])
     assert d["raster_stress_ms"] > 0 and d["stress_triangles"] > 1_000_000
     assert d["thread_speedup"] > 0 and set(d["host_speedup"]) == {"compute", "stream"}
     assert d["gt_mrays_per_s"] > 0
     assert "embree_mrays_per_s" in d  # null where embreex is missing
     table = capsys.readouterr().out
-    assert "sshao/ssao (sampling kernels)" in table and "thread speedup" in table
+    assert "sshao/ssao (sampling kernels)" in table and "thread speedup" in table and "one bounce" in table
     text = readme.read_text()
     assert text.startswith("intro\n<!-- bench:begin -->\n") and text.endswith("<!-- bench:end -->\noutro\n")
     assert "old" not in text and "frame_sshao" in text

@@ -155,10 +155,17 @@ def run(args) -> int:
     from ..render.temporal import History
     history = History()
     history.prime(0.0, cam)
-    status("whole frames: ssao, sshao, sshao with temporal accumulation")
+    status("whole frames: ssao, sshao, sshao with temporal accumulation, sshao (points and bitmask) with "
+           "and without the one bounce")
+    bitmask = settings.with_(visibility="bitmask")
     frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao,
                                        "frame_sshao_temporal": engine_frame(scene, points, cam, device, ds,
-                                                                            history)}, rep, sync)
+                                                                            history),
+                                       "frame_sshao_indirect": engine_frame(scene, points.with_(indirect="on"), cam,
+                                                                            device, ds),
+                                       "frame_sshao_bitmask": engine_frame(scene, bitmask, cam, device, ds),
+                                       "frame_sshao_bitmask_indirect": engine_frame(
+                                           scene, bitmask.with_(indirect="on"), cam, device, ds)}, rep, sync)
     ms.update({k: v * 1e3 for k, v in frames.items()})
     threads = parallel.tile_count(device)
     speedup = ceiling = None
@@ -194,6 +201,9 @@ def run(args) -> int:
                    "ssdo_over_sshao": ms["ssdo"] / ms["sshao"],
                    "sshao_sh_buffers_over_ssao": ms["sshao_sh_buffers"] / ms["ssao"],
                    "frame_temporal_over_frame_sshao": ms["frame_sshao_temporal"] / ms["frame_sshao"],
+                   "frame_indirect_over_frame_sshao": ms["frame_sshao_indirect"] / ms["frame_sshao"],
+                   "frame_bitmask_indirect_over_frame_bitmask": ms["frame_sshao_bitmask_indirect"]
+                   / ms["frame_sshao_bitmask"],
                    "sshao_bitmask_over_ssao": ms["sshao_bitmask"] / ms["ssao"],
                    "sshao_horizon_over_ssao": ms["sshao_horizon"] / ms["ssao"],
                    "gtao_over_ssao": ms["gtao"] / ms["ssao"], "vbao_over_ssao": ms["vbao"] / ms["ssao"]},

@@ -9,6 +9,8 @@ from pathlib import Path
 # SSSHO's sampling kernel and frame within this factor of SSAO's at equal samples: the cost claim
 # that bench prints and validate decides
 COST_RATIO_TARGET = 1.15
+# the frame with the one bounce (--indirect) within this factor of the frame without
+INDIRECT_RATIO_TARGET = 1.5
 
 
 def engine_frame(scene, settings, camera, device, dscene, history=None):
@@ -133,6 +135,10 @@ def _format_table(out: dict) -> str:
     if "frame_temporal_over_frame_sshao" in r:
         print(f"temporal accumulation (reprojection, tests, blend): frame sshao --temporal / frame sshao "
               f"{r['frame_temporal_over_frame_sshao']:.3f}")
+    if "frame_indirect_over_frame_sshao" in r:
+        print(f"one bounce (--indirect): frame sshao / without {r['frame_indirect_over_frame_sshao']:.3f}, "
+              f"frame sshao --visibility bitmask / without {r['frame_bitmask_indirect_over_frame_bitmask']:.3f}"
+              f" (target <= {INDIRECT_RATIO_TARGET})")
     print(f"raster stress: {out['raster_stress_ms']:.1f} ms for {out['stress_triangles']} triangles "
           f"({out['raster_stress_mtris_per_s']:.1f} M triangles/s)")
     if out["thread_speedup"] is not None:
