@@ -3,6 +3,7 @@ against its numpy twin, its consistency with the direct pass (Lo = 1 gives 1 - a
 occludes, colour bleeding where it must, the direct term unchanged, and the outputs."""
 from __future__ import annotations
 
+import struct
 from dataclasses import replace
 
 import numpy as np
@@ -173,3 +174,18 @@ def test_gather_needs_recorded_steps():
     r, frame, occ = _sampled(scene, cam, s)
     with pytest.raises(ValueError, match="record"):
         indirect.gather(r.gbuffer, frame, s, r.rgb, replace(occ, steps=None))
+
+
+def test_compare_shows_with_and_without_the_bounce(tmp_path):
+    from warp_sshao.viz.compare import panels_of
+
+    s = Settings(indirect="onscreen", method="gt")
+    names = [(n, p.method, p.indirect) for n, p in panels_of(["sshao", "ssao", "gt"], s)]
+    assert names == [("sshao", "sshao", "off"), ("sshao + bounce", "sshao", "on"), ("ssao", "ssao", "off"),
+                     ("gt + bounce, on-screen senders", "gt", "onscreen")]
+    assert [p.indirect for _, p in panels_of(["sshao", "gt"], Settings())] == ["off", "off"]
+    out = tmp_path / "c.png"
+    assert main(["render", "bleed", "--compare", "sshao,gt", "--indirect", "--onscreen-emitters", "--gt-rays", "4",
+                 "--width", "24", "--height", "18", "--out", str(out), "--quiet"]) == 0
+    width, height = struct.unpack(">II", out.read_bytes()[16:24])  # the PNG's IHDR
+    assert height >= 18 and width >= 4 * 24  # three panels and the close-up

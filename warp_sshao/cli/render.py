@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from ..errors import InputError
-from ..settings import DEFAULT_HISTORY, MAX_HISTORY
+from ..settings import DEFAULT_HISTORY, MAX_HISTORY, RAY_TRACED
 from . import options
 
 MIN_FPS, MAX_FPS = 0.01, 100.0  # GIF frame delays of 100 s .. 1/100 s
@@ -136,6 +136,9 @@ def run(args) -> int:
     if args.history is not None and not 1 <= args.history <= MAX_HISTORY:
         raise InputError(f"--history: expected 1..{MAX_HISTORY} frames, got {args.history}")
     methods = _compare_methods(args.compare) if args.compare is not None else None
+    if methods and getattr(args, "onscreen_emitters", False) and args.method is None:
+        # each panel takes its own method; on-screen senders are for the ray-traced panels listed
+        args.method = next((m for m in methods if m in RAY_TRACED), None)
     out = _output_path(args) if args.out else None  # the default's name needs the scene
     options.check_threads(args.threads)
     gif = args.orbit and not (args.out and "%" in Path(args.out).name)
