@@ -9,7 +9,8 @@ import warp as wp
 KERNEL_MODULES = ["warp_sshao.render.raster", "warp_sshao.render.filtering", "warp_sshao.render.shading",
                   "warp_sshao.study.peers",
                   "warp_sshao.render.occlusion.ssao.lanes1", "warp_sshao.render.occlusion.sshao.lanes1",
-                  "warp_sshao.render.occlusion.ssdo.lanes1", "warp_sshao.render.occlusion.raytraced"]
+                  "warp_sshao.render.occlusion.ssdo.lanes1", "warp_sshao.render.occlusion.raytraced",
+                  "warp_sshao.render.indirect"]
 
 
 def _nvrtc_available() -> bool:
@@ -41,4 +42,15 @@ def test_horizon_kernels_compile_for_cuda(variant, tmp_path):
     kernel = horizon.sampler(1, *variant)
     out = wp.compile_aot_module(kernel.module.name, arch=90, module_dir=tmp_path, use_ptx=True)
     assert kernel.module.name.endswith(".lanes1")
+    assert out and all(p.exists() and p.stat().st_size > 0 and p.suffix == ".ptx" for p in out)
+
+
+# the slice walk that records its marked steps for the bounce (``Frame.record_steps``; the point
+# kernels' recording variants differ from theirs by one store per chunk of 32 samples)
+@pytest.mark.skipif(not _nvrtc_available(), reason="this Warp build has no NVRTC to compile CUDA with")
+def test_recording_kernel_compiles_for_cuda(tmp_path):
+    from warp_sshao.render.occlusion import horizon
+    kernel = horizon.sampler(1, True, 3, 0, True, False, False, True)
+    assert kernel.module.name.endswith("_rec.lanes1")
+    out = wp.compile_aot_module(kernel.module.name, arch=90, module_dir=tmp_path, use_ptx=True)
     assert out and all(p.exists() and p.stat().st_size > 0 and p.suffix == ".ptx" for p in out)
