@@ -213,11 +213,25 @@ def test_validate_temporal_writes_the_study(tmp_path, capsys):
                "--out", str(tmp_path), "--quiet") == 0
     rows = list(csv.DictReader(open(tmp_path / "temporal_dynamic.csv")))
     runs = {r["run"] for r in rows if r["case"] == "orbit"}
-    assert runs == {"single 4", "single 16", "single 64", *(f"temporal H={h}" for h in (1, 4, 16, 64))}
+    assert runs == {"single 1x", "single 4x", "single 16x", *(f"temporal H={h}" for h in (1, 4, 16, 64))}
+    assert {float(r["budget"]) for r in rows if r["run"] == "single 4x"} == {4.0}
     assert all(len([r for r in rows if r["run"] == run and r["case"] == "orbit"]) == 4 for run in runs)
-    moved = [int(r["moved_pixels"]) for r in rows if r["case"] == "orbit" and r["run"] == "single 4"]
+    moved = [int(r["moved_pixels"]) for r in rows if r["case"] == "orbit" and r["run"] == "single 1x"]
     assert moved[0] > 0 and max(moved[1:]) > moved[0]  # the trail of the last frames joins the meshes
     assert {int(r["accumulated"]) for r in rows if r["case"] == "still"} == {1, 2, 4, 8, 16, 32, 64}
     assert (tmp_path / "temporal_dynamic.md").read_text().count("| orbit:") == 2
     assert (tmp_path / "temporal_dynamic.png").stat().st_size > 0
     assert capsys.readouterr().out.count("ghosting") == 1
+
+
+def test_study_budget_scales_what_adds_directions():
+    """The temporal study's "k x the budget": the slices of a slice walk (its samples do nothing), else the samples."""
+    from warp_sshao.study.temporal import budget_ratio, scaled
+
+    walk = Settings(method="sshao", visibility="bitmask", slices=2, steps=8, samples=4)
+    assert (scaled(walk, 4).slices, scaled(walk, 4).samples, scaled(walk, 4).steps) == (8, 4, 8)
+    assert scaled(Settings(method="gtao"), 16).slices == 16 and scaled(Settings(method="vbao", slices=8), 16).slices == 64
+    assert budget_ratio(scaled(walk, 64), walk) == 32  # capped at 64 slices, and said so
+    pts = Settings(method="sshao", visibility="points", samples=4)
+    assert (scaled(pts, 4).samples, scaled(pts, 4).slices) == (16, 1)
+    assert scaled(Settings(method="ssao", samples=4), 16).samples == 64

@@ -1,11 +1,16 @@
 """``warp-sshao validate --temporal``: temporal accumulation (``render.temporal``) against a ray-traced
 truth traced for every frame.
 
+Budget: what a frame of history adds, new directions. For the point estimators (ssao, sshao
+--visibility points) that is the samples N; for the slice walks (gtao, vbao, sshao horizon and
+bitmask) the slices, whose steps stay as set (``scaled``). "4x the budget" is 4N samples or 4x the
+slices.
+
 Orbit: `frames` frames of the camera circling the scene's target (frame k turned by 2 pi k / frames,
-meshes at time k / fps), as ``render --orbit``. Each frame gets its own truth (``gt``). Runs: N
-samples with a history of 1, 4, 16 and 64 frames, and single frames (no history, the fixed pattern)
-at N, 4N and 16N samples. Per frame and run: ao RMSE over the covered pixels, the same inside the
-recently-moved mask, and the "noise", the ao RMSE against the single frame with 16N samples (what
+meshes at time k / fps), as ``render --orbit``. Each frame gets its own truth (``gt``). Runs: the
+budget with a history of 1, 4, 16 and 64 frames, and single frames (no history, the fixed pattern)
+at 1x, 4x and 16x the budget. Per frame and run: ao RMSE over the covered pixels, the same inside the
+recently-moved mask, and the "noise", the ao RMSE against the single frame at 16x the budget (what
 accumulation can remove; the screen-space estimator's own error against the truth it cannot).
 
 Recently-moved mask (ghosting): the pixels of frame k whose surface point, carried back by the
@@ -13,7 +18,7 @@ motion vectors into each of the last ``GHOST_FRAMES`` frames, landed on a pixel 
 mesh covered there (the trail a moving object leaves), plus those an animated mesh covers now.
 
 Still: the camera and the scene held at frame 0 for ``STILL_FRAMES`` frames with the longest
-history, against single frames with N x frames samples (error versus samples per frame x frames).
+history, against single frames with the budget x frames (error versus budget per frame x frames).
 """
 from __future__ import annotations
 
@@ -27,6 +32,25 @@ HISTORIES = (1, 4, 16, 64)
 GHOST_FRAMES = 3
 STILL_FRAMES = 64
 SUMMARY_FROM = 8  # the orbit's figures are means over frames SUMMARY_FROM.. (the histories filled)
+
+
+def walks_slices(s) -> bool:
+    """Whether `s` (Settings) runs a slice walk, whose budget is its slices, not its samples."""
+    return s.method in ("gtao", "vbao") or (s.method == "sshao" and s.visibility != "points")
+
+
+def scaled(s, k: int):
+    """`s` with k times its per-frame budget: k x the slices of a slice walk (at most 64), else k x the samples."""
+    return s.with_(slices=min(s.slices * k, 64)) if walks_slices(s) else s.with_(samples=min(s.samples * k, 4096))
+
+
+def budget_ratio(s, base) -> float:
+    """The budget of `s` as a multiple of `base`'s (``scaled`` caps it)."""
+    return s.slices / base.slices if walks_slices(s) else s.samples / base.samples
+
+
+def budget_label(s) -> str:
+    return f"{s.slices} x {s.steps} slices x steps" if walks_slices(s) else f"{s.samples} samples"
 
 
 @wp.kernel
@@ -106,22 +130,23 @@ def run_study(scene, cam, samples: int, frames: int, fps: float, gt_rays: int, d
         prims.append((r.gbuffer, r.gbuffer.prim_index))
     masks = moved_masks(scene, poses, prims, device)
 
-    runs = {f"single {n}": (n, None) for n in (samples, 4 * samples, 16 * samples)}
-    runs.update({f"temporal H={h}": (samples, h) for h in sorted({*HISTORIES, history_default})})
+    runs = {f"single {k}x": (k, None) for k in (1, 4, 16)}
+    runs.update({f"temporal H={h}": (1, h) for h in sorted({*HISTORIES, history_default})})
     aos = {}
     for name, (n, h) in tqdm(runs.items(), desc=f"orbit {scene.name}", disable=not progress, leave=False):
         hist = History(h) if h else None
         if hist:
             hist.prime(-1.0 / fps, orbit_camera(cam, -step))
-        aos[name] = [render(scene, base.with_(samples=n), c, device=device, t=t, history=hist).occlusion.ao.numpy()
+        aos[name] = [render(scene, scaled(base, n), c, device=device, t=t, history=hist).occlusion.ao.numpy()
                      for t, c in poses]
-    conv = aos[f"single {16 * samples}"]
+    conv = aos["single 16x"]
     rows = []
     for name, (n, h) in runs.items():
         for k in range(frames):
             gt, cov = truth[k]
             mk = masks[k] & cov
-            rows.append({"case": "orbit", "run": name, "history": h or 0, "frame": k, "samples": n,
+            rows.append({"case": "orbit", "run": name, "history": h or 0, "frame": k,
+                         "budget": budget_ratio(scaled(base, n), base),
                          "accumulated": min(k + 1, h) if h else 1, "ao_rmse": _rmse(aos[name][k], gt, cov),
                          "moved_rmse": _rmse(aos[name][k], gt, mk), "moved_pixels": int(mk.sum()),
                          "noise_rmse": _rmse(aos[name][k], conv[k], cov)})
@@ -136,14 +161,15 @@ def run_study(scene, cam, samples: int, frames: int, fps: float, gt_rays: int, d
         ao = render(scene, base, cam, device=device, t=0.0, history=hist).occlusion.ao.numpy()
         if f in checkpoints:
             rows.append({"case": "still", "run": f"temporal H={still_h}", "history": still_h, "frame": f - 1,
-                         "samples": samples, "accumulated": f, "ao_rmse": _rmse(ao, gt, cov),
+                         "budget": 1, "accumulated": f, "ao_rmse": _rmse(ao, gt, cov),
                          "moved_rmse": float("nan"), "moved_pixels": 0, "noise_rmse": float("nan")})
     for f in checkpoints:
-        ao = render(scene, base.with_(samples=samples * f), cam, device=device, t=0.0).occlusion.ao.numpy()
-        rows.append({"case": "still", "run": "single", "history": 0, "frame": 0, "samples": samples * f,
+        more = scaled(base, f)
+        ao = render(scene, more, cam, device=device, t=0.0).occlusion.ao.numpy()
+        rows.append({"case": "still", "run": "single", "history": 0, "frame": 0, "budget": budget_ratio(more, base),
                      "accumulated": 1, "ao_rmse": _rmse(ao, gt, cov), "moved_rmse": float("nan"),
                      "moved_pixels": 0, "noise_rmse": float("nan")})
-    return rows, {"samples": samples, "history_default": history_default, "still_history": still_h}
+    return rows, {"budget": budget_label(base), "history_default": history_default, "still_history": still_h}
 
 
 def _orbit_mean(rows, run: str, key: str) -> float:
@@ -156,30 +182,30 @@ def _orbit_mean(rows, run: str, key: str) -> float:
 
 def evaluate_claims(rows, info) -> list[dict]:
     """The issue's temporal claims as measured figures."""
-    n, hd = info["samples"], info["history_default"]
-    tem, one, many = f"temporal H={hd}", f"single {n}", f"single {4 * n}"
+    n, hd = info["budget"], info["history_default"]
+    tem, one, many = f"temporal H={hd}", "single 1x", "single 4x"
     e_t, e_1, e_4 = (_orbit_mean(rows, r, "ao_rmse") for r in (tem, one, many))
     g_t, g_1 = _orbit_mean(rows, tem, "moved_rmse"), _orbit_mean(rows, one, "moved_rmse")
-    still = {r["samples"]: r["ao_rmse"] for r in rows if r["case"] == "still" and r["run"] == "single"}
+    still = {r["budget"]: r["ao_rmse"] for r in rows if r["case"] == "still" and r["run"] == "single"}
     last = [r for r in rows if r["case"] == "still" and r["run"].startswith("temporal")]
     last = max(last, key=lambda r: r["accumulated"])
-    ref = still.get(16 * n, float("nan"))
+    ref = still.get(16, float("nan"))
     span = f"frames {SUMMARY_FROM}+"
     return [
-        {"claim": f"orbit: {n} samples with --temporal (history {hd}) at most 0.8x the {n}-sample error without it",
+        {"claim": f"orbit: {n} with --temporal (history {hd}) at most 0.8x the error without it",
          "measured": f"ao RMSE {e_t:.4f} vs {e_1:.4f} ({e_t / e_1:.3f}x), {span}", "holds": bool(e_t <= 0.8 * e_1)},
-        {"claim": f"orbit: {n} samples with --temporal no worse than {4 * n} samples without it",
+        {"claim": f"orbit: {n} with --temporal no worse than 4x that budget without it",
          "measured": f"ao RMSE {e_t:.4f} vs {e_4:.4f}, {span}", "holds": bool(e_t <= e_4)},
         {"claim": "ghosting: error in the recently-moved mask at most 1.5x the single frame's",
          "measured": f"moved-mask ao RMSE {g_t:.4f} vs {g_1:.4f} ({g_t / g_1:.3f}x), {span}",
          "holds": bool(g_t <= 1.5 * g_1)},
-        {"claim": f"still: after {last['accumulated']} frames within 10% of one frame with 16x the samples",
-         "measured": f"ao RMSE {last['ao_rmse']:.4f} vs {ref:.4f} at {16 * n} samples", "holds":
+        {"claim": f"still: after {last['accumulated']} frames within 10% of one frame with 16x the budget",
+         "measured": f"ao RMSE {last['ao_rmse']:.4f} vs {ref:.4f} at 16x {n}", "holds":
          bool(last["ao_rmse"] <= 1.1 * ref)},
     ]
 
 
-COLUMNS = ["case", "run", "history", "frame", "samples", "accumulated", "ao_rmse", "moved_rmse", "moved_pixels",
+COLUMNS = ["case", "run", "history", "frame", "budget", "accumulated", "ao_rmse", "moved_rmse", "moved_pixels",
            "noise_rmse"]
 
 
@@ -210,15 +236,15 @@ def make_plot(rows: list[dict], out: Path, scene: str) -> str:
         ax[1].plot([r["frame"] for r in sel], [r["moved_rmse"] for r in sel], style, label=run)
     for run, style in (("single", "o--"), ("temporal", "^-")):
         sel = sorted((r for r in rows if r["case"] == "still" and r["run"].startswith(run)),
-                     key=lambda r: r["samples"] * r["accumulated"])
-        ax[2].plot([r["samples"] * r["accumulated"] for r in sel], [r["ao_rmse"] for r in sel], style, label=run)
+                     key=lambda r: r["budget"] * r["accumulated"])
+        ax[2].plot([r["budget"] * r["accumulated"] for r in sel], [r["ao_rmse"] for r in sel], style, label=run)
     ax[0].set_title("orbit: ao RMSE vs truth")
     ax[1].set_title("orbit: ao RMSE in the recently-moved mask")
-    ax[2].set_title("still: ao RMSE vs samples per frame x frames")
+    ax[2].set_title("still: ao RMSE vs budget per frame x frames")
     ax[2].set_xscale("log", base=2)
     for a in ax[:2]:
         a.set_xlabel("frame")
-    ax[2].set_xlabel("samples x frames")
+    ax[2].set_xlabel("budget (multiples) x frames")
     for a in ax:
         a.grid(alpha=0.3)
         a.legend(fontsize=7)
@@ -231,7 +257,7 @@ def make_plot(rows: list[dict], out: Path, scene: str) -> str:
 def make_report(scene: str, rows, claims, plot: str, info, width, height, gt_rays, frames, device) -> str:
     from .validate import _table
 
-    n = info["samples"]
+    n = info["budget"]
     runs = sorted({r["run"] for r in rows if r["case"] == "orbit"}, key=lambda s: (s.startswith("t"), len(s), s))
     summary = [{"run": run, "ao_rmse": _orbit_mean(rows, run, "ao_rmse"),
                 "moved_rmse": _orbit_mean(rows, run, "moved_rmse"), "noise_rmse": _orbit_mean(rows, run, "noise_rmse")}
@@ -239,12 +265,12 @@ def make_report(scene: str, rows, claims, plot: str, info, width, height, gt_ray
     still = [r for r in rows if r["case"] == "still"]
     return "\n".join([
         f"# Temporal accumulation: {scene}\n",
-        f"{width}x{height}, {frames}-frame orbit, truth {gt_rays} rays per pixel traced per frame, {n} samples "
-        f"per frame, device {device}. Means over frames {SUMMARY_FROM}..{frames - 1}; `noise_rmse` is against the "
-        f"single frame with {16 * n} samples (what accumulation can remove), `moved_rmse` inside the pixels that "
+        f"{width}x{height}, {frames}-frame orbit, truth {gt_rays} rays per pixel traced per frame, {n} "
+        f"per frame (the budget), device {device}. Means over frames {SUMMARY_FROM}..{frames - 1}; `noise_rmse` is "
+        f"against the single frame at 16x the budget (what accumulation can remove), `moved_rmse` inside the pixels that "
         f"animated meshes covered in the last {GHOST_FRAMES} frames.\n",
         "## Claims\n", _table(claims, ["claim", "measured", "holds"]), "\n## Orbit\n",
         _table(summary, ["run", "ao_rmse", "moved_rmse", "noise_rmse"]),
         f"\n## Still camera, still scene (history {info['still_history']})\n",
-        _table(still, ["run", "samples", "accumulated", "ao_rmse"]), f"\n![{plot}]({plot})\n",
+        _table(still, ["run", "budget", "accumulated", "ao_rmse"]), f"\n![{plot}]({plot})\n",
         "\n## All orbit rows\n", _table([r for r in rows if r["case"] == "orbit"], COLUMNS), ""])
