@@ -124,7 +124,12 @@ class Settings:
     """One bounce of indirect light (ssdo, sshao, vbao, gt, reference): "off", "on" (light leaving the
     surfaces within R, their albedo times their own direct light, gathered with the receiver's cosine)
     or "onscreen" (gt and reference only: only senders the camera sees count, the best a screen-space
-    bounce can do). R,G,B are then direct + indirect; the EXR adds direct.* and indirect.*."""
+    bounce can do). R,G,B are then direct + indirect; the EXR adds direct.* and indirect.*. Screen
+    space: the direct pass marks its occluded samples or slice steps, and they are replayed on its
+    direct image (sender radiance), blurred, times the albedo; indirect RMSE against the on-screen
+    truth 0.18-0.43x that of leaving it out (sshao bitmask, seven scenes, 320x240, R = 0.5). Cost: the
+    frame 1.15-1.42x (points) / 1.46-1.47x (bitmask) the frame without (two bench runs, figure1
+    1280x720, a loaded 2-core host)."""
 
     def __post_init__(self):
         validate(self)

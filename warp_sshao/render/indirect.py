@@ -300,7 +300,8 @@ def gather_points(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=w
         col = group * PIXELS_PER_THREAD + j
         if col < p.width:
             e = wp.vec3(0.0)
-            if marked_steps(steps, row, col) != wp.uint32(0):  # else open, or background: nothing to gather
+            # nothing to gather where no sample was occluded, nor on background (whose lanes a group may walk)
+            if marked_steps(steps, row, col) != wp.uint32(0) and gb_position[row, col][2] < 0.0:
                 e = points_gathered(p, row, col, gb_position, gb_normal, flat_position, flat_normal, direct,
                                     pattern, interleave, steps)
             out_e[row, col] = e
@@ -319,7 +320,7 @@ def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, bitmask: int,
         col = group * PIXELS_PER_THREAD + j
         if col < p.width:
             e = wp.vec3(0.0)
-            if marked_steps(steps, row, col) != wp.uint32(0):
+            if marked_steps(steps, row, col) != wp.uint32(0) and gb_position[row, col][2] < 0.0:
                 e = slices_gathered(p, h, bitmask, row, col, gb_position, gb_normal, planes, flat_position,
                                     flat_normal, direct, pattern, interleave, steps)
             out_e[row, col] = e
