@@ -42,6 +42,22 @@ def add_arguments(p) -> None:
                         "frames, the ghosting in the recently-moved mask, and a still camera's convergence; writes "
                         "temporal.csv, temporal.md and a plot")
     p.add_argument("--frames", type=int, default=24, help="--temporal: frames of the orbit, 2..3600 (default 24)")
+    p.add_argument("--views", type=int,
+                   help="a ring of N views about each scene's bounding-box centre at its camera's distance and "
+                        "elevation (view 0 is the camera), 1..360 (default: the scene's [[camera]] list or camera; "
+                        "--tune 4)")
+    p.add_argument("--workers", type=int,
+                   help="worker processes of the local Dask cluster, each with one kernel thread unless --threads "
+                        "(default: the cores; 1 runs in this process)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on the Dask cluster at this scheduler address (tcp://HOST:8786) instead; --out must "
+                        "be on a file system its workers see at the same path (docs/study.md)")
+    p.add_argument("--fresh", action="store_true",
+                   help="discard the results store and truth images under --out and start over (default: resume, "
+                        "computing only the cells the store lacks)")
+    p.add_argument("--tune", action="store_true",
+                   help="held-out tuning instead: a coordinate search of each method's free parameters on the even "
+                        "views, reported on the odd ones; writes tune.csv and tune.md (docs/study.md)")
 
 
 def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
@@ -57,32 +73,13 @@ def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
 
 
 def run(args) -> int:
-    from tqdm import tqdm
-
     from ..errors import InputError
     from ..io import check_output_folder
-    from ..runtime.parallel import tile_count
-    from ..scene.camera import load_camera
+    from ..scene.camera import load_camera, ring_views
     from ..scene.files import load_scene
     from ..settings import Settings
-    from ..study.validate import (
-        FILTERS,
-        SLICE_WALKS,
-        band_limit_row,
-        check_fetches,
-        check_readme,
-        evaluate_claims,
-        evaluate_row,
-        make_pareto_plots,
-        make_plots,
-        make_report,
-        slice_split,
-        summary_markdown,
-        trace_truth,
-        update_readme,
-        write_csv,
-        write_grid,
-    )
+    from ..study.store import Store
+    from ..study.validate import check_fetches, check_readme
 
     options.require("study", "warp-sshao validate")
     samples = _int_list(args.samples, "samples", 1, 4096)
@@ -103,76 +100,138 @@ def run(args) -> int:
         options.check_side(key, v)
     gt_rays = args.gt_rays or (1024 if args.full else 256)
     Settings(gt_rays=gt_rays)  # validates
+    views = args.views if args.views is not None else (4 if args.tune else None)
+    if views is not None and not (2 if args.tune else 1) <= views <= 360:
+        raise InputError(f"--views: expected {'2' if args.tune else '1'}..360 views"
+                         + (" (--tune trains on the even views and tests on the odd)" if args.tune else "")
+                         + f", got {views}")
+    _cluster_options(args)  # checked before any work
     out = Path(args.out)
     check_output_folder(out, "--out")
     if args.readme:
         check_readme(args.readme)
     options.check_threads(args.threads)
     camera_override = load_camera(args.camera) if args.camera else None
-    scenes = []
-    for s in args.scenes:
-        options.check_scene_memory(s, (width, height))
-        scenes.append(load_scene(s))
+    study = []
+    for spec in args.scenes:
+        options.check_scene_memory(spec, (width, height))
+        scene = load_scene(spec)
+        cams = [(camera_override or c).with_size(width, height) for c in
+                ([camera_override] if camera_override else scene.views)]
+        if views is not None:
+            lo, hi = scene.bounds()
+            cams = ring_views(cams[0], 0.5 * (lo + hi), views)
+        study.append((spec, scene, cams))
     device = options.init_warp(args.device, args.threads, quiet=args.quiet)
     made = [f for f in (out, *out.parents) if not f.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
-
     try:
-        filters = list(FILTERS)
-        distances = ["sphere", "volume"] if args.full else [Settings().distances]
-        ranges = [True, False] if args.full else [True]
-        rows, grids = [], {}
-        for scene in scenes:
-            cam = (camera_override or scene.camera).with_size(width, height)
-            truth = trace_truth(scene, cam, gt_rays, device, progress=not args.quiet)
-            grid = {"reference": truth["ref_rgb"], "gt (3 bands)": truth["gt_rgb"][3]}
-            # blur == on and lowpass == off for the methods without SH vectors: those rows would repeat
-            # (n: samples of a point method, depth fetches of a slice walk)
-            combos = [(m, n, b, f, d, r) for m in methods for n in (fetches if m in SLICE_WALKS else samples)
-                      for b in bands for f in filters for d in distances for r in ranges
-                      if m.startswith("sshao") or f in ("on", "off")]
-            for m, n, b, f, d, r in tqdm(combos, desc=f"validate {scene.name}", disable=args.quiet, leave=False):
-                method, visibility = ESTIMATORS[m]
-                walk = dict(zip(("slices", "steps"), slice_split(n))) if m in SLICE_WALKS else {}
-                settings = Settings(method=method, visibility=visibility, samples=16 if walk else n, bands=b, distances=d,
-                                    range_check=r, seed=0, **walk, **{k: v for k, v in FILTERS[f].items() if v is not None})
-                row, res = evaluate_row(scene, cam, settings, truth, device, args.repeat)
-                row.update(scene=scene.name, method=m, samples="-" if walk else n, bands=b, filter=f, distances=d,
-                           range_check=r, visibility=visibility, slices=walk.get("slices", "-"),
-                           steps=walk.get("steps", "-"), fetches=n)
-                rows.append(row)
-                if n == 16 and b == 3 and f == "on" and r and d == Settings().distances:
-                    grid[m] = res.rgb.numpy()
-            grids[scene.name] = (grid, truth)
-            for b in bands:  # the band-limiting error itself: gt shaded with b bands vs the reference
-                e = band_limit_row(truth, b)
-                e.update(scene=scene.name, method=f"gt{b}", samples=gt_rays, bands=b, filter="-",
-                         distances="-", range_check="-", visibility="-", slices="-", steps="-", fetches="-")
-                rows.append(e)
-        write_csv(out / "results.csv", rows)
-        claims = evaluate_claims(rows)
-        plots = make_plots(rows, out) + make_pareto_plots(rows, out, tile_count(device))
-        images = {name: write_grid(out / f"grid_{name}.png", grid, truth) for name, (grid, truth) in grids.items()}
-        report = make_report(rows, claims, plots, images, width, height, gt_rays, str(device))
-        (out / "report.md").write_text(report)
-        if args.readme:
-            update_readme(Path(args.readme), summary_markdown(rows, claims, width, height, gt_rays, out))
-        print(f"wrote {out / 'results.csv'} ({len(rows)} rows), {out / 'report.md'}, {len(plots)} plots, "
-              f"{len(images)} image grids")
-        for c in claims:
-            print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
+        store = Store(out, fresh=args.fresh)
+        try:
+            job = dict(methods=methods, samples=samples, fetches=fetches, bands=bands, width=width, height=height,
+                       gt_rays=gt_rays, device=str(device), threads=args.threads or 1)
+            if args.tune:
+                return _run_tune(args, study, store, job)
+            return _run_study(args, study, store, job)
+        finally:
+            store.close()
     except BaseException:
         for folder in made:  # created for this run: removed again while still empty
             with contextlib.suppress(OSError):
                 folder.rmdir()
         raise
+
+
+def _cluster_options(args) -> tuple[str | None, int]:
+    from ..errors import InputError
+    from ..study.cluster import default_workers
+
+    if args.scheduler is not None and args.workers is not None:
+        raise InputError("--workers: the cluster at --scheduler has its own workers; give one of the two")
+    if args.scheduler is not None and not args.scheduler.strip():
+        raise InputError("--scheduler: expected a Dask scheduler address such as tcp://HOST:8786, got ''")
+    workers = default_workers() if args.workers is None else args.workers
+    if not 1 <= workers <= 1024:
+        raise InputError(f"--workers: expected 1..1024 worker processes, got {workers}")
+    return args.scheduler, workers
+
+
+def _echo(args):
+    return (lambda *a: None) if args.quiet else print
+
+
+def _run_study(args, study, store, job) -> int:
+    import numpy as np
+
+    from ..io import atomic_output
+    from ..runtime.parallel import tile_count
+    from ..settings import Settings
+    from ..study.cluster import client_for, run_cells
+    from ..study.store import load_truth
+    from ..study.validate import (
+        FILTERS,
+        evaluate_claims,
+        make_pareto_plots,
+        make_plots,
+        make_report,
+        plan_cells,
+        summary_markdown,
+        update_readme,
+        view_means,
+        write_csv,
+        write_grid,
+    )
+
+    out = store.folder
+    distances = ["sphere", "volume"] if args.full else [Settings().distances]
+    ranges = [True, False] if args.full else [True]
+    cells, grid_keys = plan_cells(study, job["methods"], job["samples"], job["fetches"], job["bands"], list(FILTERS),
+                                  distances, ranges, job["gt_rays"], args.repeat, job["device"], job["threads"], store)
+    stored = len(cells) - len(set(c.key for c in cells) - store.keys())
+    if stored and not args.quiet:
+        print(f"resuming: {stored} of {len(cells)} rows are in {store.path} (--fresh starts over)")
+    with client_for(*_cluster_options(args), echo=_echo(args)) as client:
+        run_cells(cells, store, client, progress=not args.quiet)
+    rows = store.rows([c.key for c in cells])
+    write_csv(out / "results.csv", rows)
+    summary = view_means(rows)
+    claims = evaluate_claims(summary)
+    plots = make_plots(summary, out) + make_pareto_plots(summary, out, tile_count(job["device"]))
+    images = {}
+    for name, (tkey, keys) in grid_keys.items():
+        truth = load_truth(store.truth_path(tkey))
+        grid = {"reference": truth["ref_rgb"], "gt (3 bands)": truth["gt_rgb"][3]}
+        for m, key in keys.items():
+            if store.image_path(key).is_file():
+                grid[m] = np.load(store.image_path(key))["rgb"]
+        images[name] = write_grid(out / f"grid_{name}.png", grid, truth)
+    width, height, gt_rays = job["width"], job["height"], job["gt_rays"]
+    report = make_report(rows, claims, plots, images, width, height, gt_rays, job["device"], summary=summary)
+    with atomic_output(out / "report.md") as tmp:
+        Path(tmp).write_text(report)
+    if args.readme:
+        update_readme(Path(args.readme), summary_markdown(summary, claims, width, height, gt_rays, out))
+    print(f"wrote {out / 'results.csv'} ({len(rows)} rows), {out / 'report.md'}, {len(plots)} plots, "
+          f"{len(images)} image grids")
+    for c in claims:
+        print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
     failed = [c for c in claims if not c["holds"]]
     if failed and args.strict:
         print(f"warp-sshao: {len(failed)} of {len(claims)} claims do not hold (--strict)", file=sys.stderr)
         return 3
+    return 0
+
+
+def _run_tune(args, study, store, job) -> int:
+    from ..study.cluster import client_for
+    from ..study.tune import tune
+
+    with client_for(*_cluster_options(args), echo=_echo(args)) as client:
+        result = tune(study, job, store, client, progress=not args.quiet, echo=_echo(args))
+    print(f"wrote {store.folder / 'tune.csv'} ({len(result)} methods), {store.folder / 'tune.md'}")
     return 0
 
 

@@ -252,3 +252,25 @@ def orbit_camera(camera: Camera, angle: float) -> Camera:
     v_rot = v * c + np.cross(up, v) * s + up * np.dot(up, v) * (1 - c)  # Rodrigues
     return Camera(eye=tuple(target + v_rot), target=camera.target, up=camera.up, fov_y_deg=camera.fov_y_deg,
                   width=camera.width, height=camera.height, near=camera.near, far=camera.far)
+
+
+def ring_views(camera: Camera, centre, n: int) -> list[Camera]:
+    """`n` views of a ring about the vertical axis (the camera's up) through `centre`: view k is
+    `camera` turned by 360 k / n degrees, eye and target together, so every view keeps the camera's
+    distance and elevation from `centre` (view 0 is `camera` itself)."""
+    up = np.asarray(camera.up, float)
+    up /= np.linalg.norm(up)
+    c = np.asarray(centre, float)
+    views = []
+    for k in range(n):
+        a = 2.0 * math.pi * k / n
+        cos, sin = math.cos(a), math.sin(a)
+
+        def turn(p):
+            v = np.asarray(p, float) - c
+            return tuple(c + v * cos + np.cross(up, v) * sin + up * np.dot(up, v) * (1 - cos))  # Rodrigues
+
+        views.append(camera if k == 0 else Camera(eye=turn(camera.eye), target=turn(camera.target), up=camera.up,
+                                                   fov_y_deg=camera.fov_y_deg, width=camera.width,
+                                                   height=camera.height, near=camera.near, far=camera.far))
+    return views

@@ -15,7 +15,8 @@ TOML scene files (strict: an unknown key anywhere, a wrong type or a missing ref
     [camera]                          # docs/conventions.md camera keys: eye, target, up, fov_y_deg, width,
     eye = [0, 1, 3]                   #   height, near, far. up defaults to [0, 1, 0], width x height
     target = [0, 0.5, 0]              #   to 320 x 240. No [camera]: framed from the scene bounds.
-    fov_y_deg = 45
+    fov_y_deg = 45                    #   Several views: [[camera]] tables instead (the first is the
+                                      #   scene's camera; `validate` measures every one)
     [render]                          # scalars passed through as Scene.settings (validated by
     samples = 16                      #   settings.settings_from_dict): any field of settings.Settings,
     distances = "sphere"              #   e.g. method, samples, bands, radius, seed, distances
@@ -207,12 +208,19 @@ class Scene:
     settings: dict = field(default_factory=dict)
     source: str = ""
     description: str = ""
+    cameras: list = field(default_factory=list)  # every [[camera]] (the first is `camera`); empty: just `camera`
+    files: list = field(default_factory=list)  # the files it was read from (scene file, meshes, environment)
     # bounds per time: every frame's default radius needs them (~0.6 ms each on figure1)
     _bounds: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def n_triangles(self) -> int:
         return int(sum(m.n_triangles for m in self.meshes))
+
+    @property
+    def views(self) -> list[Camera]:
+        """The scene's cameras: its [[camera]] list, else its one camera."""
+        return list(self.cameras) or [self.camera]
 
     @property
     def is_animated(self) -> bool:
@@ -366,6 +374,7 @@ def load_scene(spec, width: int | None = None, height: int | None = None, up: st
         scene.source = spec_s
     if width is not None or height is not None:
         scene.camera = scene.camera.with_size(width, height)
+        scene.cameras = [c.with_size(width, height) for c in scene.cameras]
     return scene
 
 
@@ -475,7 +484,7 @@ def _mesh_scene(p: Path, up: str = "y", ground: bool = True) -> Scene:
         cam = replace(cam, far=max(cam.far, 1.1 * reach))
         settings = {"radius": 0.1 * max(diag, 1e-6)}
         description += " on a ground plane"
-    return Scene(p.stem, meshes, DEFAULT_LIGHTING, cam, settings, str(p), description)
+    return Scene(p.stem, meshes, DEFAULT_LIGHTING, cam, settings, str(p), description, files=[p])
 
 
 # --------------------------------------------------------------------------------------------
@@ -501,6 +510,7 @@ class _Reader:
     def __init__(self, path: Path):
         self.path = path
         self.src = f"scene file '{path}'"
+        self.files = [path]  # every file read, for the study's cache keys
 
     def err(self, key: str, msg: str) -> InputError:
         return InputError(f"{self.src}: '{key}' {msg}")
@@ -582,6 +592,7 @@ class _Reader:
             require_file(p, f"'{p}', which")
         except InputError as e:
             raise self.err(key, f"refers to {e}") from None
+        self.files.append(p)
         return p
 
 
@@ -638,24 +649,36 @@ def _load_toml(path: Path) -> Scene:
     lighting = _read_lighting(r, doc)
 
     if "camera" in doc:
-        cam_d = dict(r.table(doc["camera"], "camera"))
-        r.keys(cam_d, CAMERA_KEYS, "camera.")
-        cam_d.setdefault("up", [0.0, 1.0, 0.0])
-        cam_d.setdefault("width", DEFAULT_WIDTH)
-        cam_d.setdefault("height", DEFAULT_HEIGHT)
-        try:
-            camera = camera_from_dict(cam_d, f"{r.src} [camera]")
-        except InputError as e:  # Camera's own validation names only "camera"
-            msg = str(e)
-            if r.src not in msg:
-                msg = f"{r.src} [camera]: {msg.removeprefix('camera: ')}"
-            raise InputError(msg) from None
-        scene = Scene(name, meshes, lighting, camera, settings, str(path), description)
+        tables = doc["camera"]
+        if isinstance(tables, list):  # [[camera]]: several views
+            if not tables:
+                raise r.err("camera", "must list at least one camera ([[camera]])")
+            cameras = [_read_camera(r, t, f"camera[{i}]") for i, t in enumerate(tables)]
+        else:
+            cameras = [_read_camera(r, tables, "camera")]
+        scene = Scene(name, meshes, lighting, cameras[0], settings, str(path), description,
+                      cameras=cameras if isinstance(tables, list) else [])
     else:
         scene = Scene(name, meshes, lighting, None, settings, str(path), description)  # type: ignore[arg-type]
         lo, hi = scene.bounds()
         scene.camera = _frame(lo, hi, f"{r.src} (no [camera])")
+    scene.files = list(r.files)
     return scene
+
+
+def _read_camera(r: _Reader, table, key: str) -> Camera:
+    cam_d = dict(r.table(table, key))
+    r.keys(cam_d, CAMERA_KEYS, f"{key}.")
+    cam_d.setdefault("up", [0.0, 1.0, 0.0])
+    cam_d.setdefault("width", DEFAULT_WIDTH)
+    cam_d.setdefault("height", DEFAULT_HEIGHT)
+    try:
+        return camera_from_dict(cam_d, f"{r.src} [{key}]")
+    except InputError as e:  # Camera's own validation names only "camera"
+        msg = str(e)
+        if r.src not in msg:
+            msg = f"{r.src} [{key}]: {msg.removeprefix('camera: ')}"
+        raise InputError(msg) from None
 
 
 def _read_mesh(r: _Reader, m: dict, i: int) -> Mesh:

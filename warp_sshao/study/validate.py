@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import math
+from dataclasses import asdict
 from pathlib import Path
 
 FILTERS = {
@@ -48,7 +49,7 @@ def check_fetches(values: list[int]) -> None:
                              f"2048 (2 sides x slices x steps), got {f}")
 
 
-def trace_truth(scene, cam, gt_rays: int, device, progress: bool) -> dict:
+def trace_truth(scene, cam, gt_rays: int, device, progress: bool, dscene=None) -> dict:
     """One gt (4 bands) and one reference trace for this scene and camera, reused by every row."""
     import numpy as np
 
@@ -56,7 +57,7 @@ def trace_truth(scene, cam, gt_rays: int, device, progress: bool) -> dict:
     from ..render.raster import upload_scene
     from ..settings import Settings
 
-    ds = upload_scene(*scene.flatten(), device=device)
+    ds = dscene if dscene is not None else upload_scene(*scene.flatten(), device=device)
     s = Settings(method="gt", bands=4, gt_rays=gt_rays)
     gt = render(scene, s, cam, device=device, dscene=ds, progress=progress)
     ref = render(scene, s.with_(method="reference"), cam, device=device, dscene=ds, progress=progress)
@@ -74,13 +75,16 @@ def trace_truth(scene, cam, gt_rays: int, device, progress: bool) -> dict:
 
 def evaluate_row(scene, cam, settings, truth, device, repeat: int):
     """Errors of one render with its SH buffers against the truth, and the stage times of the frame
-    bench times (``study.bench.frame_stage_medians``: the same images, without the SH buffers)."""
+    bench times (``study.bench.frame_stage_medians``: the same images, without the SH buffers; not
+    timed, NaN, for `repeat` 0)."""
     from ..render.pipeline import render
     from .bench import frame_stage_medians
     from .metrics import compare
 
     res = render(scene, settings, cam, device=device, dscene=truth["dscene"])
-    times = frame_stage_medians(scene, settings, cam, device, truth["dscene"], repeat)
+    nan = float("nan")
+    times = (frame_stage_medians(scene, settings, cam, device, truth["dscene"], repeat) if repeat else
+             dict(sample=nan, filter=nan, shade=nan, frame=nan))
     occ = res.occlusion
     sht = occ.shT.numpy() if occ.shT is not None else None
     m = compare(occ.ao.numpy(), truth["ao"], res.rgb.numpy(), truth["gt_rgb"][settings.bands], truth["mask"],
@@ -101,7 +105,107 @@ def band_limit_row(truth, bands: int) -> dict:
             "sample_ms": float("nan"), "filter_ms": float("nan"), "shade_ms": float("nan"), "frame_ms": float("nan")}
 
 
-COLUMNS = ["scene", "method", "samples", "bands", "filter", "distances", "range_check", "visibility", "slices",
+def study_job(spec: str, scene, cam, device: str, threads: int) -> dict:
+    """What every task of one scene and camera needs to find them on a worker."""
+    from .store import code_version, scene_hash
+
+    return dict(spec=spec, scene_hash=scene_hash(scene), camera=cam.to_json_dict(), device=device, threads=threads,
+                code=code_version())
+
+
+def truth_cell(base: dict, gt_rays: int, store) -> tuple[str, dict]:
+    """The key and task job of the truth of the scene and camera of `base` (``study_job``)."""
+    from ..scene.camera import camera_from_dict
+    from .store import truth_key
+
+    key = truth_key(base["scene_hash"], camera_from_dict(base["camera"], "camera"), gt_rays, base["device"])
+    return key, dict(base, gt_rays=gt_rays, path=str(store.truth_path(key)))
+
+
+def render_cell(base: dict, tkey: str, tjob: dict, settings, meta: dict, repeat: int, store, image: bool = False):
+    """The cell of one render with `settings` against the truth `tkey`; `meta` names it in its row."""
+    from .cluster import Cell
+    from .store import cell_key
+
+    key = cell_key(tkey, meta["method"], settings, repeat)
+    job = dict(base, settings=asdict(settings), meta=meta, repeat=repeat,
+               image=str(store.image_path(key)) if image else None)
+    return Cell(key, tkey, tjob, job)
+
+
+def plan_cells(views: list[tuple[str, object, list]], methods, samples, fetches, bands, filters, distances, ranges,
+               gt_rays: int, repeat: int, device: str, threads: int, store) -> tuple[list, dict]:
+    """The study's cells in row order: for each scene (`views`: (spec, scene, cameras)) and camera, every
+    (method, budget, bands, filter, distances, range check) render and the ``gt<L>`` rows; and per
+    scene the keys of its image grid (the first camera's truth, and per method its cell at 16 samples
+    or fetches, 3 bands, filters on)."""
+    from ..settings import Settings
+    from .cluster import Cell
+    from .store import cell_key
+
+    default_d = Settings().distances
+    cells, grids = [], {}
+    for spec, scene, cameras in views:
+        for v, cam in enumerate(cameras):
+            base = study_job(spec, scene, cam, device, threads)
+            tkey, tjob = truth_cell(base, gt_rays, store)
+            if v == 0:
+                grids[scene.name] = (tkey, {})
+            # blur == on and lowpass == off for the methods without SH vectors: those rows would repeat
+            # (n: samples of a point method, depth fetches of a slice walk)
+            combos = [(m, n, b, f, d, r) for m in methods for n in (fetches if m in SLICE_WALKS else samples)
+                      for b in bands for f in filters for d in distances for r in ranges
+                      if m.startswith("sshao") or f in ("on", "off")]
+            for m, n, b, f, d, r in combos:
+                method, visibility = ESTIMATORS[m]
+                walk = dict(zip(("slices", "steps"), slice_split(n))) if m in SLICE_WALKS else {}
+                settings = Settings(method=method, visibility=visibility, samples=16 if walk else n, bands=b, distances=d,
+                                    range_check=r, seed=0, **walk, **{k: x for k, x in FILTERS[f].items() if x is not None})
+                meta = dict(scene=scene.name, view=v, method=m, samples="-" if walk else n, bands=b, filter=f,
+                            distances=d, range_check=r, visibility=visibility, slices=walk.get("slices", "-"),
+                            steps=walk.get("steps", "-"), fetches=n)
+                grid = v == 0 and n == 16 and b == 3 and f == "on" and r and d == default_d
+                cell = render_cell(base, tkey, tjob, settings, meta, repeat, store, image=grid)
+                cells.append(cell)
+                if grid:
+                    grids[scene.name][1][m] = cell.key
+            for b in bands:  # the band-limiting error itself: gt shaded with b bands vs the reference
+                meta = dict(scene=scene.name, view=v, method=f"gt{b}", samples=gt_rays, bands=b, filter="-",
+                            distances="-", range_check="-", visibility="-", slices="-", steps="-", fetches="-")
+                key = cell_key(tkey, f"gt{b}", None, 0)
+                cells.append(Cell(key, tkey, tjob, dict(base, settings=None, bands=b, meta=meta)))
+    return cells, grids
+
+
+METRICS = ("ao_rmse", "ao_psnr", "sht_rel_l2", "rgb_rmse", "rgb_psnr", "ssim", "flip", "ref_rgb_rmse", "sample_ms",
+           "filter_ms", "shade_ms", "frame_ms")
+
+
+def view_means(rows: list[dict]) -> list[dict]:
+    """One row per (scene, method, budget, bands, filter, ...) with each error and time the mean over
+    its views (PSNRs as the PSNR of the mean squared error), view "mean"; the rows themselves where
+    every scene has one view. The claims, plots and summaries read these."""
+    import numpy as np
+
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault(tuple((k, r[k]) for k in COLUMNS if k not in METRICS and k != "view"), []).append(r)
+    if all(len(g) == 1 for g in groups.values()):
+        return rows
+    out = []
+    for ident, group in groups.items():
+        m = dict(ident, view="mean")
+        for k in METRICS:
+            v = np.array([g[k] for g in group], float)
+            if k.endswith("_psnr"):  # the mean of the squared errors, as the PSNR of all views' pixels
+                m[k] = float(-10.0 * np.log10(np.mean(10.0 ** (-v / 10.0)))) if np.all(np.isfinite(v)) else float(np.mean(v))
+            else:
+                m[k] = float(np.mean(v))
+        out.append(m)
+    return out
+
+
+COLUMNS = ["scene", "view", "method", "samples", "bands", "filter", "distances", "range_check", "visibility", "slices",
            "steps", "fetches", "ao_rmse", "ao_psnr",
            "sht_rel_l2", "rgb_rmse", "rgb_psnr", "ssim", "flip", "ref_rgb_rmse", "sample_ms", "filter_ms",
            "shade_ms", "frame_ms"]
@@ -359,12 +463,17 @@ def summary_rows(rows: list[dict]) -> list[dict]:
              and (r["fetches"] == 16 if r["method"] in SLICE_WALKS else r["samples"] in (4, 16)))]
 
 
-def make_report(rows, claims, plots, images, width, height, gt_rays, device) -> str:
-    parts = [f"# Validation report\n\n{width}x{height}, truth: {gt_rays} stratified rays per pixel, device {device}. "
+def make_report(rows, claims, plots, images, width, height, gt_rays, device, summary=None) -> str:
+    """report.md: the claims, the summary and plots (from `summary`, default the rows: ``view_means``),
+    the image grids and every row."""
+    views = len({(r["scene"], r["view"]) for r in rows}) if rows and "view" in rows[0] else 0
+    parts = [f"# Validation report\n\n{width}x{height}, truth: {gt_rays} stratified rays per pixel, device {device}, "
+             f"{views} scene views. "
              "Shaded errors compare with the truth shaded with the same bands; `ref_rgb_rmse` with the reference "
-             "(not band-limited); rows `gtL` give the band-limiting error alone.\n",
+             "(not band-limited); rows `gtL` give the band-limiting error alone. Claims, summary and plots: "
+             "the mean over each scene's views.\n",
              "## Claims\n", _table(claims, ["claim", "measured", "holds"]), "\n## Summary (3 bands)\n",
-             _table(summary_rows(rows), COLUMNS), "\n## Plots\n"]
+             _table(summary_rows(rows if summary is None else summary), COLUMNS), "\n## Plots\n"]
     parts += [f"![{p}]({p})\n" for p in plots]
     parts.append("\n## Images (16 samples or depth fetches, 3 bands, filters on; bottom row: error against the "
                  "truth)\n")
