@@ -105,7 +105,7 @@ def run(args) -> int:
         raise InputError(f"--views: expected {'2' if args.tune else '1'}..360 views"
                          + (" (--tune trains on the even views and tests on the odd)" if args.tune else "")
                          + f", got {views}")
-    _cluster_options(args)  # checked before any work
+    scheduler, workers = _cluster_options(args)
     out = Path(args.out)
     check_output_folder(out, "--out")
     if args.readme:
@@ -123,26 +123,27 @@ def run(args) -> int:
             cams = ring_views(cams[0], 0.5 * (lo + hi), views)
         study.append((spec, scene, cams))
     device = options.init_warp(args.device, args.threads, quiet=args.quiet)
-    made = [f for f in (out, *out.parents) if not f.exists()]
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
-    try:
-        store = Store(out, fresh=args.fresh)
+    from ..study.cluster import client_for
+
+    with client_for(scheduler, workers, echo=_echo(args)) as client:  # an unreachable scheduler: nothing written
+        made = [f for f in (out, *out.parents) if not f.exists()]
         try:
-            job = dict(methods=methods, samples=samples, fetches=fetches, bands=bands, width=width, height=height,
-                       gt_rays=gt_rays, device=str(device), threads=args.threads or 1)
-            if args.tune:
-                return _run_tune(args, study, store, job)
-            return _run_study(args, study, store, job)
-        finally:
-            store.close()
-    except BaseException:
-        for folder in made:  # created for this run: removed again while still empty
-            with contextlib.suppress(OSError):
-                folder.rmdir()
-        raise
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise InputError(f"--out '{out}': cannot create the folder ({e.strerror})") from None
+        try:
+            store = Store(out, fresh=args.fresh)
+            try:
+                job = dict(methods=methods, samples=samples, fetches=fetches, bands=bands, width=width, height=height,
+                           gt_rays=gt_rays, device=str(device), threads=args.threads or 1, client=client)
+                return (_run_tune if args.tune else _run_study)(args, study, store, job)
+            finally:
+                store.close()
+        except BaseException:
+            for folder in made:  # created for this run: removed again while still empty
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
+            raise
 
 
 def _cluster_options(args) -> tuple[str | None, int]:
@@ -169,7 +170,7 @@ def _run_study(args, study, store, job) -> int:
     from ..io import atomic_output
     from ..runtime.parallel import tile_count
     from ..settings import Settings
-    from ..study.cluster import client_for, run_cells
+    from ..study.cluster import run_cells
     from ..study.store import load_truth
     from ..study.validate import (
         FILTERS,
@@ -193,8 +194,7 @@ def _run_study(args, study, store, job) -> int:
     stored = len(cells) - len(set(c.key for c in cells) - store.keys())
     if stored and not args.quiet:
         print(f"resuming: {stored} of {len(cells)} rows are in {store.path} (--fresh starts over)")
-    with client_for(*_cluster_options(args), echo=_echo(args)) as client:
-        run_cells(cells, store, client, progress=not args.quiet)
+    run_cells(cells, store, job["client"], progress=not args.quiet)
     rows = store.rows([c.key for c in cells])
     write_csv(out / "results.csv", rows)
     summary = view_means(rows)
@@ -210,6 +210,8 @@ def _run_study(args, study, store, job) -> int:
         images[name] = write_grid(out / f"grid_{name}.png", grid, truth)
     width, height, gt_rays = job["width"], job["height"], job["gt_rays"]
     report = make_report(rows, claims, plots, images, width, height, gt_rays, job["device"], summary=summary)
+    if (out / "tune.md").is_file():  # a --tune run's table in the same folder
+        report += "\n" + (out / "tune.md").read_text()
     with atomic_output(out / "report.md") as tmp:
         Path(tmp).write_text(report)
     if args.readme:
@@ -226,11 +228,9 @@ def _run_study(args, study, store, job) -> int:
 
 
 def _run_tune(args, study, store, job) -> int:
-    from ..study.cluster import client_for
     from ..study.tune import tune
 
-    with client_for(*_cluster_options(args), echo=_echo(args)) as client:
-        result = tune(study, job, store, client, progress=not args.quiet, echo=_echo(args))
+    result = tune(study, job, store, progress=not args.quiet, echo=_echo(args))
     print(f"wrote {store.folder / 'tune.csv'} ({len(result)} methods), {store.folder / 'tune.md'}")
     return 0
 
