@@ -76,7 +76,7 @@ def run(args) -> int:
     from ..errors import InputError
     from ..io import check_output_folder
     from ..scene.camera import load_camera, ring_views
-    from ..scene.files import load_scene
+    from ..scene.files import BUILTIN_SCENES, load_scene
     from ..settings import Settings
     from ..study.store import Store
     from ..study.validate import check_fetches, check_readme
@@ -121,6 +121,8 @@ def run(args) -> int:
         if views is not None:
             lo, hi = scene.bounds()
             cams = ring_views(cams[0], 0.5 * (lo + hi), views)
+        if spec not in BUILTIN_SCENES:  # the workers' current folder is not this one
+            spec = str(Path(spec).expanduser().resolve())
         study.append((spec, scene, cams))
     device = options.init_warp(args.device, args.threads, quiet=args.quiet)
     from ..study.cluster import client_for

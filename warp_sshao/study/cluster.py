@@ -78,8 +78,14 @@ def _scene(job: dict):
 
 @functools.lru_cache(maxsize=4)
 def _truth(path: str) -> dict:
+    from pathlib import Path
+
+    from ..errors import InputError
     from .store import load_truth
 
+    if not Path(path).is_file():
+        raise InputError(f"--out: the truth image '{path}' is not visible on this worker (with --scheduler, "
+                         f"--out must be on a file system every worker sees at the same path)")
     return load_truth(path)
 
 

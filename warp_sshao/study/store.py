@@ -68,7 +68,7 @@ class Store:
     """The rows of finished cells, one committed transaction each (``put``)."""
 
     def __init__(self, folder: Path, fresh: bool = False):
-        self.folder = Path(folder)
+        self.folder = Path(folder).resolve()  # workers run elsewhere: every path they get is absolute
         self.path = self.folder / STORE_NAME
         if fresh:
             for p in (self.path, self.path.with_name(STORE_NAME + "-wal"), self.path.with_name(STORE_NAME + "-shm")):
