@@ -247,7 +247,8 @@ def test_validate_times_the_bench_frame_and_strict_exits_3(tmp_path, monkeypatch
 
     monkeypatch.setattr(pipeline, "render", spy)
     args = ["validate", "corner", "--width", "16", "--height", "12", "--samples", "4", "--bands", "2",
-            "--methods", "ssao,sshao", "--gt-rays", "16", "--repeat", "2", "--quiet", "--out", str(tmp_path / "v")]
+            "--methods", "ssao,sshao", "--gt-rays", "16", "--repeat", "2", "--quiet", "--workers", "1",
+            "--out", str(tmp_path / "v")]  # one worker: the tasks run in this process, where the spy is
     assert main(args) == 0
     out = capsys.readouterr().out
     rows = list(csv.DictReader(open(tmp_path / "v" / "results.csv")))
@@ -259,7 +260,8 @@ def test_validate_times_the_bench_frame_and_strict_exits_3(tmp_path, monkeypatch
     failing = [{"claim": "a claim", "measured": "x", "holds": False}]
     monkeypatch.setattr(study_validate, "evaluate_claims", lambda rows: failing)
     small = ["validate", "corner", "--width", "16", "--height", "12", "--samples", "4", "--bands", "1",
-             "--methods", "ssao", "--gt-rays", "16", "--repeat", "1", "--quiet", "--out", str(tmp_path / "w")]
+             "--methods", "ssao", "--gt-rays", "16", "--repeat", "1", "--quiet", "--workers", "1", "--out",
+             str(tmp_path / "w")]
     assert main(small) == 0  # reported, not failed, without --strict
     capsys.readouterr()
     assert main([*small, "--strict"]) == 3

@@ -57,7 +57,7 @@ def test_validate_rejects_unknown_methods_and_budgets(tmp_path):
 def test_validate_runs_the_slice_walks(tmp_path):
     r = subprocess.run([sys.executable, "-m", "warp_sshao", "validate", "corner", "--out", "val", "--width", "24",
                         "--height", "16", "--gt-rays", "8", "--methods", "ssao,sshao_bitmask,gtao", "--samples", "16",
-                        "--fetches", "8,16", "--bands", "3", "--repeat", "1", "--quiet"],
+                        "--fetches", "8,16", "--bands", "3", "--repeat", "1", "--quiet", "--workers", "1"],
                        cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     rows = list(csv.DictReader(open(tmp_path / "val" / "results.csv")))

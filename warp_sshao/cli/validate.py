@@ -12,7 +12,9 @@ from . import options
 def add_arguments(p) -> None:
     p.add_argument("scenes", nargs="*", default=["figure1", "corner"],
                    help="built-in scene names, scene .toml files or mesh files (default: figure1 corner)")
-    p.add_argument("--out", default="out/val", help="output folder, created with its parents (default out/val)")
+    p.add_argument("--out", default="out/val",
+                   help="output folder, created with its parents, with the results store that a rerun resumes from "
+                        "(default out/val)")
     p.add_argument("--full", action="store_true",
                    help="the complete sweep: 320x240, 1024 truth rays, "
                         "both sample distances, range check on/off")
@@ -33,7 +35,9 @@ def add_arguments(p) -> None:
                    help=f"replace the section between {README_BEGIN} and {README_END} in this file with the summary")
     p.add_argument("--camera", metavar="FILE.json", help="camera JSON used for every scene")
     p.add_argument("--device", default=None, help="Warp device (default: CUDA where present, else CPU)")
-    p.add_argument("--threads", type=int, default=None, help=options.THREADS_HELP)
+    p.add_argument("--threads", type=int, default=None,
+                   help="kernel threads of each worker (--workers, --scheduler), 1..1024 (default 1; --temporal, "
+                        "which runs in this process: all cores)")
     p.add_argument("--strict", action="store_true", help="exit with status 3 when a claim does not hold")
     p.add_argument("--quiet", action="store_true", help="no progress bars or compilation note")
     p.add_argument("--temporal", action="store_true",
@@ -84,6 +88,9 @@ def run(args) -> int:
     options.require("study", "warp-sshao validate")
     samples = _int_list(args.samples, "samples", 1, 4096)
     if args.temporal:
+        given = [f"--{k}" for k in ("tune", "views", "workers", "scheduler", "fresh") if getattr(args, k) not in (None, False)]
+        if given:
+            raise InputError(f"{given[0]}: does not apply to --temporal (one process, no results store)")
         return _run_temporal(args, samples[0])
     bands = _int_list(args.bands, "bands", 1, 4)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -170,7 +177,6 @@ def _run_study(args, study, store, job) -> int:
     import numpy as np
 
     from ..io import atomic_output
-    from ..runtime.parallel import tile_count
     from ..settings import Settings
     from ..study.cluster import run_cells
     from ..study.store import load_truth
@@ -201,7 +207,8 @@ def _run_study(args, study, store, job) -> int:
     write_csv(out / "results.csv", rows)
     summary = view_means(rows)
     claims = evaluate_claims(summary)
-    plots = make_plots(summary, out) + make_pareto_plots(summary, out, tile_count(job["device"]))
+    threads = 1 if job["device"].startswith("cuda") else job["threads"]  # each worker's kernel threads
+    plots = make_plots(summary, out) + make_pareto_plots(summary, out, threads)
     images = {}
     for name, (tkey, keys) in grid_keys.items():
         truth = load_truth(store.truth_path(tkey))
