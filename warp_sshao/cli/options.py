@@ -42,7 +42,8 @@ def one_line(text) -> str:
 
 
 # the optional extras of pyproject.toml: extra -> the modules it installs
-EXTRAS = {"inspect": ("pyvista",), "usd": ("pxr",), "study": ("matplotlib", "skimage", "flip_evaluator")}
+EXTRAS = {"inspect": ("pyvista",), "usd": ("pxr",),
+          "study": ("matplotlib", "skimage", "flip_evaluator", "dask", "distributed")}
 
 
 def require(extra: str, what: str) -> None:
