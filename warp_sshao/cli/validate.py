@@ -215,7 +215,8 @@ def _run_study(args, study, store, job) -> int:
         grid = {"reference": truth["ref_rgb"], "gt (3 bands)": truth["gt_rgb"][3]}
         for m, key in keys.items():
             if store.image_path(key).is_file():
-                grid[m] = np.load(store.image_path(key))["rgb"]
+                with np.load(store.image_path(key)) as z:
+                    grid[m] = z["rgb"]
         images[name] = write_grid(out / f"grid_{name}.png", grid, truth)
     width, height, gt_rays = job["width"], job["height"], job["gt_rays"]
     report = make_report(rows, claims, plots, images, width, height, gt_rays, job["device"], summary=summary)

@@ -132,7 +132,7 @@ def tune(study, job: dict, store, progress: bool, echo=print) -> list[dict]:
         table.append(dict(method=m, defaults=_show(defaults(m)), tuned=_show(best[m]),
                           train_default=d_train[OBJECTIVE], train_tuned=t_train[OBJECTIVE],
                           test_default=d_test[OBJECTIVE], test_tuned=t_test[OBJECTIVE],
-                          gap=t_test[OBJECTIVE] - t_train[OBJECTIVE],
+                          gap=t_test[OBJECTIVE] - t_train[OBJECTIVE], gap_default=d_test[OBJECTIVE] - d_train[OBJECTIVE],
                           test_ao_psnr_default=d_test["ao_psnr"], test_ao_psnr_tuned=t_test["ao_psnr"],
                           held_out_no_worse=bool(t_test[OBJECTIVE] <= d_test[OBJECTIVE])))
         echo(f"  {m}: tuned {table[-1]['tuned']}; held-out {OBJECTIVE} {d_test[OBJECTIVE]:.5f} (defaults) -> "
@@ -142,7 +142,7 @@ def tune(study, job: dict, store, progress: bool, echo=print) -> list[dict]:
 
 
 COLUMNS = ["method", "defaults", "tuned", "train_default", "train_tuned", "test_default", "test_tuned", "gap",
-           "test_ao_psnr_default", "test_ao_psnr_tuned", "held_out_no_worse"]
+           "gap_default", "test_ao_psnr_default", "test_ao_psnr_tuned", "held_out_no_worse"]
 
 
 def write_table(out: Path, table: list[dict], views: dict, job: dict) -> None:
@@ -162,7 +162,8 @@ def write_table(out: Path, table: list[dict], views: dict, job: dict) -> None:
         f"{job['height']}, truth {job['gt_rays']} rays per pixel, {BUDGET} samples or depth fetches, {BANDS} bands) on "
         f"{len(views['train'])} training views (the even views of {', '.join(scenes)}), reported on "
         f"{len(views['test'])} held-out views (the odd ones). Errors: mean shaded RMSE against the truth; gap: "
-        "held-out minus training error of the tuned values; AO PSNR of the held-out views.\n",
+        "held-out minus training error of the tuned values (`gap_default`: of the defaults; the views differ, so "
+        "overfitting shows as a gap larger than the defaults'); AO PSNR of the held-out views.\n",
         _table(table, COLUMNS), ""])
     with atomic_output(out / "tune.md") as tmp:
         Path(tmp).write_text(text)
