@@ -76,8 +76,10 @@ class Store:
             for sub in (TRUTH_DIR, IMAGE_DIR):
                 for f in (self.folder / sub).glob("*.npz"):
                     f.unlink()
-        (self.folder / TRUTH_DIR).mkdir(exist_ok=True)
-        (self.folder / IMAGE_DIR).mkdir(exist_ok=True)
+        for sub in (TRUTH_DIR, IMAGE_DIR):
+            (self.folder / sub).mkdir(exist_ok=True)
+            for f in (self.folder / sub).glob(".*.npz.tmp"):  # left by a killed run (io.atomic_output's names)
+                f.unlink(missing_ok=True)
         self.db = sqlite3.connect(self.path, timeout=30.0)
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")  # a committed row survives a power cut too
