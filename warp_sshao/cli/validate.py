@@ -206,7 +206,10 @@ def _run_study(args, study, store, job) -> int:
     stored = len(cells) - len(set(c.key for c in cells) - store.keys())
     if stored and not args.quiet:
         print(f"resuming: {stored} of {len(cells)} rows are in {store.path} (--fresh starts over)")
-    run_cells(cells, store, job["client"], progress=not args.quiet)
+    t = run_cells(cells, store, job["client"], progress=not args.quiet)
+    if not args.quiet and t["cells"]:
+        print(f"computed {t['truths']} truths and {t['cells']} cells in {t['truth_s'] + t['cell_s']:.1f} s "
+              f"(last truth done after {t['truth_s']:.1f} s)")
     rows = store.rows([c.key for c in cells])
     write_csv(out / "results.csv", rows)
     summary = view_means(rows)

@@ -161,9 +161,13 @@ def client_for(scheduler: str | None, workers: int, echo=print):
             yield client
 
 
-def run_cells(cells: list[Cell], store, client, progress: bool, desc: str = "validate") -> int:
-    """Compute the cells whose keys `store` lacks, committing each row as it finishes; the number
-    computed. Truths already on disk are read, not traced again."""
+def run_cells(cells: list[Cell], store, client, progress: bool, desc: str = "validate") -> dict:
+    """Compute the cells whose keys `store` lacks, committing each row as it finishes. Truths already
+    on disk are read, not traced again. Returns the counts ("truths", "cells") and wall seconds
+    ("truth_s", "cell_s"; with a cluster, where the two overlap, "truth_s" is when the last truth
+    finished)."""
+    import time
+
     from tqdm import tqdm
 
     done = store.keys()
@@ -175,27 +179,37 @@ def run_cells(cells: list[Cell], store, client, progress: bool, desc: str = "val
     truths = {}
     for c in todo:
         truths.setdefault(c.truth, c.truth_job)
+    t0 = time.perf_counter()
+    times = {"truths": len(truths), "cells": len(todo), "truth_s": 0.0}
     with tqdm(total=len(truths) + len(todo), desc=desc, disable=not progress, leave=False) as bar:
         if client is None:
             paths = {}
             for k, job in truths.items():
                 paths[k] = truth_task(job)
                 bar.update()
+            times["truth_s"] = time.perf_counter() - t0
             for c in todo:
                 store.put(c.key, cell_task(c.job, paths[c.truth]))
                 bar.update()
-            return len(todo)
+            times["cell_s"] = time.perf_counter() - t0 - times["truth_s"]
+            return times
         from dask.distributed import as_completed
 
         tf = {k: client.submit(truth_task, job, key=f"truth-{k}", pure=False) for k, job in truths.items()}
         cf = {client.submit(cell_task, c.job, tf[c.truth], key=f"cell-{c.key}", pure=False): c.key for c in todo}
         futures = as_completed([*tf.values(), *cf], with_results=True)
+        left = len(tf)
         try:
             for fut, result in futures:
                 if fut in cf:
                     store.put(cf[fut], result)
+                else:
+                    left -= 1
+                    if not left:
+                        times["truth_s"] = time.perf_counter() - t0
                 bar.update()
         except BaseException:
             client.cancel([*tf.values(), *cf])
             raise
-    return len(todo)
+    times["cell_s"] = time.perf_counter() - t0 - times["truth_s"]
+    return times
