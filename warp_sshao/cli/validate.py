@@ -82,6 +82,7 @@ def run(args) -> int:
     from ..scene.camera import load_camera, ring_views
     from ..scene.files import BUILTIN_SCENES, load_scene
     from ..settings import Settings
+    from ..study.cluster import client_for
     from ..study.store import Store
     from ..study.validate import check_fetches, check_readme
 
@@ -132,8 +133,6 @@ def run(args) -> int:
             spec = str(Path(spec).expanduser().resolve())
         study.append((spec, scene, cams))
     device = options.init_warp(args.device, args.threads, quiet=args.quiet)
-    from ..study.cluster import client_for
-
     with client_for(scheduler, workers, echo=_echo(args)) as client:  # an unreachable scheduler: nothing written
         made = [f for f in (out, *out.parents) if not f.exists()]
         try:
