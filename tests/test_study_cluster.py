@@ -37,6 +37,12 @@ def accuracy(folder):
     return [tuple(v for k, v in r.items() if not k.endswith("_ms")) for r in rows(folder)]
 
 
+def stored(folder):
+    """The store's rows by key, accuracy columns at full precision (repr: NaN equals NaN)."""
+    with sqlite3.connect(folder / "store.sqlite") as db:
+        return {k: {c: repr(json.loads(r)[c]) for c in ACCURACY} for k, r in db.execute("SELECT key, row FROM cells")}
+
+
 @pytest.fixture(scope="module")
 def one_worker(tmp_path_factory):
     cwd = tmp_path_factory.mktemp("one")
@@ -50,6 +56,7 @@ def test_two_workers_give_the_rows_of_one(one_worker, tmp_path):
     assert r.returncode == 0, r.stderr
     a, b = accuracy(tmp_path / "A"), accuracy(one_worker)
     assert len(b) == ROWS and a == b
+    assert stored(tmp_path / "A") == stored(one_worker)  # bit for bit, not only as printed
     assert {x["view"] for x in rows(one_worker)} == {"0"}
 
 
@@ -87,7 +94,7 @@ def test_a_cluster_started_here_runs_a_tiny_study(one_worker, tmp_path):
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
         r = validate(*TINY, "--scheduler", cluster.scheduler_address, "--out", "D", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert accuracy(tmp_path / "D") == accuracy(one_worker)
+    assert accuracy(tmp_path / "D") == accuracy(one_worker) and stored(tmp_path / "D") == stored(one_worker)
 
 
 def test_resume_reads_the_store_and_fresh_recomputes(one_worker, tmp_path):

@@ -6,6 +6,10 @@ and reused by every row. Each row is one (scene, method, samples, bands, filter)
 image is compared with the truth shaded with the same bands (the screen-space error), and the truth
 itself with the reference (the band-limiting error). Writes results.csv, report.md, plots and image
 grids, and optionally the README's results section.
+
+Each render and each truth is a task (``plan_cells`` lists them, ``study.cluster`` runs them on Dask,
+``study.store`` keeps their rows); a scene may have several views (rows carry ``view``), and the
+claims, plots and summaries read the mean over them (``view_means``).
 """
 from __future__ import annotations
 
