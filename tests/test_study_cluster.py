@@ -169,6 +169,7 @@ def test_tune_writes_the_train_test_table(tmp_path):
     assert float(row["train_tuned"]) <= float(row["train_default"])
     assert np.isclose(float(row["gap"]), float(row["test_tuned"]) - float(row["train_tuned"]), atol=1e-5)
     assert "## Held-out tuning" in (tmp_path / "T" / "tune.md").read_text()
+    assert (tmp_path / "T" / "report.md").read_text().count("## Held-out tuning") == 1
 
 
 @pytest.mark.parametrize("args, frag", [(["--workers", "0"], "--workers"), (["--views", "0"], "--views"),

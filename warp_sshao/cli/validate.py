@@ -61,7 +61,7 @@ def add_arguments(p) -> None:
                         "computing only the cells the store lacks)")
     p.add_argument("--tune", action="store_true",
                    help="held-out tuning instead: a coordinate search of each method's free parameters on the even "
-                        "views, reported on the odd ones; writes tune.csv and tune.md (docs/study.md)")
+                        "views, reported on the odd ones; writes tune.csv, tune.md and report.md's section (docs/study.md)")
 
 
 def _int_list(text: str, name: str, lo: int, hi: int) -> list[int]:
@@ -247,7 +247,8 @@ def _run_tune(args, study, store, job) -> int:
     from ..study.tune import tune
 
     result = tune(study, job, store, progress=not args.quiet, echo=_echo(args))
-    print(f"wrote {store.folder / 'tune.csv'} ({len(result)} methods), {store.folder / 'tune.md'}")
+    print(f"wrote {store.folder / 'tune.csv'} ({len(result)} methods), {store.folder / 'tune.md'}, "
+          f"{store.folder / 'report.md'}")
     return 0
 
 

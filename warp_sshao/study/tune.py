@@ -17,6 +17,7 @@ from pathlib import Path
 BUDGET = 16  # samples of a point method, depth fetches of a slice walk
 BANDS = 3
 OBJECTIVE = "rgb_rmse"
+TUNE_HEADING = "## Held-out tuning"
 
 
 def search_space(method: str) -> list[tuple[str, tuple]]:
@@ -157,7 +158,7 @@ def write_table(out: Path, table: list[dict], views: dict, job: dict) -> None:
                 w.writerow({k: (f"{r[k]:.6g}" if isinstance(r[k], float) else r[k]) for k in COLUMNS})
     scenes = sorted({v[0] for v in views["train"]})
     text = "\n".join([
-        "## Held-out tuning\n",
+        f"{TUNE_HEADING}\n",
         f"Coordinate search of each method's free parameters (`warp-sshao validate --tune`, {job['width']}x"
         f"{job['height']}, truth {job['gt_rays']} rays per pixel, {BUDGET} samples or depth fetches, {BANDS} bands) on "
         f"{len(views['train'])} training views (the even views of {', '.join(scenes)}), reported on "
@@ -167,3 +168,8 @@ def write_table(out: Path, table: list[dict], views: dict, job: dict) -> None:
         _table(table, COLUMNS), ""])
     with atomic_output(out / "tune.md") as tmp:
         Path(tmp).write_text(text)
+    # report.md's section: replaced where a study's report is there, else the report's only section
+    report = out / "report.md"
+    head = report.read_text().split(f"\n{TUNE_HEADING}\n")[0].rstrip("\n") if report.is_file() else "# Validation report"
+    with atomic_output(report) as tmp:
+        Path(tmp).write_text(f"{head}\n\n{text}")
