@@ -162,12 +162,16 @@ def sphere_scene():
 # 1 - cos(t) (r/d)^2 under a floating sphere, measured (docs/horizon.md), with margins. The horizon
 # takes the sphere for a column down to the floor (over-occludes, -0.049); the bitmask with a depth
 # thickness of the sphere's diameter covers a little more than the sphere (-0.030); the points see
-# it as what it is up to the samples behind it from the camera's view (+0.021).
+# it as what it is up to the samples behind it from the camera's view (+0.021). With a thin fallback
+# thickness the exit layer gives the sphere its own thickness along each ray (-0.006, at most 0.072);
+# without it the same bitmask sees a shell and leaves the floor too open (+0.028).
 SPHERE_CASES = [("gtao", "points", dict(slices=8, steps=32), (-0.08, -0.02), 0.8),
                 ("sshao", "horizon", dict(slices=8, steps=32), (-0.08, -0.02), 0.8),
                 ("vbao", "points", dict(slices=8, steps=32, thickness=0.4), (-0.05, -0.01), 0.45),
                 ("sshao", "bitmask", dict(slices=8, steps=32, thickness=0.4), (-0.05, -0.01), 0.45),
-                ("sshao", "points", dict(samples=256), (0.005, 0.04), 0.25)]
+                ("sshao", "points", dict(samples=256), (0.005, 0.04), 0.25),
+                ("sshao", "bitmask", dict(slices=8, steps=32, thickness=0.02), (-0.02, 0.01), 0.12),
+                ("sshao", "bitmask", dict(slices=8, steps=32, thickness=0.02, exit_layer=False), (0.015, 0.05), 0.25)]
 
 
 @pytest.mark.parametrize("method,visibility,kw,mean_range,max_tol", SPHERE_CASES)

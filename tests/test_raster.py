@@ -6,6 +6,7 @@ from raycast import compare_with_raycast
 
 from warp_sshao.render.raster import (
     EMPTY_KEY,
+    _no_planes,
     camera_vertices,
     raster_params,
     rasterize,
@@ -73,7 +74,8 @@ def coverage_counts(v, f, cam):
     counts = np.zeros((cam.height, cam.width), np.int32)
     for t in range(len(f)):
         key = wp.full((cam.height, cam.width), value=wp.int64(EMPTY_KEY), dtype=wp.int64, device="cpu")
-        wp.launch(rasterize_triangles, dim=1, inputs=[params, verts, ds.faces, t, 1, key], device="cpu")
+        wp.launch(rasterize_triangles, dim=1, inputs=[params, verts, ds.faces, t, 1, key, _no_planes("cpu")],
+                  device="cpu")
         counts += key.numpy() != EMPTY_KEY
     return counts
 
@@ -186,3 +188,54 @@ def test_resolve_lanes_equal_resolve_pixels(monkeypatch):
     assert lanes.keys() == one.keys()
     for k in one:
         assert np.array_equal(lanes[k], one[k]), k
+
+
+def _exit_depths(v, f, cam):
+    """The exit layer as depths (0 where none) and the G-buffer's depth, for a bare triangle list."""
+    from warp_sshao.render.raster import exit_layer
+
+    ds = upload_scene(v, f, np.zeros((len(f), 3, 3), np.float32) + [0, 1, 0], np.full((len(f), 3), 0.5, np.float32),
+                      device="cpu")
+    g = resolve_gbuffer(rasterize(ds, cam), ds)
+    inv = exit_layer(g).numpy().reshape(cam.height, cam.width)
+    return np.where(inv > 0, 1.0 / np.where(inv > 0, inv, 1.0), 0.0), g.numpy()["depth"]
+
+
+def test_exit_layer_is_where_the_ray_leaves_a_closed_mesh():
+    """Against trimesh's ray caster: on a sphere and a box (closed, wound outward) each covered pixel's
+    exit is the pixel ray's second hit; on an open plane and from inside the box there is none."""
+    import trimesh
+
+    from warp_sshao.scene.meshio import box, plane, uv_sphere
+
+    s = uv_sphere((0.0, 0.0, 0.0), 0.5, 24, 48)
+    b = box((1.1, 0.0, -0.4), (0.5, 0.8, 0.3))
+    fl = plane((0.0, -0.6, 0.0), 4.0)
+    parts = [(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int32)) for m in (s, b, fl)]
+    v = np.concatenate([p[0] for p in parts])
+    offs = np.cumsum([0] + [len(p[0]) for p in parts])
+    f = np.concatenate([p[1] + o for p, o in zip(parts, offs)])
+    cam = Camera(eye=(0.4, 0.9, 2.5), target=(0.4, -0.1, 0.0), width=48, height=36, near=0.05)
+    exit_d, depth = _exit_depths(v, f, cam)
+    mesh = trimesh.Trimesh(v.astype(np.float64), f, process=False)
+    rot = cam.view_rotation()
+    dirs = cam.pixel_rays().reshape(-1, 3) @ rot
+    loc, ray, tri = mesh.ray.intersects_location(np.repeat(np.asarray(cam.eye, float)[None], len(dirs), 0), dirs,
+                                                 multiple_hits=True)
+    d = (loc - np.asarray(cam.eye)) @ (-rot[2])
+    want = np.zeros(len(dirs))
+    closed = tri < len(s.faces) + len(b.faces)
+    for k in range(len(dirs)):
+        hits = np.sort(d[(ray == k) & closed])
+        first_all = np.sort(d[ray == k])
+        if len(hits) >= 2 and hits[0] == first_all[0]:  # a closed mesh is the visible surface
+            want[k] = hits[1]
+    want = want.reshape(depth.shape)
+    has = want > 0
+    assert has.sum() > 200 and (depth > 0).sum() - has.sum() > 200  # sphere and box pixels, and floor pixels
+    assert np.array_equal(exit_d > 0, has)
+    assert np.abs(exit_d[has] - want[has]).max() < 1e-5 * want[has].max()
+
+    inside = Camera(eye=(1.1, 0.0, -0.4), target=(1.1, 0.0, -2.0), width=16, height=12, near=0.01)
+    exit_in, depth_in = _exit_depths(v, f, inside)
+    assert (depth_in > 0).all() and not (exit_in > 0).any()  # the box's inside faces away: unknown

@@ -114,6 +114,13 @@ class Settings:
     21.50 / 25.75 / 27.07, thin 29.84 / 27.43 / 21.87; held out figure1 22.18 / 24.94 / 21.03, bunny
     26.98 / 30.85 / 33.08): occluders thinner than it darken what lies behind them, thicker ones leave
     it too open. Cost: 0."""
+    exit_layer: bool = True
+    """Bitmask occluders (vbao, sshao --visibility bitmask) as thick as they are: where a sample lands
+    on a closed surface seen from outside, its sectors run from the visible point to where the
+    sample's pixel ray leaves that surface (the exit layer: a second raster pass of the faces turned
+    away from the camera, ``raster.exit_layer``); elsewhere (open surfaces, planes) ``thickness``.
+    Needs meshes wound counter-clockwise seen from outside. Cost: one more raster pass of the scene
+    and one more fetch per step."""
     falloff: float = 0.0
     """Horizon falloff (gtao, sshao --visibility horizon) as a fraction of R, 0..1: samples farther than
     (1 - falloff) R raise the horizon less, to nothing at R (XeGTAO's falloff, its default 0.615);
@@ -179,7 +186,7 @@ def validate(s: Settings) -> None:
         object.__setattr__(s, "radius", r)
     if s.distances not in DISTANCES:
         raise InputError(f"setting 'distances': expected one of {', '.join(DISTANCES)}, got {s.distances!r}")
-    for name in ("range_check", "interleave", "deinterleave"):
+    for name in ("range_check", "interleave", "deinterleave", "exit_layer"):
         if not isinstance(getattr(s, name), bool):
             raise InputError(f"setting '{name}': expected true or false, got {getattr(s, name)!r}")
     try:

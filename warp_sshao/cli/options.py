@@ -113,6 +113,9 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
                    help="count occluders more than R in front of the pixel too (default: range check on)")
     p.add_argument("--no-interleave", dest="interleave", action="store_false", default=None,
                    help="every pixel uses the same direction set (default: 4x4 interleaved pattern)")
+    p.add_argument("--no-exit-layer", dest="exit_layer", action="store_false", default=None,
+                   help="bitmask occluders get the fixed --thickness everywhere (default: closed surfaces "
+                        "as thick as the exit layer says)")
     p.add_argument("--no-deinterleave", dest="deinterleave", action="store_false", default=None,
                    help="skip the geometry-aware 4x4 blur (default: on)")
     p.add_argument("--lowpass", dest="lowpass_sigma_deg", type=float,

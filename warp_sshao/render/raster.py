@@ -32,6 +32,9 @@ wp.set_module_options({"enable_backward": False})  # forward-only kernels: half 
 EMPTY_KEY = np.int64(np.iinfo(np.int64).max)
 _EMPTY_KEY = wp.constant(wp.int64(EMPTY_KEY))
 _TRI_MASK = wp.constant(wp.int64(0xFFFFFFFF))
+# The exit layer keeps back faces at least this far behind the visible surface, as a ratio of
+# inverse depths: the visible triangle itself and its coplanar neighbours never count.
+EXIT_GAP = wp.constant(1.0 - 1.0e-4)
 
 
 @wp.struct
@@ -122,6 +125,8 @@ class GBuffer:
                         as an affine function of the screen position, (1/depth at the pixel centre,
                         d/dcol, d/drow); 0 if empty. The occlusion test reads it at sub-pixel
                         positions; a flat float table so that SIMD sample loops can gather from it.
+    exit       float32  (height * width,) inverse depth where the pixel ray leaves the closed surface
+                        it sees (``exit_layer``), 0 if unknown; made on first use
     face_albedo vec3    (F,) the scene's per-triangle albedo, which prim_index points into
     vertices, faces     the frame's camera-space vertices and the scene's faces
 
@@ -148,6 +153,7 @@ class GBuffer:
     prev_position: wp.array | None = field(default=None, repr=False, compare=False)
     prev_normal: wp.array | None = field(default=None, repr=False, compare=False)
     _derived: tuple | None = field(default=None, init=False, repr=False, compare=False)
+    _exit: wp.array | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -172,6 +178,13 @@ class GBuffer:
     @property
     def coverage(self) -> wp.array:
         return self._derive()[3]
+
+    @property
+    def exit(self) -> wp.array:
+        """``exit_layer``'s (H * W,) inverse exit depths, made on first use (the bitmask reads them)."""
+        if self._exit is None:
+            self._exit = exit_layer(self)
+        return self._exit
 
     def _derive(self) -> tuple[wp.array, wp.array, wp.array, wp.array]:
         if self._derived is None:
@@ -250,8 +263,10 @@ def edge_inside(w: wp.float64, dx: wp.float64, dy: wp.float64) -> bool:
 
 @wp.func(inline=True)
 def raster_triangle(p: RasterParams, a: wp.vec3, b: wp.vec3, c: wp.vec3, tri: int,
-                    out_key: wp.array2d(dtype=wp.int64)):
-    """Rasterize one camera-space triangle that lies in front of the near plane."""
+                    out_key: wp.array2d(dtype=wp.int64), behind: wp.array2d(dtype=float)):
+    """Rasterize one camera-space triangle that lies in front of the near plane. `behind` (the exit
+    layer's pass; (1, 3) in the visibility pass): the G-buffer's depth planes, and only pixels where
+    the triangle lies behind the visible surface take it."""
     za = wp.float64(-a[2])
     zb = wp.float64(-b[2])
     zc = wp.float64(-c[2])
@@ -319,6 +334,10 @@ def raster_triangle(p: RasterParams, a: wp.vec3, b: wp.vec3, c: wp.vec3, tri: in
             depth = wp.float64(1.0) / inv_z
             if depth > far or depth < near * wp.float64(0.999):
                 continue
+            if behind.shape[0] > 1:
+                inv_front = behind[j * p.width + i, 0]
+                if inv_front <= 0.0 or float(inv_z) >= inv_front * EXIT_GAP:
+                    continue
             key = (wp.int64(float_bits(float(depth))) << wp.int64(32)) | tri_bits
             wp.atomic_min(out_key, j, i, key)
 
@@ -335,7 +354,7 @@ def transform_vertices(first: int, view: wp.mat44, vertices: wp.array(dtype=wp.v
 
 @wp.kernel
 def rasterize_triangles(p: RasterParams, cam_vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i),
-                        first: int, stride: int, out_key: wp.array2d(dtype=wp.int64)):
+                        first: int, stride: int, out_key: wp.array2d(dtype=wp.int64), behind: wp.array2d(dtype=float)):
     # triangles first, first + stride, ...: worker k of T takes every T-th triangle, so a mesh of a
     # few huge triangles (a floor) is shared between workers instead of landing on one
     tri = first + wp.tid() * stride
@@ -343,6 +362,8 @@ def rasterize_triangles(p: RasterParams, cam_vertices: wp.array(dtype=wp.vec3), 
     a = cam_vertices[f[0]]
     b = cam_vertices[f[1]]
     c = cam_vertices[f[2]]
+    if behind.shape[0] > 1 and wp.dot(wp.cross(b - a, c - a), a) <= 0.0:
+        return  # the exit layer takes only triangles whose winding faces away from the camera
     # signed distance in front of the near plane (z = -near); > 0 is visible
     da = -a[2] - p.near
     db = -b[2] - p.near
@@ -352,7 +373,7 @@ def rasterize_triangles(p: RasterParams, cam_vertices: wp.array(dtype=wp.vec3), 
     if -a[2] > p.far and -b[2] > p.far and -c[2] > p.far:
         return
     if da > 0.0 and db > 0.0 and dc > 0.0:
-        raster_triangle(p, a, b, c, tri, out_key)
+        raster_triangle(p, a, b, c, tri, out_key, behind)
         return
     # Near-plane clipping (Sutherland-Hodgman against one plane): rotate so the lone vertex is first.
     n_in = int(da > 0.0) + int(db > 0.0) + int(dc > 0.0)
@@ -379,13 +400,13 @@ def rasterize_triangles(p: RasterParams, cam_vertices: wp.array(dtype=wp.vec3), 
         d2 = db
     if lone_inside:
         # v0 inside, v1 and v2 outside -> one triangle
-        raster_triangle(p, v0, clip_edge(v0, v1, d0, d1), clip_edge(v0, v2, d0, d2), tri, out_key)
+        raster_triangle(p, v0, clip_edge(v0, v1, d0, d1), clip_edge(v0, v2, d0, d2), tri, out_key, behind)
     else:
         # v0 outside, v1 and v2 inside -> quad (v1, v2, q2, q1) as two triangles
         q1 = clip_edge(v1, v0, d1, d0)
         q2 = clip_edge(v2, v0, d2, d0)
-        raster_triangle(p, v1, v2, q2, tri, out_key)
-        raster_triangle(p, v1, q2, q1, tri, out_key)
+        raster_triangle(p, v1, v2, q2, tri, out_key, behind)
+        raster_triangle(p, v1, q2, q1, tri, out_key, behind)
 
 
 @wp.func(inline=True)
@@ -394,6 +415,23 @@ def visible_key(keys: wp.array3d(dtype=wp.int64), row: int, col: int) -> wp.int6
     for t in range(1, keys.shape[0]):
         k = wp.min(k, keys[t, row, col])
     return k
+
+
+@wp.kernel
+def resolve_exits(row0: int, keys: wp.array3d(dtype=wp.int64), gb_prim: wp.array2d(dtype=wp.int32),
+                  cam_vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i), out_exit: wp.array(dtype=float)):
+    r, col = wp.tid()
+    row = row0 + r
+    k = visible_key(keys, row, col)
+    tri = gb_prim[row, col]
+    inv = float(0.0)
+    if k != _EMPTY_KEY and tri >= 0:
+        f = faces[tri]
+        a = cam_vertices[f[0]]
+        # a closed surface seen from outside: the visible triangle's winding faces the camera
+        if wp.dot(wp.cross(cam_vertices[f[1]] - a, cam_vertices[f[2]] - a), a) < 0.0:
+            inv = 1.0 / bits_float(wp.int32(k >> wp.int64(32)))
+    out_exit[row * keys.shape[2] + col] = inv
 
 
 @wp.kernel
@@ -698,24 +736,55 @@ def camera_vertices(scene: DeviceScene, params: RasterParams) -> wp.array:
     return out
 
 
-def rasterize(scene: DeviceScene, camera: Camera) -> VisBuffer:
-    """Rasterize all triangles of `scene` for `camera` into a visibility buffer."""
-    device = scene.vertices.device
-    ensure_loaded(__name__, device)
+@functools.lru_cache(maxsize=None)
+def _no_planes_on(device_name: str) -> wp.array:
+    return wp.zeros((1, 3), dtype=float, device=device_name)
+
+
+def _no_planes(device) -> wp.array:
+    """The visibility pass's `behind` argument: a (1, 3) table, no depth test against a G-buffer."""
+    return _no_planes_on(str(wp.get_device(device)))
+
+
+def _raster_keys(verts: wp.array, faces: wp.array, camera: Camera, behind: wp.array) -> wp.array:
+    """(tiles, H, W) int64 keys of `faces` rasterized with `behind` (``rasterize_triangles``)."""
+    device = verts.device
     params = raster_params(camera)
-    shape = (camera.height, camera.width)
-    n = scene.n_triangles
+    n = faces.shape[0]
     tiles = 1 if n < 4096 else tile_count(device)
-    keys = buffers.empty((tiles, *shape), wp.int64, device)
-    verts = camera_vertices(scene, params)
+    keys = buffers.empty((tiles, camera.height, camera.width), wp.int64, device)
 
     def work(k: int, _b: int, _e: int) -> None:
         keys[k].fill_(wp.int64(EMPTY_KEY))  # each worker clears its own buffer, in parallel
         if n:
             wp.launch(rasterize_triangles, dim=(n - k + tiles - 1) // tiles,
-                      inputs=[params, verts, scene.faces, k, tiles, keys[k]], device=device)
+                      inputs=[params, verts, faces, k, tiles, keys[k], behind], device=device)
 
     run_tiles(work, tiles, device)
+    return keys
+
+
+def exit_layer(g: GBuffer) -> wp.array:
+    """(H * W,) float32, row-major pixels: the inverse depth of where the pixel ray leaves the closed
+    surface it sees, the nearest triangle behind the visible one (by more than ``EXIT_GAP``) whose
+    winding faces away from the camera; 0 where there is none or the visible triangle itself faces
+    away (an open surface or one seen from inside). The occluder's thickness along the ray, which
+    the visibility bitmask otherwise guesses (docs/horizon.md, "Exit layer"). Needs meshes whose
+    winding is counter-clockwise seen from outside, as their normals say."""
+    device = g.device
+    ensure_loaded(__name__, device)
+    keys = _raster_keys(g.vertices, g.faces, g.camera, g.plane)
+    out = buffers.empty(g.shape[0] * g.shape[1], float, device)
+    launch_rows(resolve_exits, g.shape, [keys, g.prim_index, g.vertices, g.faces, out], device)
+    return out
+
+
+def rasterize(scene: DeviceScene, camera: Camera) -> VisBuffer:
+    """Rasterize all triangles of `scene` for `camera` into a visibility buffer."""
+    device = scene.vertices.device
+    ensure_loaded(__name__, device)
+    verts = camera_vertices(scene, raster_params(camera))
+    keys = _raster_keys(verts, scene.faces, camera, _no_planes(device))
     return VisBuffer(keys, camera, verts)
 
 

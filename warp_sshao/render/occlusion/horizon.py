@@ -101,6 +101,7 @@ class HorizonParams:
     steps: int
     t_cap: float  # the widest ray angle a walk goes to (tan), the screen's diagonal
     thickness: float  # world units (bitmask)
+    use_exit: int  # 1: the bitmask takes the exit layer's thickness where it has one
     inv_falloff: float  # 1 / (falloff R), the falloff's slope (kernels built with the falloff)
     inv_slices: float
 
@@ -110,6 +111,7 @@ def horizon_params(settings: Settings, frame: Frame, p: OcclusionParams) -> Hori
     h.slices, h.steps = settings.slices, settings.steps
     h.t_cap = math.tan(min(2.0 * math.atan(math.hypot(p.tan_x, p.tan_y)), math.radians(89.0)))
     h.thickness = thickness_world(settings, p.radius)
+    h.use_exit = int(settings.exit_layer)
     h.inv_falloff = 1.0 / (settings.falloff * p.radius) if settings.falloff > 0.0 else 0.0
     h.inv_slices = 1.0 / settings.slices
     return h
@@ -258,7 +260,7 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
 
     def sample_slices(row0: int, p: OcclusionParams, h: HorizonParams, gb_position: wp.array3d(dtype=float),
                       gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
-                      pattern: wp.array2d(dtype=Pattern), light: wp.array(dtype=LightMatrix),
+                      exits: wp.array(dtype=float), pattern: wp.array2d(dtype=Pattern), light: wp.array(dtype=LightMatrix),
                       light_open: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
                       out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16),
                       out_lit: wp.array2d(dtype=wp.vec4)):
@@ -383,7 +385,14 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                             # by the thickness, lambda q in [u, ub]; only its part inside the ball of
                             # radius R about x occludes (the hard cut): lambda (1 + t^2) in xn -+ sqrt(disc).
                             # Taken times (1 + t^2) (the angles are scale-free): no division
+                            # back end: where the sample's pixel ray leaves its closed surface
+                            # (the exit layer, at inverse depth ie: lambda q = (1/ie + bias) ig), else
+                            # the thickness behind the front
                             ub = u + h.thickness * ig
+                            if h.use_exit != 0:
+                                ie = exits[kk]
+                                if ie > 0.0:
+                                    ub = wp.max(u + ig / ie - 1.0, ub)
                             w2 = 1.0 + t * t
                             disc = st[17, j] * w2 - t * t * xn * xn
                             sq = wp.sqrt(wp.max(disc, 0.0))
@@ -605,7 +614,8 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     light_open = frame.fused_light if fused else np.zeros((0, 3))
     t0 = time.perf_counter()
     launch_rows(sampler(lanes, bitmask, bands, bands_v, fused, ao_only, settings.falloff > 0.0), shape,
-                [params, hp, gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.plane, table,
+                [params, hp, gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.plane,
+                 gbuffer.exit if bitmask and settings.exit_layer else _no_exits(device), table,
                  light_matrix(light, device), light_matrix(light_open, device), res.ao, res.shV, res.shT, res.lit],
                 device, lanes)
     if fused:
@@ -619,6 +629,16 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res
+
+
+@functools.lru_cache(maxsize=None)
+def _no_exits_on(device_name: str) -> wp.array:
+    return wp.zeros(1, dtype=float, device=device_name)
+
+
+def _no_exits(device) -> wp.array:
+    """The walk's `exits` where it reads none (horizon visibility, exit_layer off)."""
+    return _no_exits_on(str(wp.get_device(device)))
 
 
 def gtao(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
