@@ -190,12 +190,12 @@ def test_resolve_lanes_equal_resolve_pixels(monkeypatch):
         assert np.array_equal(lanes[k], one[k]), k
 
 
-def _exit_depths(v, f, cam):
+def _exit_depths(v, f, cam, groups=None):
     """The exit layer as depths (0 where none) and the G-buffer's depth, for a bare triangle list."""
     from warp_sshao.render.raster import exit_layer
 
     ds = upload_scene(v, f, np.zeros((len(f), 3, 3), np.float32) + [0, 1, 0], np.full((len(f), 3), 0.5, np.float32),
-                      device="cpu")
+                      device="cpu", face_group=groups)
     g = resolve_gbuffer(rasterize(ds, cam), ds)
     inv = exit_layer(g).numpy().reshape(cam.height, cam.width)
     return np.where(inv > 0, 1.0 / np.where(inv > 0, inv, 1.0), 0.0), g.numpy()["depth"]
@@ -239,3 +239,27 @@ def test_exit_layer_is_where_the_ray_leaves_a_closed_mesh():
     inside = Camera(eye=(1.1, 0.0, -0.4), target=(1.1, 0.0, -2.0), width=16, height=12, near=0.01)
     exit_in, depth_in = _exit_depths(v, f, inside)
     assert (depth_in > 0).all() and not (exit_in > 0).any()  # the box's inside faces away: unknown
+
+
+def test_exit_layer_keeps_to_the_visible_mesh():
+    """An open quad facing the camera in front of a closed box: the box's back faces lie behind the
+    quad, but they are another mesh's, so the quad's pixels get no exit once the meshes are known."""
+    from warp_sshao.scene.meshio import box
+
+    b = box((0.0, 0.0, -1.0), 1.2)
+    quad_v = np.array([[-0.2, -0.2, 0.5], [0.2, -0.2, 0.5], [0.2, 0.2, 0.5], [-0.2, 0.2, 0.5]], np.float32)
+    quad_f = np.array([[0, 1, 2], [0, 2, 3]], np.int32)  # counter-clockwise seen from +z, the camera's side
+    bv, bf = np.asarray(b.vertices, np.float32), np.asarray(b.faces, np.int32)
+    v = np.concatenate([bv, quad_v])
+    f = np.concatenate([bf, quad_f + len(bv)])
+    groups = np.r_[np.zeros(len(bf), np.int32), np.ones(2, np.int32)]
+    cam = Camera(eye=(0.0, 0.0, 3.0), target=(0.0, 0.0, 0.0), width=24, height=24, near=0.05)
+    loose, depth = _exit_depths(v, f, cam)
+    kept, _ = _exit_depths(v, f, cam, groups)
+    quad = np.abs(depth - 2.5) < 1e-4
+    box_px = np.abs(depth - 3.4) < 1e-4
+    assert quad.sum() > 10 and box_px.sum() > 10
+    assert (np.abs(loose[quad] - 4.6) < 1e-4).all()  # without groups: the box's far face
+    assert not (kept[quad] > 0).any()
+    # the box's own pixels keep their exits (the far face, or a side face near its outline)
+    assert np.array_equal(kept[box_px], loose[box_px]) and (kept[box_px] > 3.5).all() and (kept[box_px] < 4.6 + 1e-4).all()

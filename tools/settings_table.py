@@ -12,11 +12,16 @@ from pathlib import Path
 from warp_sshao.settings import Settings
 
 BEGIN, END = "<!-- settings:begin -->", "<!-- settings:end -->"
-FLAGS = {"method": "--method", "samples": "--samples", "bands": "--bands", "radius": "--radius", "seed": "--seed",
-         "distances": "--distances", "range_check": "--no-range-check", "interleave": "--no-interleave",
-         "deinterleave": "--no-deinterleave", "lowpass_sigma_deg": "--lowpass", "gt_rays": "--gt-rays",
-         "visibility": "--visibility", "slices": "--slices", "steps": "--steps", "thickness": "--thickness",
-         "falloff": "--falloff"}
+
+
+def flags() -> dict[str, str]:
+    """Each setting's option of ``warp-sshao render`` (its dest is the field's name): the parser is the one source."""
+    import argparse
+
+    from warp_sshao.cli.main import _build_parser
+
+    sub = next(a for a in _build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return {a.dest: a.option_strings[-1] for a in sub.choices["render"]._actions if a.option_strings}
 
 
 def field_docs() -> dict[str, str]:
@@ -33,11 +38,11 @@ def field_docs() -> dict[str, str]:
 
 
 def table() -> str:
-    docs = field_docs()
+    docs, flag = field_docs(), flags()
     rows = ["| setting | CLI | default | meaning, range and cost |", "|---|---|---|---|"]
     for f in fields(Settings):
         default = f.default if f.default is not MISSING else ""
-        rows.append(f"| `{f.name}` | `{FLAGS.get(f.name, '')}` | `{default}` | {docs.get(f.name, '')} |")
+        rows.append(f"| `{f.name}` | `{flag.get(f.name, '')}` | `{default}` | {docs.get(f.name, '')} |")
     return "\n".join(rows)
 
 

@@ -51,14 +51,15 @@ class Settings:
     band-limited)."""
     visibility: str = "bitmask"
     """SSSHO's visibility estimate: "bitmask" (32 sectors per slice set between each sample's front and
-    back, the visibility bitmask's), "horizon" (per slice, everything below the highest sample is
-    occluded, GTAO's) or "points" (the paper: N point samples in the hemisphere's volume, occluded
-    where the G-buffer is closer); the visible arcs are projected into shV and shT exactly. Bitmask
-    by default: AO PSNR against the ray-traced truth (320x240, R = 0.5, defaults, filters on) corner /
-    spheres / thin / stairs / terrain 35.1 / 25.8 / 27.4 / 32.5 / 36.5 dB against the points'
-    26.7 / 22.2 / 18.1 / 22.9 / 30.7 (horizon 35.3 / 26.6 / 23.5 / 31.6 / 36.0), and on figure1 the
-    shaded RMSE 0.55x SSAO's (points 0.88x). Cost: points ~N depth fetches (sampling kernel ~1.3x
-    SSAO's at 16); horizon and bitmask 2 x slices x steps fetches (``steps``)."""
+    back, the visibility bitmask's; the back from the exit layer, ``exit_layer``), "horizon" (per
+    slice, everything below the highest sample is occluded, GTAO's) or "points" (the paper: N point
+    samples in the hemisphere's volume, occluded where the G-buffer is closer); the visible arcs are
+    projected into shV and shT exactly. Bitmask by default: AO PSNR against the ray-traced truth
+    (320x240, R = 0.5, defaults, filters on) corner / spheres / thin / stairs / terrain 35.1 / 31.8 /
+    30.1 / 33.0 / 36.5 dB against the points' 26.7 / 22.2 / 18.1 / 22.9 / 30.7 (horizon 35.3 / 26.6 /
+    23.5 / 31.6 / 36.0), and on figure1 the shaded RMSE 0.29x SSAO's (points 0.88x). Cost: points ~N
+    depth fetches (sampling kernel ~1.3x SSAO's at 16); horizon and bitmask 2 x slices x steps
+    fetches (``steps``), the bitmask one raster pass more (the exit layer)."""
     samples: int = 16
     """Screen-space samples per pixel, N >= 1 (1..4096). Cost: linear in N for ssao/sshao/ssdo."""
     bands: int = 3
@@ -106,21 +107,23 @@ class Settings:
     31.45, 1 x 16 32.42 dB (ssao-16 24.13). Cost: linear, ~0.2x SSAO-16's sampling kernel per step
     (both sides) plus ~0.6x per pixel and slice (figure1 1280x720, 2 threads on a loaded host: 1 x 2
     ~0.9x, 1 x 8 2.2-2.9x; 3.56x in a bench run on a quieter host, where SSAO runs faster)."""
-    thickness: float | str = "0.5R"
-    """Occluder thickness of the bitmask (vbao, sshao --visibility bitmask): a sample occludes the
-    sectors between its surface point and that point pushed back by this much in depth (view-space z).
-    World units (> 0), or a multiple of R written "<k>R" (e.g. "0.5R"). 0.5R measured best on average
-    (sshao bitmask 1 x 8, AO PSNR 0.25R / 0.5R / 1R: five-scene mean 31.01 / 31.45 / 30.26 dB, spheres
-    21.50 / 25.75 / 27.07, thin 29.84 / 27.43 / 21.87; held out figure1 22.18 / 24.94 / 21.03, bunny
-    26.98 / 30.85 / 33.08): occluders thinner than it darken what lies behind them, thicker ones leave
-    it too open. Cost: 0."""
+    thickness: float | str = "0.3R"
+    """Occluder thickness of the bitmask (vbao, sshao --visibility bitmask) where the exit layer has
+    none or less (open surfaces, planes, thin boards): a sample occludes the sectors between its
+    surface point and that point pushed back along its pixel ray by this much in depth. World units (> 0), or
+    a multiple of R written "<k>R" (e.g. "0.3R"). It also bridges the gaps between a slice's steps.
+    With the exit layer, AO PSNR (sshao bitmask 1 x 8, five-scene mean, 320x240, R = 0.5) 0.2R /
+    0.25R / 0.3R / 0.35R / 0.4R / 0.5R: 32.29 / 33.03 / 33.30 / 33.30 / 33.14 / 32.68 dB; 0.3R has
+    the best worst scene (thin 30.11; 0.35R 29.68). Held out: figure1 26.84, bunny 34.84 (0.5R
+    without the exit layer: 24.94, 30.85). Cost: 0."""
     exit_layer: bool = True
     """Bitmask occluders (vbao, sshao --visibility bitmask) as thick as they are: where a sample lands
-    on a closed surface seen from outside, its sectors run from the visible point to where the
-    sample's pixel ray leaves that surface (the exit layer: a second raster pass of the faces turned
-    away from the camera, ``raster.exit_layer``); elsewhere (open surfaces, planes) ``thickness``.
-    Needs meshes wound counter-clockwise seen from outside. Cost: one more raster pass of the scene
-    and one more fetch per step."""
+    on a closed surface seen from outside, its sectors run from the visible point to where its pixel
+    ray leaves that surface (the exit layer: a second raster pass of the faces turned away from the
+    camera, ``raster.exit_layer``), or ``thickness`` if that is more. Needs meshes wound
+    counter-clockwise seen from outside. AO PSNR on (off, 0.5R): spheres 31.8 (25.8), thin 30.1
+    (27.4), five-scene mean 33.30 (31.45) dB; figure1 shaded RMSE 0.29x SSAO's (0.54x). Cost: one more
+    raster pass of the scene (about the first pass's time) and one more fetch per step."""
     falloff: float = 0.0
     """Horizon falloff (gtao, sshao --visibility horizon) as a fraction of R, 0..1: samples farther than
     (1 - falloff) R raise the horizon less, to nothing at R (XeGTAO's falloff, its default 0.615);

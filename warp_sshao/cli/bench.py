@@ -46,7 +46,7 @@ def run(args) -> int:
     from ..render.filtering import deinterleave, lowpass_vector
     from ..render.occlusion import METHODS, Frame
     from ..render.pipeline import camera_light_sh, render_gbuffer, scene_radius
-    from ..render.raster import rasterize, resolve_gbuffer, upload_scene
+    from ..render.raster import rasterize, resolve_gbuffer, upload
     from ..render.shading import shade_fused
     from ..runtime import parallel
     from ..scene.files import load_scene
@@ -98,7 +98,7 @@ def run(args) -> int:
     def stress_raster_ms() -> float:
         stress = load_scene("stress")
         cam = stress.camera.with_size(args.width, args.height)
-        ds = upload_scene(*stress.flatten(), device=device)
+        ds = upload(stress, 0.0, device=device)
         return median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3, stress.n_triangles
 
     if args.stage == "raster":
@@ -114,7 +114,7 @@ def run(args) -> int:
 
     scene = load_scene(args.scene)
     cam = scene.camera.with_size(args.width, args.height)
-    ds = upload_scene(*scene.flatten(), device=device)
+    ds = upload(scene, 0.0, device=device)
     radius = scene_radius(scene, settings)
     light_sh = camera_light_sh(scene.lighting, cam, settings.bands)
     g = render_gbuffer(ds, cam)

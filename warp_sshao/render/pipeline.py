@@ -19,7 +19,7 @@ from ..scene.camera import Camera
 from ..settings import Settings, resolve_radius
 from .filtering import deinterleave, deinterleave_shade, deinterleave_shade_ao, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
-from .raster import DeviceScene, GBuffer, rasterize, resolve_gbuffer, upload_scene
+from .raster import DeviceScene, GBuffer, rasterize, resolve_gbuffer, upload
 from .shading import bent_normals, irradiance_quadric, shade_ambient_occlusion, shade_fused, shade_transfer
 
 
@@ -145,7 +145,7 @@ def warm_up(scene, settings: Settings, camera: Camera | None = None, device=None
     own work. Returns the uploaded scene, for that render to reuse."""
     camera = (camera or scene.camera).with_size(WARM_UP_SIZE, WARM_UP_SIZE)
     if dscene is None:
-        dscene = upload_scene(*scene.flatten(t), device=device)
+        dscene = upload(scene, t, device=device)
     render(scene, settings.with_(gt_rays=min(settings.gt_rays, WARM_UP_RAYS)), camera, t=t, dscene=dscene,
            want_sh=want_sh)
     return dscene
@@ -171,7 +171,7 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     if dscene is None:
-        dscene = upload_scene(*scene.flatten(t), device=device)
+        dscene = upload(scene, t, device=device)
     device = dscene.vertices.device
     timings["upload"] = time.perf_counter() - t0
     diag = scene_diagonal(scene)

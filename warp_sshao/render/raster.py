@@ -71,26 +71,35 @@ def raster_params(camera: Camera) -> RasterParams:
 class DeviceScene:
     """A flattened scene on one device. Contracts:
     vertices (V,) vec3 world; faces (F,) vec3i; corner_normals (3F,) vec3 world, unit, corner c of
-    face f at 3f + c; face_albedo (F,) vec3 linear RGB in [0, 1]."""
+    face f at 3f + c; face_albedo (F,) vec3 linear RGB in [0, 1]; face_group (F,) int32 each
+    triangle's mesh, or None (one mesh)."""
     vertices: wp.array
     faces: wp.array
     corner_normals: wp.array
     face_albedo: wp.array
+    face_group: wp.array | None = None
 
     @property
     def n_triangles(self) -> int:
         return self.faces.shape[0]
 
 
-def upload_scene(vertices, faces, corner_normals, face_albedo, device=None) -> DeviceScene:
-    """Copy numpy scene arrays (as from ``Scene.flatten()``) to the device."""
+def upload_scene(vertices, faces, corner_normals, face_albedo, device=None, face_group=None) -> DeviceScene:
+    """Copy numpy scene arrays (as from ``Scene.flatten()``, and ``Scene.face_groups()``) to the device."""
     return DeviceScene(
+        face_group=None if face_group is None else wp.array(np.ascontiguousarray(face_group, np.int32), dtype=wp.int32,
+                                                            device=device),
         vertices=wp.array(np.ascontiguousarray(vertices, np.float32), dtype=wp.vec3, device=device),
         faces=wp.array(np.ascontiguousarray(faces, np.int32), dtype=wp.vec3i, device=device),
         corner_normals=wp.array(np.ascontiguousarray(corner_normals, np.float32).reshape(-1, 3), dtype=wp.vec3,
                                 device=device),
         face_albedo=wp.array(np.ascontiguousarray(face_albedo, np.float32), dtype=wp.vec3, device=device),
     )
+
+
+def upload(scene, t: float = 0.0, device=None) -> DeviceScene:
+    """``upload_scene`` of a ``scene.Scene`` at time t, with its meshes' triangle groups."""
+    return upload_scene(*scene.flatten(t), device=device, face_group=scene.face_groups())
 
 
 @dataclass
@@ -128,6 +137,7 @@ class GBuffer:
     exit       float32  (height * width,) inverse depth where the pixel ray leaves the closed surface
                         it sees (``exit_layer``), 0 if unknown; made on first use
     face_albedo vec3    (F,) the scene's per-triangle albedo, which prim_index points into
+    face_group int32    (F,) each triangle's mesh (DeviceScene.face_group), or None
     vertices, faces     the frame's camera-space vertices and the scene's faces
 
     Set by ``reproject`` (the previous frame's camera and rigid mesh poses), else None:
@@ -149,6 +159,7 @@ class GBuffer:
     vertices: wp.array
     faces: wp.array
     camera: Camera
+    face_group: wp.array | None = field(default=None, repr=False, compare=False)
     motion: wp.array | None = field(default=None, repr=False, compare=False)
     prev_position: wp.array | None = field(default=None, repr=False, compare=False)
     prev_normal: wp.array | None = field(default=None, repr=False, compare=False)
@@ -419,7 +430,8 @@ def visible_key(keys: wp.array3d(dtype=wp.int64), row: int, col: int) -> wp.int6
 
 @wp.kernel
 def resolve_exits(row0: int, keys: wp.array3d(dtype=wp.int64), gb_prim: wp.array2d(dtype=wp.int32),
-                  cam_vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i), out_exit: wp.array(dtype=float)):
+                  cam_vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i),
+                  face_group: wp.array(dtype=wp.int32), out_exit: wp.array(dtype=float)):
     r, col = wp.tid()
     row = row0 + r
     k = visible_key(keys, row, col)
@@ -428,8 +440,12 @@ def resolve_exits(row0: int, keys: wp.array3d(dtype=wp.int64), gb_prim: wp.array
     if k != _EMPTY_KEY and tri >= 0:
         f = faces[tri]
         a = cam_vertices[f[0]]
-        # a closed surface seen from outside: the visible triangle's winding faces the camera
-        if wp.dot(wp.cross(cam_vertices[f[1]] - a, cam_vertices[f[2]] - a), a) < 0.0:
+        # a closed surface seen from outside: the visible triangle's winding faces the camera, and the
+        # exit is on the same mesh (another mesh's back face behind an open surface says nothing)
+        same = True
+        if face_group.shape[0] == faces.shape[0]:
+            same = face_group[tri] == face_group[wp.int32(k & _TRI_MASK)]
+        if same and wp.dot(wp.cross(cam_vertices[f[1]] - a, cam_vertices[f[2]] - a), a) < 0.0:
             inv = 1.0 / bits_float(wp.int32(k >> wp.int64(32)))
     out_exit[row * keys.shape[2] + col] = inv
 
@@ -746,6 +762,15 @@ def _no_planes(device) -> wp.array:
     return _no_planes_on(str(wp.get_device(device)))
 
 
+@functools.lru_cache(maxsize=None)
+def _no_groups_on(device_name: str) -> wp.array:
+    return wp.zeros(1, dtype=wp.int32, device=device_name)
+
+
+def _no_groups(device) -> wp.array:
+    return _no_groups_on(str(wp.get_device(device)))
+
+
 def _raster_keys(verts: wp.array, faces: wp.array, camera: Camera, behind: wp.array) -> wp.array:
     """(tiles, H, W) int64 keys of `faces` rasterized with `behind` (``rasterize_triangles``)."""
     device = verts.device
@@ -770,12 +795,14 @@ def exit_layer(g: GBuffer) -> wp.array:
     winding faces away from the camera; 0 where there is none or the visible triangle itself faces
     away (an open surface or one seen from inside). The occluder's thickness along the ray, which
     the visibility bitmask otherwise guesses (docs/horizon.md, "Exit layer"). Needs meshes whose
-    winding is counter-clockwise seen from outside, as their normals say."""
+    winding is counter-clockwise seen from outside, as their normals say. With ``GBuffer.face_group``
+    the exit must lie on the visible triangle's mesh."""
     device = g.device
     ensure_loaded(__name__, device)
     keys = _raster_keys(g.vertices, g.faces, g.camera, g.plane)
     out = buffers.empty(g.shape[0] * g.shape[1], float, device)
-    launch_rows(resolve_exits, g.shape, [keys, g.prim_index, g.vertices, g.faces, out], device)
+    groups = g.face_group if g.face_group is not None else _no_groups(device)
+    launch_rows(resolve_exits, g.shape, [keys, g.prim_index, g.vertices, g.faces, groups, out], device)
     return out
 
 
@@ -804,6 +831,7 @@ def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
         vertices=vis.vertices,
         faces=scene.faces,
         camera=cam,
+        face_group=scene.face_group,
     )
     outputs = [g.position, g.sh_normal, g.prim_index, g.plane]
     lanes = pixel_lanes(device)

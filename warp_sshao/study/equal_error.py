@@ -150,10 +150,10 @@ def equal_error(scene, camera, settings, device, estimators: list[str], truth_ra
     `repeat`, and the best estimator's speedup."""
     from ..render.occlusion import METHODS, Frame
     from ..render.pipeline import camera_light_sh, render_gbuffer, scene_diagonal, scene_radius
-    from ..render.raster import upload_scene
+    from ..render.raster import upload
     from .peers import camera_space_triangles
 
-    ds = upload_scene(*scene.flatten(), device=device)
+    ds = upload(scene, 0.0, device=device)
     radius = scene_radius(scene, settings)
     g = render_gbuffer(ds, camera)
     covered = g.coverage.numpy() > 0

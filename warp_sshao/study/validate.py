@@ -53,10 +53,10 @@ def trace_truth(scene, cam, gt_rays: int, device, progress: bool) -> dict:
     import numpy as np
 
     from ..render.pipeline import camera_light_sh, render
-    from ..render.raster import upload_scene
+    from ..render.raster import upload
     from ..settings import Settings
 
-    ds = upload_scene(*scene.flatten(), device=device)
+    ds = upload(scene, 0.0, device=device)
     s = Settings(method="gt", bands=4, gt_rays=gt_rays)
     gt = render(scene, s, cam, device=device, dscene=ds, progress=progress)
     ref = render(scene, s.with_(method="reference"), cam, device=device, dscene=ds, progress=progress)

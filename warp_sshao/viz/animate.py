@@ -33,7 +33,7 @@ def render_orbit(scene, camera, settings, device, out, frames: int, fps: float, 
     from tqdm import tqdm
 
     from ..render.pipeline import render
-    from ..render.raster import upload_scene
+    from ..render.raster import upload
     from ..render.temporal import History, motion_vectors
 
     per_frame = is_frame_pattern(out)
@@ -47,7 +47,7 @@ def render_orbit(scene, camera, settings, device, out, frames: int, fps: float, 
     for k in tqdm(range(frames), desc="frames", disable=not progress, leave=False):
         cam = orbit_camera(camera, step * k)
         t0 = time.perf_counter()
-        ds = upload_scene(*scene.flatten(k / fps), device=device)
+        ds = upload(scene, k / fps, device=device)
         res = render(scene, settings, cam, device=device, t=k / fps, dscene=ds, want_sh=exr, history=hist)
         if exr and res.gbuffer.motion is None:
             motion_vectors(res.gbuffer, scene, k / fps, cam, *prev)
