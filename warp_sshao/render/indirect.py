@@ -49,7 +49,7 @@ from .occlusion.common import (
     sample_rows,
     seeded_pattern,
 )
-from .occlusion.horizon import SECTOR_COS, SECTOR_SIN, HorizonParams, fast_atan2, horizon_params, horizon_rows
+from .occlusion.horizon import SECTOR_COS, SECTOR_SIN, HorizonParams, exits_of, fast_atan2, horizon_params, horizon_rows
 from .raster import GBuffer, pixel_albedo
 
 wp.set_module_options(FMA_OPTIONS)
@@ -122,7 +122,7 @@ def points_gathered(p: OcclusionParams, row: int, col: int, gb_position: wp.arra
 @wp.func
 def slices_gathered(p: OcclusionParams, h: HorizonParams, bitmask: int, row: int, col: int,
                     gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
-                    planes: wp.array2d(dtype=float), flat_position: wp.array(dtype=wp.vec3),
+                    planes: wp.array2d(dtype=float), exits: wp.array(dtype=float), flat_position: wp.array(dtype=wp.vec3),
                     flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
                     pattern: wp.array2d(dtype=wp.vec3), interleave: int, steps: wp.array3d(dtype=wp.uint32)) -> wp.vec3:
     """e of pixel (row, col): ``horizon``'s slice walk replayed at its marked steps (bit (slice * steps +
@@ -222,6 +222,10 @@ def slices_gathered(p: OcclusionParams, h: HorizonParams, bitmask: int, row: int
             w = float(0.0)
             if bitmask != 0:
                 ub = u + h.thickness * ig
+                if h.use_exit != 0:  # the direct pass's back end (horizon.sample_slices)
+                    ie = exits[kk]
+                    if ie > 0.0:
+                        ub = wp.max(u + ig / ie - 1.0, ub)
                 w2 = 1.0 + t * t
                 disc = r2 * w2 - t * t * xn * xn
                 sq = wp.sqrt(wp.max(disc, 0.0))
@@ -310,10 +314,10 @@ def gather_points(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=w
 @wp.kernel
 def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, bitmask: int,
                   gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
-                  planes: wp.array2d(dtype=float), flat_position: wp.array(dtype=wp.vec3),
-                  flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
-                  pattern: wp.array2d(dtype=wp.vec3), interleave: int, steps: wp.array3d(dtype=wp.uint32),
-                  out_e: wp.array2d(dtype=wp.vec3)):
+                  planes: wp.array2d(dtype=float), exits: wp.array(dtype=float),
+                  flat_position: wp.array(dtype=wp.vec3), flat_normal: wp.array(dtype=wp.vec3),
+                  direct: wp.array(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec3), interleave: int,
+                  steps: wp.array3d(dtype=wp.uint32), out_e: wp.array2d(dtype=wp.vec3)):
     r, group = wp.tid()
     row = row0 + r
     for j in range(PIXELS_PER_THREAD):
@@ -321,7 +325,7 @@ def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, bitmask: int,
         if col < p.width:
             e = wp.vec3(0.0)
             if marked_steps(steps, row, col) != wp.uint32(0) and gb_position[row, col][2] < 0.0:
-                e = slices_gathered(p, h, bitmask, row, col, gb_position, gb_normal, planes, flat_position,
+                e = slices_gathered(p, h, bitmask, row, col, gb_position, gb_normal, planes, exits, flat_position,
                                     flat_normal, direct, pattern, interleave, steps)
             out_e[row, col] = e
 
@@ -385,8 +389,9 @@ def gather(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp.array,
         launch_rows(gather_slices, shape,
                     [params, horizon_params(settings, frame, params), int(visibility == "bitmask"),
                      gbuffer.position, gbuffer.sh_normal,
-                     gbuffer.plane, *flat, slice_table(settings, device), int(settings.interleave), sampled.steps,
-                     out], device, PIXELS_PER_THREAD)
+                     gbuffer.plane, exits_of(gbuffer, settings, visibility == "bitmask"), *flat,
+                     slice_table(settings, device), int(settings.interleave), sampled.steps, out], device,
+                    PIXELS_PER_THREAD)
     return out
 
 

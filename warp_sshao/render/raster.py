@@ -32,6 +32,9 @@ wp.set_module_options({"enable_backward": False})  # forward-only kernels: half 
 EMPTY_KEY = np.int64(np.iinfo(np.int64).max)
 _EMPTY_KEY = wp.constant(wp.int64(EMPTY_KEY))
 _TRI_MASK = wp.constant(wp.int64(0xFFFFFFFF))
+# The exit layer keeps back faces at least this far behind the visible surface, as a ratio of
+# inverse depths: the visible triangle itself and its coplanar neighbours never count.
+EXIT_GAP = wp.constant(1.0 - 1.0e-4)
 
 
 @wp.struct
@@ -68,26 +71,35 @@ def raster_params(camera: Camera) -> RasterParams:
 class DeviceScene:
     """A flattened scene on one device. Contracts:
     vertices (V,) vec3 world; faces (F,) vec3i; corner_normals (3F,) vec3 world, unit, corner c of
-    face f at 3f + c; face_albedo (F,) vec3 linear RGB in [0, 1]."""
+    face f at 3f + c; face_albedo (F,) vec3 linear RGB in [0, 1]; face_group (F,) int32 each
+    triangle's mesh, or None (one mesh)."""
     vertices: wp.array
     faces: wp.array
     corner_normals: wp.array
     face_albedo: wp.array
+    face_group: wp.array | None = None
 
     @property
     def n_triangles(self) -> int:
         return self.faces.shape[0]
 
 
-def upload_scene(vertices, faces, corner_normals, face_albedo, device=None) -> DeviceScene:
-    """Copy numpy scene arrays (as from ``Scene.flatten()``) to the device."""
+def upload_scene(vertices, faces, corner_normals, face_albedo, device=None, face_group=None) -> DeviceScene:
+    """Copy numpy scene arrays (as from ``Scene.flatten()``, and ``Scene.face_groups()``) to the device."""
     return DeviceScene(
+        face_group=None if face_group is None else wp.array(np.ascontiguousarray(face_group, np.int32), dtype=wp.int32,
+                                                            device=device),
         vertices=wp.array(np.ascontiguousarray(vertices, np.float32), dtype=wp.vec3, device=device),
         faces=wp.array(np.ascontiguousarray(faces, np.int32), dtype=wp.vec3i, device=device),
         corner_normals=wp.array(np.ascontiguousarray(corner_normals, np.float32).reshape(-1, 3), dtype=wp.vec3,
                                 device=device),
         face_albedo=wp.array(np.ascontiguousarray(face_albedo, np.float32), dtype=wp.vec3, device=device),
     )
+
+
+def upload(scene, t: float = 0.0, device=None) -> DeviceScene:
+    """``upload_scene`` of a ``scene.Scene`` at time t, with its meshes' triangle groups."""
+    return upload_scene(*scene.flatten(t), device=device, face_group=scene.face_groups())
 
 
 @dataclass
@@ -122,7 +134,10 @@ class GBuffer:
                         as an affine function of the screen position, (1/depth at the pixel centre,
                         d/dcol, d/drow); 0 if empty. The occlusion test reads it at sub-pixel
                         positions; a flat float table so that SIMD sample loops can gather from it.
+    exit       float32  (height * width,) inverse depth where the pixel ray leaves the closed surface
+                        it sees (``exit_layer``), 0 if unknown; made on first use
     face_albedo vec3    (F,) the scene's per-triangle albedo, which prim_index points into
+    face_group int32    (F,) each triangle's mesh (DeviceScene.face_group), or None
     vertices, faces     the frame's camera-space vertices and the scene's faces
 
     Set by ``reproject`` (the previous frame's camera and rigid mesh poses), else None:
@@ -144,10 +159,12 @@ class GBuffer:
     vertices: wp.array
     faces: wp.array
     camera: Camera
+    face_group: wp.array | None = field(default=None, repr=False, compare=False)
     motion: wp.array | None = field(default=None, repr=False, compare=False)
     prev_position: wp.array | None = field(default=None, repr=False, compare=False)
     prev_normal: wp.array | None = field(default=None, repr=False, compare=False)
     _derived: tuple | None = field(default=None, init=False, repr=False, compare=False)
+    _exit: wp.array | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -172,6 +189,13 @@ class GBuffer:
     @property
     def coverage(self) -> wp.array:
         return self._derive()[3]
+
+    @property
+    def exit(self) -> wp.array:
+        """``exit_layer``'s (H * W,) inverse exit depths, made on first use (the bitmask reads them)."""
+        if self._exit is None:
+            self._exit = exit_layer(self)
+        return self._exit
 
     def _derive(self) -> tuple[wp.array, wp.array, wp.array, wp.array]:
         if self._derived is None:
@@ -250,8 +274,10 @@ def edge_inside(w: wp.float64, dx: wp.float64, dy: wp.float64) -> bool:
 
 @wp.func(inline=True)
 def raster_triangle(p: RasterParams, a: wp.vec3, b: wp.vec3, c: wp.vec3, tri: int,
-                    out_key: wp.array2d(dtype=wp.int64)):
-    """Rasterize one camera-space triangle that lies in front of the near plane."""
+                    out_key: wp.array2d(dtype=wp.int64), behind: wp.array2d(dtype=float)):
+    """Rasterize one camera-space triangle that lies in front of the near plane. `behind` (the exit
+    layer's pass; (1, 3) in the visibility pass): the G-buffer's depth planes, and only pixels where
+    the triangle lies behind the visible surface take it."""
     za = wp.float64(-a[2])
     zb = wp.float64(-b[2])
     zc = wp.float64(-c[2])
@@ -319,6 +345,10 @@ def raster_triangle(p: RasterParams, a: wp.vec3, b: wp.vec3, c: wp.vec3, tri: in
             depth = wp.float64(1.0) / inv_z
             if depth > far or depth < near * wp.float64(0.999):
                 continue
+            if behind.shape[0] > 1:
+                inv_front = behind[j * p.width + i, 0]
+                if inv_front <= 0.0 or float(inv_z) >= inv_front * EXIT_GAP:
+                    continue
             key = (wp.int64(float_bits(float(depth))) << wp.int64(32)) | tri_bits
             wp.atomic_min(out_key, j, i, key)
 
@@ -335,7 +365,7 @@ def transform_vertices(first: int, view: wp.mat44, vertices: wp.array(dtype=wp.v
 
 @wp.kernel
 def rasterize_triangles(p: RasterParams, cam_vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i),
-                        first: int, stride: int, out_key: wp.array2d(dtype=wp.int64)):
+                        first: int, stride: int, out_key: wp.array2d(dtype=wp.int64), behind: wp.array2d(dtype=float)):
     # triangles first, first + stride, ...: worker k of T takes every T-th triangle, so a mesh of a
     # few huge triangles (a floor) is shared between workers instead of landing on one
     tri = first + wp.tid() * stride
@@ -343,6 +373,8 @@ def rasterize_triangles(p: RasterParams, cam_vertices: wp.array(dtype=wp.vec3), 
     a = cam_vertices[f[0]]
     b = cam_vertices[f[1]]
     c = cam_vertices[f[2]]
+    if behind.shape[0] > 1 and wp.dot(wp.cross(b - a, c - a), a) <= 0.0:
+        return  # the exit layer takes only triangles whose winding faces away from the camera
     # signed distance in front of the near plane (z = -near); > 0 is visible
     da = -a[2] - p.near
     db = -b[2] - p.near
@@ -352,7 +384,7 @@ def rasterize_triangles(p: RasterParams, cam_vertices: wp.array(dtype=wp.vec3), 
     if -a[2] > p.far and -b[2] > p.far and -c[2] > p.far:
         return
     if da > 0.0 and db > 0.0 and dc > 0.0:
-        raster_triangle(p, a, b, c, tri, out_key)
+        raster_triangle(p, a, b, c, tri, out_key, behind)
         return
     # Near-plane clipping (Sutherland-Hodgman against one plane): rotate so the lone vertex is first.
     n_in = int(da > 0.0) + int(db > 0.0) + int(dc > 0.0)
@@ -379,13 +411,13 @@ def rasterize_triangles(p: RasterParams, cam_vertices: wp.array(dtype=wp.vec3), 
         d2 = db
     if lone_inside:
         # v0 inside, v1 and v2 outside -> one triangle
-        raster_triangle(p, v0, clip_edge(v0, v1, d0, d1), clip_edge(v0, v2, d0, d2), tri, out_key)
+        raster_triangle(p, v0, clip_edge(v0, v1, d0, d1), clip_edge(v0, v2, d0, d2), tri, out_key, behind)
     else:
         # v0 outside, v1 and v2 inside -> quad (v1, v2, q2, q1) as two triangles
         q1 = clip_edge(v1, v0, d1, d0)
         q2 = clip_edge(v2, v0, d2, d0)
-        raster_triangle(p, v1, v2, q2, tri, out_key)
-        raster_triangle(p, v1, q2, q1, tri, out_key)
+        raster_triangle(p, v1, v2, q2, tri, out_key, behind)
+        raster_triangle(p, v1, q2, q1, tri, out_key, behind)
 
 
 @wp.func(inline=True)
@@ -394,6 +426,28 @@ def visible_key(keys: wp.array3d(dtype=wp.int64), row: int, col: int) -> wp.int6
     for t in range(1, keys.shape[0]):
         k = wp.min(k, keys[t, row, col])
     return k
+
+
+@wp.kernel
+def resolve_exits(row0: int, keys: wp.array3d(dtype=wp.int64), gb_prim: wp.array2d(dtype=wp.int32),
+                  cam_vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i),
+                  face_group: wp.array(dtype=wp.int32), out_exit: wp.array(dtype=float)):
+    r, col = wp.tid()
+    row = row0 + r
+    k = visible_key(keys, row, col)
+    tri = gb_prim[row, col]
+    inv = float(0.0)
+    if k != _EMPTY_KEY and tri >= 0:
+        f = faces[tri]
+        a = cam_vertices[f[0]]
+        # a closed surface seen from outside: the visible triangle's winding faces the camera, and the
+        # exit is on the same mesh (another mesh's back face behind an open surface says nothing)
+        same = True
+        if face_group.shape[0] == faces.shape[0]:
+            same = face_group[tri] == face_group[wp.int32(k & _TRI_MASK)]
+        if same and wp.dot(wp.cross(cam_vertices[f[1]] - a, cam_vertices[f[2]] - a), a) < 0.0:
+            inv = 1.0 / bits_float(wp.int32(k >> wp.int64(32)))
+    out_exit[row * keys.shape[2] + col] = inv
 
 
 @wp.kernel
@@ -698,24 +752,66 @@ def camera_vertices(scene: DeviceScene, params: RasterParams) -> wp.array:
     return out
 
 
-def rasterize(scene: DeviceScene, camera: Camera) -> VisBuffer:
-    """Rasterize all triangles of `scene` for `camera` into a visibility buffer."""
-    device = scene.vertices.device
-    ensure_loaded(__name__, device)
+@functools.lru_cache(maxsize=None)
+def _no_planes_on(device_name: str) -> wp.array:
+    return wp.zeros((1, 3), dtype=float, device=device_name)
+
+
+def _no_planes(device) -> wp.array:
+    """The visibility pass's `behind` argument: a (1, 3) table, no depth test against a G-buffer."""
+    return _no_planes_on(str(wp.get_device(device)))
+
+
+@functools.lru_cache(maxsize=None)
+def _no_groups_on(device_name: str) -> wp.array:
+    return wp.zeros(1, dtype=wp.int32, device=device_name)
+
+
+def _no_groups(device) -> wp.array:
+    return _no_groups_on(str(wp.get_device(device)))
+
+
+def _raster_keys(verts: wp.array, faces: wp.array, camera: Camera, behind: wp.array) -> wp.array:
+    """(tiles, H, W) int64 keys of `faces` rasterized with `behind` (``rasterize_triangles``)."""
+    device = verts.device
     params = raster_params(camera)
-    shape = (camera.height, camera.width)
-    n = scene.n_triangles
+    n = faces.shape[0]
     tiles = 1 if n < 4096 else tile_count(device)
-    keys = buffers.empty((tiles, *shape), wp.int64, device)
-    verts = camera_vertices(scene, params)
+    keys = buffers.empty((tiles, camera.height, camera.width), wp.int64, device)
 
     def work(k: int, _b: int, _e: int) -> None:
         keys[k].fill_(wp.int64(EMPTY_KEY))  # each worker clears its own buffer, in parallel
         if n:
             wp.launch(rasterize_triangles, dim=(n - k + tiles - 1) // tiles,
-                      inputs=[params, verts, scene.faces, k, tiles, keys[k]], device=device)
+                      inputs=[params, verts, faces, k, tiles, keys[k], behind], device=device)
 
     run_tiles(work, tiles, device)
+    return keys
+
+
+def exit_layer(g: GBuffer) -> wp.array:
+    """(H * W,) float32, row-major pixels: the inverse depth of where the pixel ray leaves the closed
+    surface it sees, the nearest triangle behind the visible one (by more than ``EXIT_GAP``) whose
+    winding faces away from the camera; 0 where there is none or the visible triangle itself faces
+    away (an open surface or one seen from inside). The occluder's thickness along the ray, which
+    the visibility bitmask otherwise guesses (docs/horizon.md, "Exit layer"). Needs meshes whose
+    winding is counter-clockwise seen from outside, as their normals say. With ``GBuffer.face_group``
+    the exit must lie on the visible triangle's mesh."""
+    device = g.device
+    ensure_loaded(__name__, device)
+    keys = _raster_keys(g.vertices, g.faces, g.camera, g.plane)
+    out = buffers.empty(g.shape[0] * g.shape[1], float, device)
+    groups = g.face_group if g.face_group is not None else _no_groups(device)
+    launch_rows(resolve_exits, g.shape, [keys, g.prim_index, g.vertices, g.faces, groups, out], device)
+    return out
+
+
+def rasterize(scene: DeviceScene, camera: Camera) -> VisBuffer:
+    """Rasterize all triangles of `scene` for `camera` into a visibility buffer."""
+    device = scene.vertices.device
+    ensure_loaded(__name__, device)
+    verts = camera_vertices(scene, raster_params(camera))
+    keys = _raster_keys(verts, scene.faces, camera, _no_planes(device))
     return VisBuffer(keys, camera, verts)
 
 
@@ -735,6 +831,7 @@ def resolve_gbuffer(vis: VisBuffer, scene: DeviceScene) -> GBuffer:
         vertices=vis.vertices,
         faces=scene.faces,
         camera=cam,
+        face_group=scene.face_group,
     )
     outputs = [g.position, g.sh_normal, g.prim_index, g.plane]
     lanes = pixel_lanes(device)

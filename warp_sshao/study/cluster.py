@@ -62,7 +62,7 @@ def _setup(job: dict):
 def _scene(job: dict):
     """The job's scene and its uploaded geometry, loaded once per process."""
     from ..errors import InputError
-    from ..render.raster import upload_scene
+    from ..render.raster import upload
     from ..scene.files import load_scene
     from .store import scene_hash
 
@@ -72,7 +72,7 @@ def _scene(job: dict):
         if scene_hash(scene) != job["scene_hash"]:
             raise InputError(f"scene '{job['spec']}': its files differ on this worker from the command's")
         scenes.clear()  # one scene at a time: a worker's cells come mostly in scene order
-        scenes[job["scene_hash"]] = (scene, upload_scene(*scene.flatten(), device=_WORKER["device"]))
+        scenes[job["scene_hash"]] = (scene, upload(scene, 0.0, device=_WORKER["device"]))
     return scenes[job["scene_hash"]]
 
 
