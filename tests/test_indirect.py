@@ -174,3 +174,24 @@ def test_cli_exr_channels_and_bad_method(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "indirect" in err[0] and "ssao" in err[0] and not bad.exists()
     assert math.isfinite(ch["R"].sum())
+
+
+def test_study_error_split_scores():
+    """study.indirect on ray-traced stand-ins: the on-screen truth itself scores 0 against it, the
+    full truth scores exactly the unseen part, and leaving the bounce out is ratio 1 by definition."""
+    from warp_sshao.study.indirect import score, study_scene
+
+    scene = floor_wall(camera=Camera(eye=(1.3, 1.1, 1.6), target=(0.3, 0.3, 1.0), fov_y_deg=45, width=24, height=18))
+    base = Settings(method="gt", gt_rays=16, radius=0.5, seed=0)
+    rows = study_scene(scene, scene.camera, {"onscreen": base.with_(indirect="onscreen"), "full": base.with_(indirect="on")},
+                       16, "cpu")
+    ons, full = rows
+    assert ons["est_rmse"] == 0.0 and ons["ratio"] == 0.0 and ons["holds"]
+    assert full["est_rmse"] == pytest.approx(full["unseen_rmse"]) and full["full_rmse"] == 0.0
+    assert ons["unseen_rmse"] > 0 and 0 < ons["onscreen_share"] < ons["indirect_share"] < 0.5
+    assert 0 < ons["truth_noise"] < ons["omit_rmse"]
+    m = np.ones((2, 2), bool)
+    truth = {"mask": m, "onscreen": np.full((2, 2, 3), 0.1), "full": np.full((2, 2, 3), 0.2),
+             "onscreen_again": np.full((2, 2, 3), 0.1), "direct": np.full((2, 2, 3), 0.5)}
+    none = score(np.zeros((2, 2, 3)), truth)
+    assert none["ratio"] == pytest.approx(1.0) and not none["holds"] and none["unseen_rmse"] == pytest.approx(0.1)

@@ -41,6 +41,10 @@ def add_arguments(p) -> None:
                         "per frame, the first --samples count per frame with histories 1, 4, 16, 64 against single "
                         "frames, the ghosting in the recently-moved mask, and a still camera's convergence; writes "
                         "temporal.csv, temporal.md and a plot")
+    p.add_argument("--indirect", action="store_true",
+                   help="also the one-bounce error split: each screen-space bounce (ssdo, sshao*, vbao among --methods, "
+                        "at its defaults with --indirect) against the ray-traced full and on-screen one-bounce truths; "
+                        "writes indirect.csv and a section of report.md")
     p.add_argument("--frames", type=int, default=24, help="--temporal: frames of the orbit, 2..3600 (default 24)")
 
 
@@ -64,7 +68,7 @@ def run(args) -> int:
     from ..runtime.parallel import tile_count
     from ..scene.camera import load_camera
     from ..scene.files import load_scene
-    from ..settings import Settings
+    from ..settings import INDIRECT_METHODS, RAY_TRACED, Settings
     from ..study.validate import (
         FILTERS,
         SLICE_WALKS,
@@ -73,6 +77,7 @@ def run(args) -> int:
         check_readme,
         evaluate_claims,
         evaluate_row,
+        indirect_study,
         make_pareto_plots,
         make_plots,
         make_report,
@@ -93,6 +98,10 @@ def run(args) -> int:
     bad = [m for m in methods if m not in ESTIMATORS]
     if not methods or bad:
         raise InputError(f"--methods: expected a comma-separated list of {', '.join(ESTIMATORS)}, got {args.methods!r}")
+    if args.indirect and not any(ESTIMATORS[m][0] in INDIRECT_METHODS and ESTIMATORS[m][0] not in RAY_TRACED
+                                 for m in methods):
+        raise InputError(f"--indirect: --methods {args.methods!r} has no screen-space bounce "
+                         f"(expected one of ssdo, sshao, sshao_horizon, sshao_bitmask, vbao)")
     fetches = _int_list(args.fetches, "fetches", 2, 2048)
     check_fetches(fetches)
     if not 1 <= args.repeat <= 100:
@@ -156,12 +165,18 @@ def run(args) -> int:
         claims = evaluate_claims(rows)
         plots = make_plots(rows, out) + make_pareto_plots(rows, out, tile_count(device))
         images = {name: write_grid(out / f"grid_{name}.png", grid, truth) for name, (grid, truth) in grids.items()}
+        if args.indirect:
+            cams = [(scene, (camera_override or scene.camera).with_size(width, height)) for scene in scenes]
+            section, claim = indirect_study(cams, methods, gt_rays, device, not args.quiet, out)
+            claims.append(claim)
         report = make_report(rows, claims, plots, images, width, height, gt_rays, str(device))
+        if args.indirect:
+            report += "\n" + section
         (out / "report.md").write_text(report)
         if args.readme:
             update_readme(Path(args.readme), summary_markdown(rows, claims, width, height, gt_rays, out))
         print(f"wrote {out / 'results.csv'} ({len(rows)} rows), {out / 'report.md'}, {len(plots)} plots, "
-              f"{len(images)} image grids")
+              f"{len(images)} image grids" + (f", {out / 'indirect.csv'}" if args.indirect else ""))
         for c in claims:
             print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
     except BaseException:

@@ -386,6 +386,25 @@ def summary_markdown(rows, claims, width, height, gt_rays, out: Path) -> str:
         _table(budget, cols)])
 
 
+def indirect_study(scenes_cams, estimators: list[str], gt_rays: int, device, progress: bool, out: Path):
+    """``validate --indirect``: the error split of each screen-space bounce among `estimators`
+    (``study.indirect``) on every (scene, camera); writes indirect.csv, returns report.md's section
+    and the claim."""
+    from ..settings import INDIRECT_METHODS, RAY_TRACED, Settings
+    from .indirect import TARGET_RATIO, report_section, study_scene, write_csv
+
+    methods = {m: Settings(method=ESTIMATORS[m][0], visibility=ESTIMATORS[m][1], indirect="on", seed=0)
+               for m in estimators if ESTIMATORS[m][0] in INDIRECT_METHODS and ESTIMATORS[m][0] not in RAY_TRACED}
+    rows = [r for scene, cam in scenes_cams for r in study_scene(scene, cam, methods, gt_rays, device, progress)]
+    write_csv(out / "indirect.csv", rows)
+    worst = max(rows, key=lambda r: r["ratio"] if not math.isnan(r["ratio"]) else math.inf)
+    claim = {"claim": f"each screen-space bounce's indirect RMSE <= {TARGET_RATIO}x leaving it out (on-screen truth)",
+             "measured": f"worst {worst['method']} on {worst['scene']}: ratio {worst['ratio']:.3f}; "
+                         f"{sum(r['holds'] for r in rows)} of {len(rows)} hold",
+             "holds": all(r["holds"] for r in rows)}
+    return report_section(rows, gt_rays), claim
+
+
 def _clip(text: str, limit: int = 110) -> str:
     """A claim's measurement shortened for the README (report.md keeps it whole)."""
     return text if len(text) <= limit else text[:limit].rsplit(";", 1)[0] + "; ..."
