@@ -195,3 +195,25 @@ def test_study_error_split_scores():
              "onscreen_again": np.full((2, 2, 3), 0.1), "direct": np.full((2, 2, 3), 0.5)}
     none = score(np.zeros((2, 2, 3)), truth)
     assert none["ratio"] == pytest.approx(1.0) and not none["holds"] and none["unseen_rmse"] == pytest.approx(0.1)
+
+
+def test_validate_indirect_writes_csv_and_section(tmp_path, capsys):
+    import csv
+
+    from warp_sshao.runtime import parallel
+
+    out = tmp_path / "val"
+    try:
+        assert main(["validate", "corner", "--indirect", "--out", str(out), "--width", "24", "--height", "16",
+                     "--gt-rays", "8", "--methods", "ssao,sshao_bitmask", "--samples", "16", "--fetches", "16",
+                     "--bands", "3", "--repeat", "1", "--quiet"]) == 0
+        rows = list(csv.DictReader(open(out / "indirect.csv")))
+        assert [r["method"] for r in rows] == ["sshao_bitmask"] and float(rows[0]["omit_rmse"]) > 0
+        report = (out / "report.md").read_text()
+        assert "## Indirect light (one bounce)" in report and "| corner | sshao_bitmask |" in report
+        assert "leaving it out" in capsys.readouterr().out
+        assert main(["validate", "corner", "--indirect", "--methods", "ssao,gtao", "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--indirect" in err[0] and not (tmp_path / "bad").exists()
+    finally:
+        parallel.set_threads(None)

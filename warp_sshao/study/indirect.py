@@ -98,8 +98,9 @@ def report_section(rows: list[dict], gt_rays: int) -> str:
              f"(`gt`, {gt_rays} rays per pixel): `est_rmse` against the on-screen truth (senders the G-buffer shows; the "
              f"estimator's error), `omit_rmse` the on-screen truth's bounce against none, `ratio` = est / omit (target "
              f"<= {TARGET_RATIO}), `unseen_rmse` the on-screen truth against the full truth (what the screen cannot "
-             f"see), `truth_noise` the truth's own Monte Carlo noise. RMSE of linear R,G,B over covered pixels. "
-             f"Target met in {held} of {len(rows)}.\n",
+             f"see), `truth_noise` the truth's own Monte Carlo noise (part of est_rmse), `*_share` the bounce's mean "
+             f"over the mean total. RMSE of linear R,G,B over covered pixels. `sshao` is the paper's point estimator; "
+             f"`sshao --indirect` at its defaults is `sshao_bitmask`. Target met in {held} of {len(rows)}.\n",
              "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in COLUMNS) + " |" for r in rows]
     return "\n".join(lines) + "\n"
