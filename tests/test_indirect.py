@@ -215,5 +215,8 @@ def test_validate_indirect_writes_csv_and_section(tmp_path, capsys):
         assert main(["validate", "corner", "--indirect", "--methods", "ssao,gtao", "--out", str(tmp_path / "bad")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "--indirect" in err[0] and not (tmp_path / "bad").exists()
+        assert main(["validate", "--indirect", "--temporal", "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--temporal" in err[0] and not (tmp_path / "bad").exists()
     finally:
         parallel.set_threads(None)

@@ -91,6 +91,8 @@ def run(args) -> int:
 
     options.require("study", "warp-sshao validate")
     samples = _int_list(args.samples, "samples", 1, 4096)
+    if args.temporal and args.indirect:
+        raise InputError("--indirect: not with --temporal (the temporal study has no bounce)")
     if args.temporal:
         return _run_temporal(args, samples[0])
     bands = _int_list(args.bands, "bands", 1, 4)
