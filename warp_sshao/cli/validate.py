@@ -45,6 +45,10 @@ def add_arguments(p) -> None:
                         "per frame, the first --samples count per frame with histories 1, 4, 16, 64 against single "
                         "frames, the ghosting in the recently-moved mask, and a still camera's convergence; writes "
                         "temporal.csv, temporal.md and a plot")
+    p.add_argument("--indirect", action="store_true",
+                   help="also the one-bounce error split: each screen-space bounce (ssdo, sshao*, vbao among --methods, "
+                        "at its defaults with --indirect) against the ray-traced full and on-screen one-bounce truths; "
+                        "writes indirect.csv and a section of report.md")
     p.add_argument("--frames", type=int, default=24, help="--temporal: frames of the orbit, 2..3600 (default 24)")
     p.add_argument("--views", type=int,
                    help="a ring of N views about each scene's bounding-box centre at its camera's distance and "
@@ -81,13 +85,15 @@ def run(args) -> int:
     from ..io import check_output_folder
     from ..scene.camera import load_camera, ring_views
     from ..scene.files import BUILTIN_SCENES, load_scene
-    from ..settings import Settings
+    from ..settings import INDIRECT_METHODS, RAY_TRACED, Settings
     from ..study.cluster import client_for
     from ..study.store import Store
     from ..study.validate import check_fetches, check_readme
 
     options.require("study", "warp-sshao validate")
     samples = _int_list(args.samples, "samples", 1, 4096)
+    if args.temporal and args.indirect:
+        raise InputError("--indirect: not with --temporal (the temporal study has no bounce)")
     if args.temporal:
         given = [f"--{k}" for k in ("tune", "views", "workers", "scheduler", "fresh") if getattr(args, k) not in (None, False)]
         if given:
@@ -98,6 +104,10 @@ def run(args) -> int:
     bad = [m for m in methods if m not in ESTIMATORS]
     if not methods or bad:
         raise InputError(f"--methods: expected a comma-separated list of {', '.join(ESTIMATORS)}, got {args.methods!r}")
+    if args.indirect and not any(ESTIMATORS[m][0] in INDIRECT_METHODS and ESTIMATORS[m][0] not in RAY_TRACED
+                                 for m in methods):
+        raise InputError(f"--indirect: --methods {args.methods!r} has no screen-space bounce "
+                         f"(expected one of ssdo, sshao, sshao_horizon, sshao_bitmask, vbao)")
     fetches = _int_list(args.fetches, "fetches", 2, 2048)
     check_fetches(fetches)
     if not 1 <= args.repeat <= 100:
@@ -186,6 +196,7 @@ def _run_study(args, study, store, job) -> int:
     from ..study.validate import (
         FILTERS,
         evaluate_claims,
+        indirect_study,
         make_pareto_plots,
         make_plots,
         make_report,
@@ -225,7 +236,14 @@ def _run_study(args, study, store, job) -> int:
                     grid[m] = z["rgb"]
         images[name] = write_grid(out / f"grid_{name}.png", grid, truth)
     width, height, gt_rays = job["width"], job["height"], job["gt_rays"]
+    section = ""
+    if args.indirect:  # in this process, not through the store: its truths are one-bounce traces
+        cams = [(scene, cam) for _spec, scene, scene_cams in study for cam in scene_cams]
+        section, claim = indirect_study(cams, job["methods"], gt_rays, job["device"], not args.quiet, out)
+        claims.append(claim)
     report = make_report(rows, claims, plots, images, width, height, gt_rays, job["device"], summary=summary)
+    if section:
+        report += "\n" + section
     if (out / "tune.md").is_file():  # a --tune run's table in the same folder
         report += "\n" + (out / "tune.md").read_text()
     with atomic_output(out / "report.md") as tmp:
@@ -233,7 +251,7 @@ def _run_study(args, study, store, job) -> int:
     if args.readme:
         update_readme(Path(args.readme), summary_markdown(summary, claims, width, height, gt_rays, out))
     print(f"wrote {out / 'results.csv'} ({len(rows)} rows), {out / 'report.md'}, {len(plots)} plots, "
-          f"{len(images)} image grids")
+          f"{len(images)} image grids" + (f", {out / 'indirect.csv'}" if args.indirect else ""))
     for c in claims:
         print(f"  [{'PASS' if c['holds'] else 'FAIL'}] {c['claim']}: {c['measured']}")
     failed = [c for c in claims if not c["holds"]]
