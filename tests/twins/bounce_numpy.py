@@ -72,8 +72,10 @@ def gather_points_np(gb: dict, planes, direct, camera, radius: float, settings) 
     return e
 
 
-def gather_slices_np(gb: dict, planes, direct, camera, radius: float, settings, bitmask: bool) -> np.ndarray:
-    """e (H, W, 3) of the slice walk (sshao --visibility horizon / bitmask, vbao), hard cut at R."""
+def gather_slices_np(gb: dict, planes, direct, camera, radius: float, settings, bitmask: bool, exits=None) -> np.ndarray:
+    """e (H, W, 3) of the slice walk (sshao --visibility horizon / bitmask, vbao), hard cut at R. `exits`:
+    the G-buffer's exit layer (inverse depths, 0 = none), which the bitmask's back end reaches to with
+    ``settings.exit_layer``."""
     h, w = gb["position"].shape[:2]
     sx, sy, tan_x, tan_y = _screen(camera)
     t_cap = math.tan(min(2 * math.atan(math.hypot(tan_x, tan_y)), math.radians(89.0)))
@@ -130,6 +132,8 @@ def gather_slices_np(gb: dict, planes, direct, camera, radius: float, settings, 
                         wgt = 0.0
                         if bitmask:
                             lam_b = (1 / ig + bias + thick) / de
+                            if settings.exit_layer and exits is not None and exits[kk] > 0:
+                                lam_b = max(lam_b, (1 / exits[kk] + bias) / de)
                             # the segment [lam, lam_b] of the ray, cut to |p - x| < R
                             w2 = 1 + t * t
                             disc = radius ** 2 * w2 - t * t * xn * xn
