@@ -6,7 +6,7 @@ import pytest
 
 from warp_sshao.cli.main import main
 
-STAGES = {"raster", "resolve", "ssao", "sshao", "ssdo", "filter", "shade", "frame_ssao", "frame_sshao",
+STAGES = {"raster", "resolve", "exit_layer", "ssao", "sshao", "ssdo", "filter", "shade", "frame_ssao", "frame_sshao",
           "frame_sshao_indirect", "frame_sshao_bitmask", "frame_sshao_bitmask_indirect"}
 
 
@@ -33,6 +33,7 @@ def test_bench_json_and_readme(tmp_path, capsys):
     assert STAGES <= set(d["stages_ms"]) and all(v > 0 or k == "shade" for k, v in d["stages_ms"].items())
     ms = d["stages_ms"]
     assert d["ratios"]["sshao_over_ssao"] == pytest.approx(ms["sshao"] / ms["ssao"])
+    assert d["ratios"]["exit_layer_over_raster"] == pytest.approx(ms["exit_layer"] / ms["raster"])
     assert d["ratios"]["frame_indirect_over_frame_sshao"] == pytest.approx(ms["frame_sshao_indirect"] / ms["frame_sshao"])
     assert d["raster_stress_ms"] > 0 and d["stress_triangles"] > 1_000_000
     assert d["thread_speedup"] > 0 and set(d["host_speedup"]) == {"compute", "stream"}

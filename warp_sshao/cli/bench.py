@@ -46,7 +46,7 @@ def run(args) -> int:
     from ..render.filtering import deinterleave, lowpass_vector
     from ..render.occlusion import METHODS, Frame
     from ..render.pipeline import camera_light_sh, render_gbuffer, scene_radius
-    from ..render.raster import rasterize, resolve_gbuffer, upload
+    from ..render.raster import exit_layer, rasterize, resolve_gbuffer, upload
     from ..render.shading import shade_fused
     from ..runtime import parallel
     from ..scene.files import load_scene
@@ -130,9 +130,11 @@ def run(args) -> int:
     from dataclasses import replace
     frame_sh = replace(frame, want_shv=True, fused_light=None)
 
-    status(f"raster and resolve ({args.scene}, {args.width}x{args.height}, {rep} runs each after a warm-up)")
+    status(f"raster, resolve and exit layer ({args.scene}, {args.width}x{args.height}, {rep} runs each after a warm-up)")
     ms["raster"] = median_time(lambda: rasterize(ds, cam), rep, sync) * 1e3
     ms["resolve"] = median_time(lambda: resolve_gbuffer(vis, ds), rep, sync) * 1e3
+    # the bitmask's second raster pass (GBuffer.exit, made once per frame; the kernel rows below reuse it)
+    ms["exit_layer"] = median_time(lambda: exit_layer(g), rep, sync) * 1e3
     # "sshao" is the paper's point estimator; sshao_horizon / sshao_bitmask the slice walk's SSSHO
     points = settings.with_(visibility="points")
     methods = {m: (lambda m=m: METHODS[m](g, frame, points)) for m in ("ssao", "sshao", "ssdo", "gtao", "vbao")}
@@ -205,6 +207,8 @@ def run(args) -> int:
                    "frame_bitmask_indirect_over_frame_bitmask": ms["frame_sshao_bitmask_indirect"]
                    / ms["frame_sshao_bitmask"],
                    "sshao_bitmask_over_ssao": ms["sshao_bitmask"] / ms["ssao"],
+                   "exit_layer_over_raster": ms["exit_layer"] / ms["raster"],
+                   "frame_sshao_bitmask_over_frame_ssao": ms["frame_sshao_bitmask"] / ms["frame_ssao"],
                    "sshao_horizon_over_ssao": ms["sshao_horizon"] / ms["ssao"],
                    "gtao_over_ssao": ms["gtao"] / ms["ssao"], "vbao_over_ssao": ms["vbao"] / ms["ssao"]},
         "raster_stress_ms": stress_ms, "stress_triangles": stress_tris,

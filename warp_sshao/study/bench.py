@@ -132,6 +132,9 @@ def _format_table(out: dict) -> str:
           f" (target <= {COST_RATIO_TARGET})   ssdo/sshao {r['ssdo_over_sshao']:.3f}")
     print(f"sshao bitmask/ssao {r['sshao_bitmask_over_ssao']:.3f}   sshao horizon/ssao {r['sshao_horizon_over_ssao']:.3f}"
           f"   gtao/ssao {r['gtao_over_ssao']:.3f}   vbao/ssao {r['vbao_over_ssao']:.3f}")
+    if "exit_layer_over_raster" in r:
+        print(f"exit layer / raster {r['exit_layer_over_raster']:.3f}   frame sshao --visibility bitmask / frame ssao "
+              f"{r['frame_sshao_bitmask_over_frame_ssao']:.3f}")
     if "frame_temporal_over_frame_sshao" in r:
         print(f"temporal accumulation (reprojection, tests, blend): frame sshao --temporal / frame sshao "
               f"{r['frame_temporal_over_frame_sshao']:.3f}")
