@@ -401,11 +401,10 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                             # back end: where the sample's pixel ray leaves its closed surface
                             # (the exit layer, at inverse depth ie: lambda q = (1/ie + bias) ig), else
                             # the thickness behind the front
+                            # (branch-free, as the whole lane loop: use_exit 0 reads the placeholder's 0)
+                            ie = exits[kk * h.use_exit]
                             ub = u + h.thickness * ig
-                            if h.use_exit != 0:
-                                ie = exits[kk]
-                                if ie > 0.0:
-                                    ub = wp.max(u + ig / ie - 1.0, ub)
+                            ub = wp.where(ie > 0.0, wp.max(u + ig / wp.where(ie > 0.0, ie, 1.0) - 1.0, ub), ub)
                             w2 = 1.0 + t * t
                             disc = st[17, j] * w2 - t * t * xn * xn
                             sq = wp.sqrt(wp.max(disc, 0.0))
