@@ -137,9 +137,8 @@ class Settings:
     bounce can do). R,G,B are then direct + indirect; the EXR adds direct.* and indirect.*. Screen
     space: the direct pass marks its occluded samples or slice steps, and they are replayed on its
     direct image (sender radiance), blurred, times the albedo; indirect RMSE against the on-screen
-    truth 0.18-0.43x that of leaving it out (sshao bitmask, seven scenes, 320x240, R = 0.5). Cost: the
-    frame 1.15-1.42x (points) / 1.46-1.47x (bitmask) the frame without (two bench runs, figure1
-    1280x720, a loaded 2-core host)."""
+    truth 0.20-0.37x that of leaving it out (sshao bitmask, nine scenes, 160x120). Cost: the frame
+    1.83x (points) / 1.60x (bitmask) the frame without (bench, figure1 1280x720, AVX2, 2 threads)."""
 
     def __post_init__(self):
         validate(self)
