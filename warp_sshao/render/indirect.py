@@ -32,8 +32,6 @@ and multiplied by the receiver's albedo after the blur (``shade_indirect``), so 
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import warp as wp
 
@@ -49,15 +47,23 @@ from .occlusion.common import (
     sample_rows,
     seeded_pattern,
 )
-from .occlusion.horizon import SECTOR_COS, SECTOR_SIN, HorizonParams, exits_of, fast_atan2, horizon_params, horizon_rows
+from .occlusion.horizon import (
+    FSECTORS,
+    HALF_PI,
+    PI,
+    SECTOR_COS,
+    SECTOR_SIN,
+    HorizonParams,
+    exits_of,
+    fast_atan2,
+    horizon_params,
+    horizon_rows,
+    occluder_bits,
+)
 from .raster import GBuffer, pixel_albedo
 
 wp.set_module_options(FMA_OPTIONS)
 
-PI = wp.constant(math.pi)
-HALF_PI = wp.constant(0.5 * math.pi)
-FSECTORS = wp.constant(32.0)
-ONES = wp.constant(wp.uint32(0xFFFFFFFF))
 
 
 @wp.func
@@ -221,28 +227,8 @@ def slices_gathered(p: OcclusionParams, h: HorizonParams, bitmask: int, row: int
             u = 1.0 + p.bias * ig
             w = float(0.0)
             if bitmask != 0:
-                ub = u + h.thickness * ig
-                if h.use_exit != 0:  # the direct pass's back end (horizon.sample_slices)
-                    ie = exits[kk]
-                    if ie > 0.0:
-                        ub = wp.max(u + ig / ie - 1.0, ub)
-                w2 = 1.0 + t * t
-                disc = r2 * w2 - t * t * xn * xn
-                sq = wp.sqrt(wp.max(disc, 0.0))
-                lf = wp.max(u * w2, qs * (xn - sq))
-                lb = wp.min(ub * w2, qs * (xn + sq))
-                ok = ok and disc > 0.0 and lf < lb
-                xq = xn * qs * w2
-                th_f = fast_atan2(t * lf, xq - lf)
-                th_b = fast_atan2(t * lb, xq - lb)
-                a0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
-                a1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
-                first = int(wp.ceil(wp.clamp(a0, 0.0, FSECTORS) - 0.5))
-                last = int(wp.floor(wp.clamp(a1, 0.0, FSECTORS) - 0.5))
-                b_lo = wp.uint32(wp.clamp(first, 0, 31))
-                b_hi = wp.uint32(wp.clamp(last, 0, 31))
-                bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
-                if ok and last >= first and last >= 0 and first <= 31:
+                bits = occluder_bits(ok, u, ig, exits[kk * h.use_exit], h.thickness, qs, xn, t, r2, base)
+                if bits != wp.uint32(0):
                     fresh = bits & ~mask
                     mask = mask | bits
                     while fresh != wp.uint32(0):  # per run of new sectors [lo, end): G(end) - G(lo)

@@ -204,6 +204,37 @@ def fast_atan2(y: float, x: float) -> float:
     r = wp.where(x < 0.0, PI - r, r)
     return wp.where(y < 0.0, -r, r)
 
+@wp.func(inline=True)
+def occluder_bits(ok: bool, u: float, ig: float, ie: float, thickness: float, qs: float, xn: float, t: float,
+                  r2: float, base: float) -> wp.uint32:
+    """The bitmask sectors one step's occluder covers (0: none), shared by the walk and the bounce's replay.
+    The occluder is the segment from the step's point to its back end along the pixel ray, lambda q in
+    [u, ub]: where the exit layer has the ray leave its closed surface (inverse depth ie > 0: lambda q =
+    (1/ie + bias) ig) or the thickness behind the front, whichever is farther. Only its part inside the
+    ball of radius R about x occludes (the hard cut): lambda (1 + t^2) in xn -+ sqrt(disc), all taken times
+    (1 + t^2) (the angles are scale-free): no division. Sectors whose centres (i + 1/2) lie between the
+    two ends' angles are set. Branch-free, as the lane loop it runs in."""
+    ub = u + thickness * ig
+    ub = wp.where(ie > 0.0, wp.max(u + ig / wp.where(ie > 0.0, ie, 1.0) - 1.0, ub), ub)
+    w2 = 1.0 + t * t
+    disc = r2 * w2 - t * t * xn * xn
+    sq = wp.sqrt(wp.max(disc, 0.0))
+    lf = wp.max(u * w2, qs * (xn - sq))
+    lb = wp.min(ub * w2, qs * (xn + sq))
+    xq = xn * qs * w2
+    th_f = fast_atan2(t * lf, xq - lf)
+    th_b = fast_atan2(t * lb, xq - lb)
+    u0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
+    u1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
+    first = int(wp.ceil(wp.clamp(u0, 0.0, FSECTORS) - 0.5))
+    last = int(wp.floor(wp.clamp(u1, 0.0, FSECTORS) - 0.5))
+    b_lo = wp.uint32(wp.clamp(first, 0, 31))
+    b_hi = wp.uint32(wp.clamp(last, 0, 31))
+    bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
+    valid = ok and disc > 0.0 and lf < lb and last >= first and last >= 0 and first <= 31
+    return wp.where(valid, bits, wp.uint32(0))
+
+
 
 def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bool, ao_only: bool, falloff: bool,
                   record: bool = False):
@@ -394,40 +425,12 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                         fb = t * u
                         rho2 = fa * fa + fb * fb
                         if wp.static(bitmask):
-                            # the occluder is the segment from the point to the point pushed back in depth
-                            # by the thickness, lambda q in [u, ub]; only its part inside the ball of
-                            # radius R about x occludes (the hard cut): lambda (1 + t^2) in xn -+ sqrt(disc).
-                            # Taken times (1 + t^2) (the angles are scale-free): no division
-                            # back end: where the sample's pixel ray leaves its closed surface
-                            # (the exit layer, at inverse depth ie: lambda q = (1/ie + bias) ig), else
-                            # the thickness behind the front
-                            # (branch-free, as the whole lane loop: use_exit 0 reads the placeholder's 0)
-                            ie = exits[kk * h.use_exit]
-                            ub = u + h.thickness * ig
-                            ub = wp.where(ie > 0.0, wp.max(u + ig / wp.where(ie > 0.0, ie, 1.0) - 1.0, ub), ub)
-                            w2 = 1.0 + t * t
-                            disc = st[17, j] * w2 - t * t * xn * xn
-                            sq = wp.sqrt(wp.max(disc, 0.0))
-                            lf = wp.max(u * w2, qs * (xn - sq))
-                            lb = wp.min(ub * w2, qs * (xn + sq))
-                            ok = ok and disc > 0.0 and lf < lb
-                            xq = xn * qs * w2
-                            th_f = fast_atan2(t * lf, xq - lf)
-                            th_b = fast_atan2(t * lb, xq - lb)
-                            base = sv[9, j]
-                            u0 = (wp.min(th_f, th_b) - base) * (FSECTORS / PI)
-                            u1 = (wp.max(th_f, th_b) - base) * (FSECTORS / PI)
-                            # sectors whose centres (i + 1/2) lie in [u0, u1]
-                            first = int(wp.ceil(wp.clamp(u0, 0.0, FSECTORS) - 0.5))
-                            last = int(wp.floor(wp.clamp(u1, 0.0, FSECTORS) - 0.5))
-                            b_lo = wp.uint32(wp.clamp(first, 0, 31))
-                            b_hi = wp.uint32(wp.clamp(last, 0, 31))
-                            bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
-                            set_ = ok and last >= first and last >= 0 and first <= 31
+                            bits = occluder_bits(ok, u, ig, exits[kk * h.use_exit], h.thickness, qs, xn, t, st[17, j],
+                                                 sv[9, j])
                             if wp.static(record):  # the step covers a sector not yet covered
-                                fresh = wp.where(set_, bits & ~masks[j], wp.uint32(0))
+                                fresh = bits & ~masks[j]
                                 rec[j] = rec[j] | wp.where(fresh != wp.uint32(0), step_bit, wp.uint32(0))
-                            masks[j] = masks[j] | wp.where(set_, bits, wp.uint32(0))
+                            masks[j] = masks[j] | bits
                         else:
                             ok = ok and rho2 < st[17, j] * qs * qs
                             rho_q = wp.sqrt(wp.max(rho2, 1.0e-30))
