@@ -6,7 +6,6 @@ from raycast import compare_with_raycast
 
 from warp_sshao.render.raster import (
     EMPTY_KEY,
-    _no_planes,
     camera_vertices,
     raster_params,
     rasterize,
@@ -14,6 +13,7 @@ from warp_sshao.render.raster import (
     resolve_gbuffer,
     upload_scene,
 )
+from warp_sshao.runtime import buffers
 from warp_sshao.scene.camera import Camera
 
 
@@ -74,8 +74,8 @@ def coverage_counts(v, f, cam):
     counts = np.zeros((cam.height, cam.width), np.int32)
     for t in range(len(f)):
         key = wp.full((cam.height, cam.width), value=wp.int64(EMPTY_KEY), dtype=wp.int64, device="cpu")
-        wp.launch(rasterize_triangles, dim=1, inputs=[params, verts, ds.faces, t, 1, key, _no_planes("cpu")],
-                  device="cpu")
+        behind = buffers.placeholder((1, 3), float, "cpu")  # the visibility pass: no G-buffer to lie behind
+        wp.launch(rasterize_triangles, dim=1, inputs=[params, verts, ds.faces, t, 1, key, behind], device="cpu")
         counts += key.numpy() != EMPTY_KEY
     return counts
 

@@ -752,25 +752,6 @@ def camera_vertices(scene: DeviceScene, params: RasterParams) -> wp.array:
     return out
 
 
-@functools.lru_cache(maxsize=None)
-def _no_planes_on(device_name: str) -> wp.array:
-    return wp.zeros((1, 3), dtype=float, device=device_name)
-
-
-def _no_planes(device) -> wp.array:
-    """The visibility pass's `behind` argument: a (1, 3) table, no depth test against a G-buffer."""
-    return _no_planes_on(str(wp.get_device(device)))
-
-
-@functools.lru_cache(maxsize=None)
-def _no_groups_on(device_name: str) -> wp.array:
-    return wp.zeros(1, dtype=wp.int32, device=device_name)
-
-
-def _no_groups(device) -> wp.array:
-    return _no_groups_on(str(wp.get_device(device)))
-
-
 def _raster_keys(verts: wp.array, faces: wp.array, camera: Camera, behind: wp.array) -> wp.array:
     """(tiles, H, W) int64 keys of `faces` rasterized with `behind` (``rasterize_triangles``)."""
     device = verts.device
@@ -801,7 +782,7 @@ def exit_layer(g: GBuffer) -> wp.array:
     ensure_loaded(__name__, device)
     keys = _raster_keys(g.vertices, g.faces, g.camera, g.plane)
     out = buffers.empty(g.shape[0] * g.shape[1], float, device)
-    groups = g.face_group if g.face_group is not None else _no_groups(device)
+    groups = g.face_group if g.face_group is not None else buffers.placeholder(1, wp.int32, device)
     launch_rows(resolve_exits, g.shape, [keys, g.prim_index, g.vertices, g.faces, groups, out], device)
     return out
 
@@ -811,7 +792,7 @@ def rasterize(scene: DeviceScene, camera: Camera) -> VisBuffer:
     device = scene.vertices.device
     ensure_loaded(__name__, device)
     verts = camera_vertices(scene, raster_params(camera))
-    keys = _raster_keys(verts, scene.faces, camera, _no_planes(device))
+    keys = _raster_keys(verts, scene.faces, camera, buffers.placeholder((1, 3), float, device))
     return VisBuffer(keys, camera, verts)
 
 

@@ -8,6 +8,7 @@ test is CPython's reference count, which counts views and arrays held by results
 """
 from __future__ import annotations
 
+import functools
 import sys
 import threading
 
@@ -33,6 +34,17 @@ def _take(key) -> wp.array | None:
         if sys.getrefcount(a) <= _IDLE_REFS:
             return a
     return None
+
+
+@functools.lru_cache(maxsize=None)
+def _placeholder(shape: tuple, dtype, device_name: str) -> wp.array:
+    return wp.zeros(shape, dtype=dtype, device=device_name)
+
+
+def placeholder(shape, dtype, device=None) -> wp.array:
+    """A small zero array, made once per (shape, dtype, device) and kept, for a kernel argument that a
+    launch reads as 0 or not at all (an input the mode does without). Never write to it."""
+    return _placeholder(*_key(shape, dtype, device))
 
 
 def empty(shape, dtype, device=None) -> wp.array:

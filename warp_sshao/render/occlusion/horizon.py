@@ -668,17 +668,12 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     return res
 
 
-@functools.lru_cache(maxsize=None)
-def _no_exits_on(device_name: str) -> wp.array:
-    return wp.zeros(1, dtype=float, device=device_name)
-
-
 def exits_of(gbuffer: GBuffer, settings: Settings, bitmask: bool) -> wp.array:
     """The walk's `exits`: the G-buffer's exit layer for the bitmask with ``exit_layer``, else a
     placeholder it never reads."""
     if bitmask and settings.exit_layer:
         return gbuffer.exit
-    return _no_exits_on(str(wp.get_device(gbuffer.device)))
+    return buffers.placeholder(1, float, gbuffer.device)
 
 
 def gtao(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
