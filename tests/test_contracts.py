@@ -16,7 +16,7 @@ BOX = '[[mesh]]\nshape = "box"\n'
 
 def _other_value(f: dataclasses.Field):
     """A valid value of Settings field `f` other than its default, in TOML syntax."""
-    d = f.default
+    d = getattr(Settings(), f.name)
     if f.name in CHOICES:
         return next(f'"{c}"' for c in CHOICES[f.name] if c != d)
     if isinstance(d, bool):
@@ -26,7 +26,7 @@ def _other_value(f: dataclasses.Field):
     if isinstance(d, float):
         return repr(d / 2 if d else 0.5)
     if f.name == "thickness":
-        return '"0.25R"'
+        return '"0.7R"'
     if d is None and f.name == "radius":
         return "0.25"
     raise AssertionError(f"no test value for the new setting {f.name!r} ({f.type}): add one here")
@@ -45,12 +45,30 @@ def _load(tmp_path, render_table: str, *argv):
 def test_every_settings_field_is_a_render_key(tmp_path, field):
     text = _other_value(field)
     settings = _load(tmp_path, f"{field.name} = {text}\n")
-    assert getattr(settings, field.name) == tomllib.loads(f"v = {text}")["v"] != field.default
+    assert getattr(settings, field.name) == tomllib.loads(f"v = {text}")["v"] != getattr(Settings(), field.name)
 
 
 def test_distances_sphere_in_a_scene_file(tmp_path):
     assert _load(tmp_path, 'distances = "sphere"\n').distances == "sphere"
     assert _load(tmp_path, 'distances = "sphere"\n', "--distances", "volume").distances == "volume"
+
+
+def test_estimator_defaults_follow_the_method_and_yield_to_given_values(tmp_path):
+    from warp_sshao.settings import ESTIMATOR_DEFAULTS, ESTIMATORS, PER_ESTIMATOR, estimator_defaults
+
+    assert set(ESTIMATOR_DEFAULTS) - {None} <= set(ESTIMATORS)
+    for est, (method, visibility) in ESTIMATORS.items():
+        s = Settings(method=method, visibility=visibility)
+        assert {n: getattr(s, n) for n in PER_ESTIMATOR} == estimator_defaults(method, visibility)
+    horizon = Settings(visibility="horizon")
+    assert (horizon.slices, horizon.steps) != (Settings().slices, Settings().steps)
+    # changing the estimator re-takes its defaults, a value given stays
+    assert horizon.with_(visibility="bitmask") == Settings(visibility="bitmask")
+    assert horizon.with_(steps=5).with_(visibility="bitmask").steps == 5
+    # a scene file's value and a flag win over the estimator's default
+    assert _load(tmp_path, 'visibility = "horizon"\nslices = 3\n').slices == 3
+    assert _load(tmp_path, 'visibility = "horizon"\n', "--visibility", "bitmask").slices == Settings().slices
+    assert _load(tmp_path, 'visibility = "horizon"\n', "--steps", "6").slices == horizon.slices
 
 
 def test_method_names_have_one_source():

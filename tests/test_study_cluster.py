@@ -19,7 +19,9 @@ from warp_sshao.study.store import cell_key, scene_hash, truth_key
 
 TINY = ["corner", "--width", "24", "--height", "18", "--gt-rays", "16", "--methods", "ssao,sshao_bitmask",
         "--samples", "4,16", "--fetches", "8,16", "--bands", "1,3", "--repeat", "1", "--quiet"]
-ROWS = 2 * 2 * 2 + 4 * 2 * 2 + 2  # ssao: samples x bands x 2 filters; sshao_bitmask: 4 filters; gt1, gt3
+# ssao: samples x bands x 2 filters; sshao_bitmask: fetches x bands x 2 (its low-pass is off by
+# default, so "blur" is "on" and "lowpass" is "off"); gt1, gt3
+ROWS = 2 * 2 * 2 + 2 * 2 * 2 + 2
 ACCURACY = ["ao_rmse", "ao_psnr", "sht_rel_l2", "rgb_rmse", "rgb_psnr", "ssim", "flip", "ref_rgb_rmse"]
 
 
@@ -164,7 +166,7 @@ def test_tune_writes_the_train_test_table(tmp_path):
                  "--gt-rays", "16", "--workers", "1", "--quiet", "--out", "T", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     (row,) = list(csv.DictReader(open(tmp_path / "T" / "tune.csv")))
-    assert row["method"] == "ssao" and "radius_scale" in row["tuned"]
+    assert row["method"] == "ssao" and row["objective"] == "ao_rmse" and "blur" in row["tuned"]
     # the search starts from the defaults and keeps a value only when it is better on the training views
     assert float(row["train_tuned"]) <= float(row["train_default"])
     assert np.isclose(float(row["gap"]), float(row["test_tuned"]) - float(row["train_tuned"]), atol=1e-5)

@@ -9,7 +9,7 @@ import sys
 from dataclasses import MISSING, fields
 from pathlib import Path
 
-from warp_sshao.settings import Settings
+from warp_sshao.settings import PER_ESTIMATOR, Settings, default_text
 
 BEGIN, END = "<!-- settings:begin -->", "<!-- settings:end -->"
 
@@ -41,7 +41,7 @@ def table() -> str:
     docs, flag = field_docs(), flags()
     rows = ["| setting | CLI | default | meaning, range and cost |", "|---|---|---|---|"]
     for f in fields(Settings):
-        default = f.default if f.default is not MISSING else ""
+        default = default_text(f.name) if f.name in PER_ESTIMATOR else f.default if f.default is not MISSING else ""
         rows.append(f"| `{f.name}` | `{flag.get(f.name, '')}` | `{default}` | {docs.get(f.name, '')} |")
     return "\n".join(rows)
 

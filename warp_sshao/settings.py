@@ -18,6 +18,7 @@ VISIBILITIES = ("points", "horizon", "bitmask")
 INDIRECTS = ("off", "on", "onscreen")
 INDIRECT_METHODS = ("ssdo", "sshao", "vbao", "gt", "reference")  # the methods with a bounce
 RAY_TRACED = ("gt", "reference")
+AO_METHODS = ("ssao", "gtao", "vbao")  # estimate ao alone, shaded as ao x the unshadowed SH irradiance
 # The one list of method names (``--method``, scene files, validation), each with its one-line
 # description; ``render.occlusion.METHODS`` implements every name but "gbuffer" and checks that it does.
 METHODS = {
@@ -37,6 +38,40 @@ MAX_RADIUS = 1e30  # finite radii stay far inside float32
 # indices and per-pixel seeds stay far inside int32; whether an image fits in memory is the memory
 # guard's call (cli.options.check_memory), not this limit's.
 MAX_SIDE = 16384
+# The study's estimators (``validate --methods``, the tuning table): a screen-space method and, for
+# sshao, its visibility; ssao and ssdo sample points, gtao walks horizons, vbao sets a bitmask.
+ESTIMATORS = {"ssao": ("ssao", "points"), "ssdo": ("ssdo", "points"), "sshao": ("sshao", "points"),
+              "sshao_horizon": ("sshao", "horizon"), "sshao_bitmask": ("sshao", "bitmask"),
+              "gtao": ("gtao", "horizon"), "vbao": ("vbao", "bitmask")}
+# Defaults that depend on the estimator: the values `validate --tune` chose on training views and
+# checked on held-out ones (study.tune; docs/study.md, "Held-out tuning"). A field left unset (None)
+# takes its estimator's value, else the shared one under None; a value given is never replaced.
+ESTIMATOR_DEFAULTS = {
+    None: {"slices": 1, "steps": 8, "thickness": "0.3R", "lowpass_sigma_deg": 4.0},
+    "sshao_horizon": {"slices": 2, "steps": 4},
+    "sshao_bitmask": {"lowpass_sigma_deg": 0.0},
+}
+PER_ESTIMATOR = tuple(ESTIMATOR_DEFAULTS[None])
+
+
+def estimator_of(method: str, visibility: str) -> str:
+    """The study's name of `method` with `visibility` (a key of ESTIMATORS for the screen-space ones)."""
+    return method if method != "sshao" or visibility == "points" else f"sshao_{visibility}"
+
+
+def default_text(name: str) -> str:
+    """A PER_ESTIMATOR field's defaults in words (``--help``, docs/settings.md), e.g. "sshao_horizon 2, else 1"."""
+    own = [f"{est} {d[name]:g}" if isinstance(d[name], float) else f"{est} {d[name]}"
+           for est, d in ESTIMATOR_DEFAULTS.items() if est is not None and name in d]
+    shared = ESTIMATOR_DEFAULTS[None][name]
+    return ", ".join(own + [("else " if own else "") + (f"{shared:g}" if isinstance(shared, float) else str(shared))])
+
+
+def estimator_defaults(method: str, visibility: str) -> dict:
+    """The PER_ESTIMATOR fields' defaults of `method` with `visibility`."""
+    return {**ESTIMATOR_DEFAULTS[None], **ESTIMATOR_DEFAULTS.get(estimator_of(method, visibility), {})}
+
+
 # Temporal accumulation (render --temporal, render.temporal): frames blended with weight 1/N.
 DEFAULT_HISTORY = 4
 MAX_HISTORY = 256
@@ -56,8 +91,9 @@ class Settings:
     samples in the hemisphere's volume, occluded where the G-buffer is closer); the visible arcs are
     projected into shV and shT exactly. Bitmask by default: AO PSNR against the ray-traced truth
     (320x240, R = 0.5, defaults, filters on) corner / spheres / thin / stairs / terrain 35.1 / 31.8 /
-    30.1 / 33.0 / 36.5 dB against the points' 26.7 / 22.2 / 18.1 / 22.9 / 30.7 (horizon 35.3 / 26.6 /
-    23.5 / 31.6 / 36.0), and on figure1 the shaded RMSE 0.29x SSAO's (points 0.88x). Cost: points ~N
+    30.1 / 33.0 / 36.5 dB against the points' 26.7 / 22.2 / 18.1 / 22.9 / 30.7 (horizon, 2 x 4: 32.8 /
+    26.1 / 24.2 / 30.1 / 33.9), and on figure1 the shaded RMSE 0.28x SSAO's (horizon 0.53x, points
+    0.90x). Cost: points ~N
     depth fetches (sampling kernel ~1.3x SSAO's at 16); horizon and bitmask 2 x slices x steps
     fetches (``steps``), the bitmask one raster pass more (the exit layer)."""
     samples: int = 16
@@ -88,33 +124,40 @@ class Settings:
     deinterleave: bool = True
     """Geometry-aware 4x4 blur that merges the 16 sets (paper step 3). Cost: a 5-tap horizontal and a
     5-tap vertical pass (ends at half weight: centred)."""
-    lowpass_sigma_deg: float = 8.0
-    """Angular std. dev. (degrees, 0..90) of the SH-domain Gaussian low-pass; 0 switches it off.
-    Band l is scaled by exp(-l(l+1) sigma^2 / 2). Default from a sweep against the ray-traced truth
-    (figure1, corner, spheres; 4 and 16 samples; 2-4 bands; blur on): shaded RMSE relative to no
-    low-pass, mean (worst) 4 deg 0.990 (1.007), 8 deg 0.988 (1.122), 12 deg 1.059 (1.532), 18 deg
+    lowpass_sigma_deg: float | None = None
+    """Angular std. dev. (degrees, 0..90) of sshao's SH-domain Gaussian low-pass; 0 switches it off.
+    Band l is scaled by exp(-l(l+1) sigma^2 / 2). Default per estimator, from the held-out tuning
+    (docs/study.md): 4 deg for the point and horizon visibilities (held-out shaded RMSE, 8 deg -> 4:
+    points 0.02292 -> 0.02228), 0 for the bitmask, whose blurred visibility the low-pass only widens
+    (0.01188 at 8 deg -> 0.01007 at 0; figure1 320x240 0.00966 -> 0.00928). A sweep of the points
+    (figure1, corner, spheres; 4 and 16 samples; 2-4 bands; blur on), shaded RMSE relative to no
+    low-pass, mean (worst): 4 deg 0.990 (1.007), 8 deg 0.988 (1.122), 12 deg 1.059 (1.532), 18 deg
     1.379 (2.904). Cost: none (folded into the blur's last pass or the lighting vector)."""
-    slices: int = 1
+    slices: int | None = None
     """Slices per pixel of gtao, vbao and sshao with horizon or bitmask visibility, 1..64; the 4x4
-    interleave rotates them per pixel (16 x slices directions per block, merged by the blur). At equal
-    fetches steps before slices (sshao bitmask, mean AO PSNR against the ray-traced truth of five scenes,
-    320x240, R = 0.5: 32 fetches 1 x 16 32.42 dB, 2 x 8 32.40; 64 fetches 2 x 16 33.65, 4 x 8 32.47), and
+    interleave rotates them per pixel (16 x slices directions per block, merged by the blur). Default
+    per estimator (held-out tuning, docs/study.md): 2 for sshao horizon (2 x 4: held-out shaded RMSE
+    0.01791 at 1 x 8 -> 0.01656, while its AO PSNR falls, five-scene mean 30.55 -> 29.39 dB), else 1:
+    at equal fetches steps before slices (sshao bitmask, mean AO PSNR against the ray-traced truth of
+    five scenes, 320x240, R = 0.5: 32 fetches 1 x 16 32.42 dB, 2 x 8 32.40; 64 fetches 2 x 16 33.65, 4 x 8 32.47), and
     a slice costs more than 8 steps (its setup and SH projection). Cost: linear."""
-    steps: int = 8
+    steps: int | None = None
     """Depth fetches per slice and side (gtao, vbao, horizon/bitmask sshao), 1..256, evenly spread out
-    to the screen extent of R, jittered per pattern set. The defaults (1 x 8 x 2 sides) fetch as often
-    as SSAO's 16 samples: sshao bitmask mean AO PSNR (as for slices) 1 x 2 24.03, 1 x 4 28.86, 1 x 8
-    31.45, 1 x 16 32.42 dB (ssao-16 24.13). Cost: linear, ~0.2x SSAO-16's sampling kernel per step
+    to the screen extent of R, jittered per pattern set. Default per estimator: 4 for sshao horizon,
+    else 8; the defaults (1 x 8 or 2 x 4, x 2 sides) fetch as often as SSAO's 16 samples: sshao
+    bitmask mean AO PSNR (as for slices) 1 x 2 24.03, 1 x 4 28.86, 1 x 8 31.45, 1 x 16 32.42 dB
+    (ssao-16 24.13). Cost: linear, ~0.2x SSAO-16's sampling kernel per step
     (both sides) plus ~0.6x per pixel and slice (figure1 1280x720, 2 threads on a loaded host: 1 x 2
     ~0.9x, 1 x 8 2.2-2.9x; 3.56x in a bench run on a quieter host, where SSAO runs faster)."""
-    thickness: float | str = "0.3R"
+    thickness: float | str | None = None
     """Occluder thickness of the bitmask (vbao, sshao --visibility bitmask) where the exit layer has
     none or less (open surfaces, planes, thin boards): a sample occludes the sectors between its
     surface point and that point pushed back along its pixel ray by this much in depth. World units (> 0), or
     a multiple of R written "<k>R" (e.g. "0.3R"). It also bridges the gaps between a slice's steps.
     With the exit layer, AO PSNR (sshao bitmask 1 x 8, five-scene mean, 320x240, R = 0.5) 0.2R /
     0.25R / 0.3R / 0.35R / 0.4R / 0.5R: 32.29 / 33.03 / 33.30 / 33.30 / 33.14 / 32.68 dB; 0.3R has
-    the best worst scene (thin 30.11; 0.35R 29.68). Held out: figure1 26.84, bunny 34.84 (0.5R
+    the best worst scene (thin 30.11; 0.35R 29.68), and the held-out tuning keeps it (0.2R, 0.3R, 0.5R,
+    1R for sshao bitmask and vbao). Held out: figure1 26.84, bunny 34.84 (0.5R
     without the exit layer: 24.94, 30.85). Cost: 0."""
     exit_layer: bool = True
     """Bitmask occluders (vbao, sshao --visibility bitmask) as thick as they are: where a sample lands
@@ -141,10 +184,17 @@ class Settings:
     1.83x (points) / 1.60x (bitmask) the frame without (bench, figure1 1280x720, AVX2, 2 threads)."""
 
     def __post_init__(self):
+        unset = frozenset(n for n in PER_ESTIMATOR if getattr(self, n) is None)
+        object.__setattr__(self, "_unset", unset)  # not a field: equal settings compare equal
+        for name, v in estimator_defaults(self.method, self.visibility).items():
+            if name in unset:
+                object.__setattr__(self, name, v)
         validate(self)
 
     def with_(self, **changes) -> "Settings":
-        return replace(self, **changes)
+        """A copy with `changes`; the fields that took their estimator's default take the new
+        estimator's (``with_(method="gtao")`` is ``Settings(method="gtao", ...)``)."""
+        return replace(self, **{n: None for n in self._unset if n not in changes}, **changes)
 
 
 FIELD_NAMES = tuple(f.name for f in fields(Settings))
@@ -248,7 +298,7 @@ def settings_from_dict(d: dict, source: str, base: Settings | None = None) -> Se
     if isinstance(values.get("radius"), str) and values["radius"].strip().lower() in ("inf", "infinity"):
         values["radius"] = math.inf
     try:
-        return replace(base, **values)
+        return base.with_(**values)
     except InputError as e:
         raise InputError(f"{source}: {e}") from None
 

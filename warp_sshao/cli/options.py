@@ -8,7 +8,7 @@ import sys
 from dataclasses import fields
 
 from ..errors import InputError
-from ..settings import DISTANCES, MAX_SIDE, METHODS, VISIBILITIES, Settings
+from ..settings import DISTANCES, MAX_SIDE, METHODS, VISIBILITIES, Settings, default_text
 
 DEFAULT_SCENE = "figure1"
 # Per pixel the render keeps ~40 float32 buffers (G-buffer, SH vectors before and after filtering),
@@ -120,7 +120,8 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
     p.add_argument("--no-deinterleave", dest="deinterleave", action="store_false", default=None,
                    help="skip the geometry-aware 4x4 blur (default: on)")
     p.add_argument("--lowpass", dest="lowpass_sigma_deg", type=float,
-                   help=f"SH Gaussian low-pass std. dev. in degrees, 0..90, 0 = off (default {d.lowpass_sigma_deg})")
+                   help=f"SH Gaussian low-pass std. dev. in degrees, 0..90, 0 = off "
+                        f"(default {default_text('lowpass_sigma_deg')})")
     p.add_argument("--gt-rays", dest="gt_rays", type=int,
                    help=f"rays per pixel of the ray-traced truth, 1..65536 (default {d.gt_rays})")
     p.add_argument("--indirect", dest="indirect", action="store_const", const="on", default=None,
@@ -133,10 +134,10 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
                    help=f"SSSHO's visibility: point samples (the paper), per-slice horizons or a 32-sector bitmask "
                         f"per slice (default {d.visibility})")
     p.add_argument("--slices", type=int, help=f"slices per pixel of gtao, vbao, horizon/bitmask sshao, 1..64 "
-                                              f"(default {d.slices}); cost ~slices x steps")
-    p.add_argument("--steps", type=int, help=f"depth fetches per slice and side, 1..256 (default {d.steps})")
+                                              f"(default {default_text('slices')}); cost ~slices x steps")
+    p.add_argument("--steps", type=int, help=f"depth fetches per slice and side, 1..256 (default {default_text('steps')})")
     p.add_argument("--thickness", help=f"bitmask occluder thickness: world units, or a multiple of R as '0.5R' "
-                                       f"(default {d.thickness})")
+                                       f"(default {default_text('thickness')})")
     p.add_argument("--falloff", type=float, help=f"horizon falloff over the outer fraction of R, 0..1, 0 = hard cut "
                                                  f"(default {d.falloff})")
 

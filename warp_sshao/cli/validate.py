@@ -5,7 +5,8 @@ import contextlib
 import sys
 from pathlib import Path
 
-from ..study.validate import ESTIMATORS, README_BEGIN, README_END
+from ..settings import ESTIMATORS
+from ..study.validate import README_BEGIN, README_END
 from . import options
 
 

@@ -16,7 +16,7 @@ import warp as wp
 from .. import __version__, sh
 from ..io import EXR_CHANNELS, split_channels
 from ..scene.camera import Camera
-from ..settings import Settings, resolve_radius
+from ..settings import AO_METHODS, Settings, resolve_radius
 from . import indirect as bounce
 from .filtering import deinterleave, deinterleave_shade, deinterleave_shade_ao, lowpass_vector, sh_lowpass
 from .occlusion import METHODS, Frame, OcclusionResult
@@ -194,7 +194,7 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
 
     t0 = time.perf_counter()
     screen_space = settings.method in ("ssao", "sshao", "ssdo", "gtao", "vbao")
-    ao_only = settings.method in ("ssao", "gtao", "vbao")  # shaded ao x unshadowed SH irradiance
+    ao_only = settings.method in AO_METHODS
     nb = settings.bands * settings.bands
     lowpass = screen_space and settings.method == "sshao" and settings.lowpass_sigma_deg > 0.0
     g_l = lowpass_vector(settings.bands, math.radians(settings.lowpass_sigma_deg)) if lowpass else None

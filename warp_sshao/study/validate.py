@@ -18,30 +18,35 @@ import math
 from dataclasses import asdict
 from pathlib import Path
 
+from ..settings import ESTIMATORS
+
 FILTERS = {
     "on": dict(deinterleave=True, lowpass_sigma_deg=None),
     "off": dict(deinterleave=False, lowpass_sigma_deg=0.0),
     "blur": dict(deinterleave=True, lowpass_sigma_deg=0.0),
     "lowpass": dict(deinterleave=False, lowpass_sigma_deg=None),
 }
-# validate's method names: the point methods, and the slice-walk estimators (issue-15 baselines);
-# "sshao" is the paper's point estimator here whatever sshao's default visibility, so that the
-# paper's claims below keep comparing the paper's estimator
-ESTIMATORS = {"ssao": ("ssao", "points"), "ssdo": ("ssdo", "points"), "sshao": ("sshao", "points"),
-              "sshao_horizon": ("sshao", "horizon"), "sshao_bitmask": ("sshao", "bitmask"),
-              "gtao": ("gtao", "horizon"), "vbao": ("vbao", "bitmask")}
+# validate's method names are settings.ESTIMATORS: "sshao" is the paper's point estimator there
+# whatever sshao's default visibility, so that the paper's claims below compare the paper's estimator
 SLICE_WALKS = ("sshao_horizon", "sshao_bitmask", "gtao", "vbao")
 README_BEGIN = "<!-- validate:begin -->"
 README_END = "<!-- validate:end -->"
 
 
-def slice_split(fetches: int) -> tuple[int, int]:
-    """(slices, steps) of a slice walk that reads `fetches` depths per pixel (2 sides x slices x steps):
-    steps first up to 16, then slices. sshao bitmask, mean AO PSNR of five scenes (docs/horizon.md):
-    32 fetches 1 x 16 32.42 dB, 2 x 8 32.40 (a slice costs more than 8 steps); 64 fetches 2 x 16 33.65,
-    4 x 8 32.47."""
-    steps = min(fetches // 2, 16)
-    return fetches // (2 * steps), steps
+def slice_split(fetches: int, method: str = "sshao_bitmask") -> tuple[int, int]:
+    """(slices, steps) of slice walk `method` reading `fetches` depths per pixel (2 sides x slices x
+    steps): the method's default slices where they divide the budget (else one), the steps up to 16,
+    then more slices; at 16 fetches, the method's defaults. Steps before slices: sshao bitmask, mean AO
+    PSNR of five scenes (docs/horizon.md), 32 fetches 1 x 16 32.42 dB, 2 x 8 32.40 (a slice costs
+    more than 8 steps); 64 fetches 2 x 16 33.65, 4 x 8 32.47."""
+    from ..settings import Settings
+
+    name, visibility = ESTIMATORS[method]
+    pairs = fetches // 2
+    slices = Settings(method=name, visibility=visibility).slices
+    slices = slices if pairs % slices == 0 else 1
+    steps = min(pairs // slices, 16)
+    return pairs // steps, steps
 
 
 def check_fetches(values: list[int]) -> None:
@@ -160,11 +165,15 @@ def plan_cells(views: list[tuple[str, object, list]], methods, samples, fetches,
             combos = [(m, n, b, f, d, r) for m in methods for n in (fetches if m in SLICE_WALKS else samples)
                       for b in bands for f in filters for d in distances for r in ranges
                       if m.startswith("sshao") or f in ("on", "off")]
+            seen = set()
             for m, n, b, f, d, r in combos:
                 method, visibility = ESTIMATORS[m]
-                walk = dict(zip(("slices", "steps"), slice_split(n))) if m in SLICE_WALKS else {}
+                walk = dict(zip(("slices", "steps"), slice_split(n, m))) if m in SLICE_WALKS else {}
                 settings = Settings(method=method, visibility=visibility, samples=16 if walk else n, bands=b, distances=d,
                                     range_check=r, seed=0, **walk, **{k: x for k, x in FILTERS[f].items() if x is not None})
+                if settings in seen:  # a filter that is another for this method (low-pass off by default: blur is on)
+                    continue
+                seen.add(settings)
                 meta = dict(scene=scene.name, view=v, method=m, samples="-" if walk else n, bands=b, filter=f,
                             distances=d, range_check=r, visibility=visibility, slices=walk.get("slices", "-"),
                             steps=walk.get("steps", "-"), fetches=n)
@@ -392,7 +401,7 @@ def make_pareto_plots(rows: list[dict], out: Path, threads: int) -> list[str]:
 
     at = dict(bands=3, filter="on", distances=Settings().distances, range_check=True)
     names = []
-    for scene in sorted({r["scene"] for r in rows if not r["method"].startswith("gt")}):
+    for scene in sorted({r["scene"] for r in rows if r["method"] in ESTIMATORS}):
         sel = [r for r in _find(rows, scene=scene, **at) if r["method"] in ESTIMATORS]
         if not sel:
             continue
@@ -462,7 +471,7 @@ def summary_rows(rows: list[dict]) -> list[dict]:
     from ..settings import Settings
 
     d = Settings().distances
-    return [r for r in rows if r["method"].startswith("gt") or
+    return [r for r in rows if r["method"] not in ESTIMATORS or  # the truth's rows, gt<bands>
             (r["bands"] == 3 and r["distances"] == d and r["range_check"] is True and r["filter"] in ("on", "off")
              and (r["fetches"] == 16 if r["method"] in SLICE_WALKS else r["samples"] in (4, 16)))]
 
