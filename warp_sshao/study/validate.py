@@ -303,27 +303,32 @@ def evaluate_claims(rows: list[dict]) -> list[dict]:
 
 
 def horizon_claims(rows: list[dict]) -> list[dict]:
-    """Issue 15's targets for the slice-walk estimators, from the rows at their default slices x steps
-    (3 bands, filters on) beside SSAO's 16 samples."""
+    """The slice-walk estimators' targets (docs/horizon.md), from the rows at each one's default slices x
+    steps (3 bands, filters on) beside SSAO's 16 samples."""
     import numpy as np
 
     from ..settings import Settings
 
     s = Settings()
     at = dict(bands=3, filter="on", distances=s.distances, range_check=True)
-    default = dict(slices=s.slices, steps=s.steps, **at)
+
+    def default(m):
+        d = Settings(method=ESTIMATORS[m][0], visibility=ESTIMATORS[m][1])
+        return dict(slices=d.slices, steps=d.steps, **at)
+
     claims = []
     for m, each, mean in (("sshao_bitmask", 29.0, 33.0), ("gtao", 26.0, None)):
-        sel = _find(rows, method=m, **default)
+        sel = _find(rows, method=m, **default(m))
         if sel:
             v = [r["ao_psnr"] for r in sel]
-            claims.append({"claim": f"{m} at its defaults ({s.slices} x {s.steps}): AO PSNR >= {each:g} dB on every "
+            claims.append({"claim": f"{m} at its defaults ({default(m)['slices']} x {default(m)['steps']}): AO PSNR "
+                                    f">= {each:g} dB on every "
                                     "scene"
                            + (f" and >= {mean:g} dB on average" if mean else ""),
                            "measured": "; ".join(f"{r['scene']} {r['ao_psnr']:.2f}" for r in sel)
                            + f"; mean {np.mean(v):.2f}",
                            "holds": bool(min(v) >= each and (mean is None or np.mean(v) >= mean))})
-    b = _find(rows, method="sshao_bitmask", scene="figure1", **default)
+    b = _find(rows, method="sshao_bitmask", scene="figure1", **default("sshao_bitmask"))
     a = _find(rows, method="ssao", scene="figure1", samples=16, **at)
     if a and b:
         ratio = b[0]["rgb_rmse"] / a[0]["rgb_rmse"]
