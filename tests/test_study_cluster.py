@@ -62,6 +62,31 @@ def test_two_workers_give_the_rows_of_one(one_worker, tmp_path):
     assert {x["view"] for x in rows(one_worker)} == {"0"}
 
 
+def _stored_count(out) -> int:
+    try:
+        with sqlite3.connect(f"file:{out}/store.sqlite?mode=ro", uri=True) as db:
+            return db.execute("SELECT count(*) FROM cells").fetchone()[0]
+    except sqlite3.Error:  # not created yet
+        return 0
+
+
+def test_ctrl_c_says_in_one_line_what_the_store_keeps(tmp_path):
+    out = tmp_path / "I"
+    p = subprocess.Popen([sys.executable, "-m", "warp_sshao", "validate", *TINY, "--workers", "1", "--out", str(out)],
+                         cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while p.poll() is None and time.time() < deadline and not _stored_count(out):
+        time.sleep(0.01)
+    p.send_signal(signal.SIGINT)
+    err = p.communicate(timeout=120)[1]
+    assert p.returncode == 130, err
+    lines = [line for line in err.splitlines() if line.startswith("warp-sshao:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    kept = _stored_count(out)
+    assert 0 < kept < ROWS and lines[0] == (f"warp-sshao: interrupted; {kept} finished cells are kept in "
+                                            f"{out / 'store.sqlite'}; the same command resumes"), err
+
+
 def test_a_killed_run_resumes_without_a_lost_or_repeated_row(one_worker, tmp_path):
     out = tmp_path / "C"
     p = subprocess.Popen([sys.executable, "-m", "warp_sshao", "validate", *TINY, "--workers", "2", "--out", str(out)],
@@ -69,11 +94,7 @@ def test_a_killed_run_resumes_without_a_lost_or_repeated_row(one_worker, tmp_pat
     stored, deadline = 0, time.time() + 240
     try:
         while p.poll() is None and time.time() < deadline:
-            try:
-                with sqlite3.connect(f"file:{out}/store.sqlite?mode=ro", uri=True) as db:
-                    stored = db.execute("SELECT count(*) FROM cells").fetchone()[0]
-            except sqlite3.Error:  # not created yet
-                stored = 0
+            stored = _stored_count(out)
             if stored:
                 break
             time.sleep(0.01)

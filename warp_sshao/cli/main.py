@@ -100,10 +100,9 @@ def main(argv: list[str] | None = None) -> int:
         return _main(sys.argv[1:] if argv is None else argv)
     except KeyboardInterrupt as e:  # also during the imports and parsing before a command runs
         signum = getattr(e, "signum", signal.SIGINT)
-        if signum == signal.SIGINT:
-            print("warp-sshao: interrupted; no output written", file=sys.stderr)
-        else:
-            print(f"warp-sshao: stopped by {signal.Signals(signum).name}; no output written", file=sys.stderr)
+        how = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
+        # a command that keeps finished work (validate's results store) says what it kept
+        print(f"warp-sshao: {how}; {getattr(e, 'kept', 'no output written')}", file=sys.stderr)
         if as_program:
             _exit_now_if_busy(128 + signum)
         return 128 + signum

@@ -156,9 +156,8 @@ def run(args) -> int:
                 job = dict(methods=methods, samples=samples, fetches=fetches, bands=bands, width=width, height=height,
                            gt_rays=gt_rays, device=str(device), threads=args.threads or 1, client=client)
                 return (_run_tune if args.tune else _run_study)(args, study, store, job)
-            except KeyboardInterrupt:  # SIGINT, SIGTERM, SIGHUP: what is stored stays
-                print(f"warp-sshao: {len(store.keys())} finished cells are kept in {store.path}; the same command "
-                      f"resumes", file=sys.stderr)
+            except KeyboardInterrupt as e:  # SIGINT, SIGTERM, SIGHUP: what is stored stays, and main says so
+                e.kept = f"{len(store.keys())} finished cells are kept in {store.path}; the same command resumes"
                 raise
             finally:
                 store.close()
