@@ -169,6 +169,55 @@ def test_cli_exr_and_png(tmp_path):
     assert png.stat().st_size > 0
 
 
+@pytest.mark.parametrize("method,visibility", CASES[:3])
+def test_gather_lanes_equal_one_lane(monkeypatch, method, visibility):
+    """The gather's CPU build (16 pixel lanes) against its one-lane build (the CUDA shape), on one
+    direct pass: width 37 (a partial lane group), background, several words of step bits (2 slices x
+    12 steps, 40 samples) and the falloff. Each lane sums its own marked samples or steps in walk order,
+    as the one-lane build does; the lane group's marks say where e can be nonzero."""
+    from warp_sshao.runtime import parallel
+
+    scene = load_scene("corner")
+    cam = scene.camera.with_size(37, 23)
+    s = Settings(method=method, visibility=visibility, slices=2, steps=12, samples=40, falloff=0.3)
+    r, frame, occ = _sampled(scene, cam, s)
+    out = {}
+    for lanes in (16, 1):
+        monkeypatch.setattr(parallel, "CPU_LANES", lanes)
+        e, groups = indirect.gather_groups(r.gbuffer, frame, s, r.rgb, occ)
+        out[lanes] = e.numpy(), groups.numpy()
+    e16, g16 = out[16]
+    assert e16.max() > 0.02
+    # FP contraction may differ between the vector and the scalar build: a sample on a pixel boundary
+    # may land on the neighbour (on this AVX2 host: bit-identical)
+    close = np.all(np.abs(e16 - out[1][0]) <= 1e-6, axis=2)
+    assert close.mean() > 0.99, close.mean()
+    assert g16.shape == (23, 3) and out[1][1].shape == (23, 37)
+    nonzero = np.any(e16 != 0, axis=2)
+    assert np.array_equal(np.repeat(g16, 16, axis=1)[:, :37] | ~nonzero, np.ones_like(nonzero))  # unmarked: e = 0
+    assert not np.all(g16)
+
+
+@pytest.mark.parametrize("lanes", [16, 1])
+def test_blur_with_shading_equals_blur_then_add(monkeypatch, lanes):
+    """``filtering.deinterleave_indirect`` (the second pass shading, the lanes skipping unmarked groups)
+    against ``deinterleave`` then ``add_indirect``: bit-identical, in the CPU and the one-lane build."""
+    from warp_sshao.render import filtering
+    from warp_sshao.runtime import parallel
+
+    monkeypatch.setattr(parallel, "CPU_LANES", lanes)
+    scene = load_scene("figure1")
+    cam = scene.camera.with_size(70, 40)
+    s = Settings(visibility="bitmask")
+    r, frame, occ = _sampled(scene, cam, s)
+    e, groups = indirect.gather_groups(r.gbuffer, frame, s, r.rgb, occ)
+    ind, rgb = filtering.deinterleave_indirect(e, r.gbuffer, r.radius, r.rgb, groups if lanes > 1 else None)
+    ind2, rgb2 = indirect.add_indirect(filtering.deinterleave(e, r.gbuffer, r.radius), r.gbuffer, r.rgb)
+    assert ind.numpy().max() > 0.01 and (lanes == 1 or not np.all(groups.numpy()))
+    np.testing.assert_array_equal(ind.numpy(), ind2.numpy())
+    np.testing.assert_array_equal(rgb.numpy(), rgb2.numpy())
+
+
 def test_gather_needs_recorded_steps():
     scene = load_scene("corner")
     cam = scene.camera.with_size(8, 6)

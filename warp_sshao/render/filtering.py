@@ -139,6 +139,20 @@ def blur_shade_ao_pass(row0: int, ao: wp.array2d(dtype=float), gb_position: wp.a
 
 
 @wp.kernel
+def blur_indirect_pass(row0: int, e: wp.array2d(dtype=wp.vec3), gb_position: wp.array2d(dtype=wp.vec3),
+                       gb_normal: wp.array2d(dtype=wp.vec3), gb_prim: wp.array2d(dtype=wp.int32),
+                       face_albedo: wp.array(dtype=wp.vec3), inv_tol: float, direct: wp.array2d(dtype=wp.vec3),
+                       out_indirect: wp.array2d(dtype=wp.vec3), out_rgb: wp.array2d(dtype=wp.vec3)):
+    # the vertical pass over the bounce's gather e with its shading, indirect = albedo x max(e, 0) and
+    # rgb = direct + indirect, as indirect.add_indirect does it
+    r, col = wp.tid()
+    row = row0 + r
+    ind = exit_radiance(gb_prim[row, col], face_albedo, blurred(e, gb_position, gb_normal, inv_tol, 0, row, col))
+    out_indirect[row, col] = ind
+    out_rgb[row, col] = direct[row, col] + ind
+
+
+@wp.kernel
 def scale_sh(row0: int, factors: vec16, src: wp.array2d(dtype=vec16), out: wp.array2d(dtype=vec16)):
     r, col = wp.tid()
     row = row0 + r
@@ -156,10 +170,15 @@ BLUR_PASS = {_t: wp.overload(blur_pass, {"src": wp.array2d(dtype=_t), "scale": _
 # so that the lane loops run in SIMD registers. `blur_pass` is the one-pixel twin (CUDA, and the
 # tests' reference). The buffers are float views (H, W, channels). Figure1 1280x720, fused frame:
 # both passes and the shading 36 -> 23 ms.
-def _make_blur_lanes(lanes: int, channels: int, shade: str) -> wp.Kernel:
+def _make_blur_lanes(lanes: int, channels: int, shade: str, sparse: bool = False) -> wp.Kernel:
     """One pass over a `channels`-float buffer. `shade` "lit" (channels 4: irradiance, ao) is the
     vertical pass that shades as ``blur_shade_pass`` does, "ao" (channels 1) as ``blur_shade_ao_pass``
-    does; both write (rgb, ao). "" writes the blurred buffer."""
+    does; both write (rgb, ao). "indirect" (channels 3: the bounce's gather e) is the vertical pass
+    that shades as ``blur_indirect_pass`` does, writing indirect to `out` and `addend` + indirect to
+    `out_sum`. "" writes the blurred buffer. `sparse`: a group of lanes whose taps read only groups that
+    `groups` leaves unmarked (``groups_zero``: the buffer is 0 there) writes 0, the blurred value
+    exactly, without weighing them: the bounce's e is 0 wherever nothing occluded (figure1 1280x720:
+    two thirds of the groups)."""
     Acc = wp.types.matrix(shape=(channels, lanes), dtype=wp.float32)
     Centre = wp.types.matrix(shape=(7, lanes), dtype=wp.float32)  # x, n, n . x
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
@@ -169,12 +188,26 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str) -> wp.Kernel:
     def blur_lanes(row0: int, src: wp.array3d(dtype=float), gb_position: wp.array3d(dtype=float),
                    gb_normal: wp.array3d(dtype=float), gb_prim: wp.array2d(dtype=wp.int32),
                    face_albedo: wp.array2d(dtype=float), inv_tol: float, horizontal: int, scale: Scale,
-                   quadric: Quadric, out: wp.array3d(dtype=float), out_ao: wp.array2d(dtype=float)):
+                   quadric: Quadric, groups: wp.array2d(dtype=wp.int32), addend: wp.array3d(dtype=float),
+                   out: wp.array3d(dtype=float),
+                   out_ao: wp.array2d(dtype=float), out_sum: wp.array3d(dtype=float)):
         r, group = wp.tid()
         row = row0 + r
         c0 = group * wp.static(lanes)
         h = src.shape[0]
         w = src.shape[1]
+        if wp.static(sparse):
+            if groups_zero(groups, row, group, horizontal):
+                j = int(0)
+                while j < wp.static(lanes):
+                    col = c0 + j
+                    if col < w:
+                        for ch in range(wp.static(channels)):
+                            out[row, col, ch] = 0.0
+                            if wp.static(shade == "indirect"):
+                                out_sum[row, col, ch] = addend[row, col, ch]
+                    j += 1
+                return
         ctr = Centre()
         acc = Acc()
         wsum = Lanes()
@@ -234,10 +267,10 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str) -> wp.Kernel:
                 if wp.static(shade == "lit"):
                     a = wp.clamp(acc[3, j], 0.0, 1.0)
                 for ch in range(3):
-                    if wp.static(shade == "lit"):
-                        e = acc[ch, j]
-                    else:
+                    if wp.static(shade == "ao"):
                         e = quadric_channel(quadric, ch, ctr[3, j], ctr[4, j], ctr[5, j]) * a
+                    else:  # "lit": the filtered irradiance; "indirect": the filtered gather
+                        e = acc[ch, j]
                     rgba[ch, j] = face_albedo[p, ch] * seen * wp.max(e, 0.0)
                 rgba[3, j] = a
                 j += 1
@@ -245,7 +278,11 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str) -> wp.Kernel:
         while j < wp.static(lanes):
             col = c0 + j
             if col < w:
-                if wp.static(shade != ""):
+                if wp.static(shade == "indirect"):
+                    for ch in range(3):
+                        out[row, col, ch] = rgba[ch, j]
+                        out_sum[row, col, ch] = addend[row, col, ch] + rgba[ch, j]
+                elif wp.static(shade != ""):
                     out[row, col, 0] = rgba[0, j]
                     out[row, col, 1] = rgba[1, j]
                     out[row, col, 2] = rgba[2, j]
@@ -256,16 +293,36 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str) -> wp.Kernel:
             j += 1
 
     module = lane_module(__name__, lanes, SIMD_OPTIONS)
-    key = f"blur_lanes_{lanes}_{channels}{'_' + shade if shade else ''}"
+    key = f"blur_lanes_{lanes}_{channels}{'_' + shade if shade else ''}{'_sparse' if sparse else ''}"
     return wp.Kernel(blur_lanes, key=key, module=wp.get_module(module))
+
+
+@wp.func
+def groups_zero(groups: wp.array2d(dtype=wp.int32), row: int, group: int, horizontal: int) -> bool:
+    """Whether no lane group that the taps of group `group` of `row` read is marked in `groups` (the
+    gather's ``indirect.gather_groups``, one entry per group of the same lane count): the groups beside
+    it along the row (horizontal != 0), and those of rows row - 2 .. row + 2 (vertical: the horizontal
+    pass spread each marked group's values into the groups beside it)."""
+    r0 = row
+    r1 = row + 1
+    if horizontal == 0:
+        r0 = wp.max(row - 2, 0)
+        r1 = wp.min(row + 3, groups.shape[0])
+    marked = int(0)
+    for tr in range(r0, r1):
+        for g in range(wp.max(group - 1, 0), wp.min(group + 2, groups.shape[1])):
+            marked = marked | groups[tr, g]
+    return marked == 0
 
 
 @functools.cache
 def blur_lanes_kernels(lanes: int) -> dict:
-    """The blur kernels for `lanes` pixel lanes, keyed (channels, shade), made on first use, every
-    variant of a lane count at once so that its module compiles once with all of them."""
-    return {(c, shade): _make_blur_lanes(lanes, c, shade)
-            for c, shade in ((1, ""), (3, ""), (4, ""), (16, ""), (4, "lit"), (1, "ao"))}
+    """The blur kernels for `lanes` pixel lanes, keyed (channels, shade, sparse), made on first use,
+    every variant of a lane count at once so that its module compiles once with all of them."""
+    return {(c, shade, sparse): _make_blur_lanes(lanes, c, shade, sparse)
+            for c, shade, sparse in ((1, "", False), (3, "", False), (4, "", False), (16, "", False),
+                                     (4, "lit", False), (1, "ao", False), (3, "", True), (3, "indirect", False),
+                                     (3, "indirect", True))}
 
 
 def _channels(dtype) -> int:
@@ -278,19 +335,25 @@ def _float_view(a: wp.array) -> wp.array:
 
 
 def _blur_lanes(lanes: int, src: wp.array, gbuffer: GBuffer, inv_tol: float, horizontal: int, scale,
-                out: wp.array, shade: str = "", out_ao: wp.array | None = None, quadric: Quadric | None = None) -> None:
+                out: wp.array, shade: str = "", out_ao: wp.array | None = None, quadric: Quadric | None = None,
+                groups: wp.array | None = None, addend: wp.array | None = None, out_sum: wp.array | None = None) -> None:
     channels = _channels(src.dtype)
     scale_vec = wp.types.vector(length=channels, dtype=wp.float32)(
         *([scale] if channels == 1 else [scale[i] for i in range(channels)]))
     if out_ao is None:
-        out_ao = buffers.empty((1, 1), float, src.device)  # written by the shading variant only
+        out_ao = buffers.empty((1, 1), float, src.device)  # written by the shading variants only
+    if out_sum is None:  # read and written by the bounce's variant only
+        addend = out_sum = buffers.empty((1, 1), wp.vec3, src.device)
+    sparse = groups is not None
+    if groups is None:
+        groups = buffers.placeholder((1, 1), wp.int32, src.device)
     albedo = gbuffer.face_albedo
     if albedo.shape[0] == 0:  # the shading lanes read entry 0 for empty pixels (weighted 0): there must be one
         albedo = wp.zeros(1, dtype=wp.vec3, device=src.device)
-    launch_rows(blur_lanes_kernels(lanes)[channels, shade], gbuffer.shape,
+    launch_rows(blur_lanes_kernels(lanes)[channels, shade, sparse], gbuffer.shape,
                 [_float_view(src), gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.prim_index,
-                 albedo.view(float), inv_tol, horizontal, scale_vec, Quadric() if quadric is None else quadric,
-                 _float_view(out), out_ao], src.device, lanes)
+                 albedo.view(float), inv_tol, horizontal, scale_vec, Quadric() if quadric is None else quadric, groups,
+                 _float_view(addend), _float_view(out), out_ao, _float_view(out_sum)], src.device, lanes)
 
 
 def lowpass_vector(bands: int, sigma_rad: float) -> vec16:
@@ -370,6 +433,32 @@ def deinterleave_shade_ao(ao: wp.array, gbuffer: GBuffer, radius: float, quadric
     launch_rows(blur_shade_ao_pass, gbuffer.shape, [tmp, gbuffer.position, gbuffer.sh_normal, gbuffer.prim_index,
                                                     gbuffer.face_albedo, inv_tol, quadric, rgb, out_ao], device)
     return rgb, out_ao
+
+
+def deinterleave_indirect(e: wp.array, gbuffer: GBuffer, radius: float, direct: wp.array,
+                          groups: wp.array | None = None) -> tuple[wp.array, wp.array]:
+    """``deinterleave`` of the bounce's gather e (vec3) followed by ``indirect.add_indirect``, the second
+    blur pass and the shading in one kernel: (indirect, rgb = direct + indirect), equal to the two
+    stages in turn. `groups` (CPU lanes: ``indirect.gather_groups``'s, for this device's lane count):
+    the passes skip the lane groups whose taps read only 0 (``_make_blur_lanes``)."""
+    device = e.device
+    ensure_loaded(__name__, device)
+    inv_tol = _inv_tolerance(radius)
+    tmp = buffers.empty(e.shape, wp.vec3, device)
+    indirect = buffers.empty(e.shape, wp.vec3, device)
+    rgb = buffers.empty(e.shape, wp.vec3, device)
+    lanes = pixel_lanes(device)
+    unit = _unit(wp.vec3)
+    if lanes > 1:
+        _blur_lanes(lanes, e, gbuffer, inv_tol, 1, unit, tmp, groups=groups)
+        _blur_lanes(lanes, tmp, gbuffer, inv_tol, 0, unit, indirect, shade="indirect", groups=groups, addend=direct,
+                    out_sum=rgb)
+        return indirect, rgb
+    launch_rows(BLUR_PASS[wp.vec3], gbuffer.shape, [e, gbuffer.position, gbuffer.sh_normal, inv_tol, 1, unit, tmp],
+                device)
+    launch_rows(blur_indirect_pass, gbuffer.shape, [tmp, gbuffer.position, gbuffer.sh_normal, gbuffer.prim_index,
+                                                    gbuffer.face_albedo, inv_tol, direct, indirect, rgb], device)
+    return indirect, rgb
 
 
 def sh_lowpass(src: wp.array, bands: int, sigma_rad: float) -> wp.array:

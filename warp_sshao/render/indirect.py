@@ -28,24 +28,38 @@ piece stays occluded and adds nothing.
 e is RGB (three floats per pixel), not SH radiance: the receiver is Lambertian and shaded with the
 normal the gather used, so SH would only be dotted back with the same clamped cosine (9 x 3 floats
 through the blur for the same image). e is blurred by the geometry-aware ``filtering.deinterleave``
-and multiplied by the receiver's albedo after the blur (``shade_indirect``), so albedo edges stay sharp.
+and multiplied by the receiver's albedo after the blur, so albedo edges stay sharp: the blur's second
+pass does it and adds the direct light (``filtering.deinterleave_indirect``; ``add_indirect`` without
+the blur).
+
+Cost. Marked samples and steps are sparse (figure1 640x360: a third of the covered pixels mark any,
+0.95 samples per covered pixel at 16 points, 0.64 steps at the bitmask's 1 x 8), so the gather runs
+across pixel lanes (``_make_gatherers``) with the work split by kind: where a sample or step lands, and
+the depth test, in every lane (SIMD); the G-buffer reads, in a plain loop over the lanes that marked it
+only. Against one pixel per thread (8 per thread, a data-dependent loop over each pixel's own bits):
+points 0.76x, bitmask 0.79x, horizon 0.69x (one thread, in-process A/B, 15 interleaved repetitions).
+The lane groups with no mark are what the blur skips (``gather_groups``).
 """
-from __future__ import annotations
+
+import functools
 
 import numpy as np
 import warp as wp
 
 from ..runtime import buffers
-from ..runtime.parallel import FMA_OPTIONS, ensure_loaded, launch_rows
+from ..runtime.parallel import FMA_OPTIONS, SIMD_OPTIONS, ensure_loaded, lane_module, launch_rows, pixel_lanes
 from ..sampling import tangent_frame
 from ..settings import Settings
 from .occlusion.common import (
     Frame,
     OcclusionParams,
     OcclusionResult,
+    cached_table,
     derive_params,
+    lane_inputs_type,
+    lane_views,
+    pattern_row,
     sample_rows,
-    seeded_pattern,
 )
 from .occlusion.horizon import (
     FSECTORS,
@@ -54,10 +68,10 @@ from .occlusion.horizon import (
     SECTOR_COS,
     SECTOR_SIN,
     HorizonParams,
+    cached_horizon_table,
     exits_of,
     fast_atan2,
     horizon_params,
-    horizon_rows,
     occluder_bits,
 )
 from .raster import GBuffer, pixel_albedo
@@ -74,12 +88,23 @@ def pixel_of(p: OcclusionParams, fc: float, fr: float) -> int:
     return ir * p.width + ic
 
 
+@wp.func(inline=True)
+def sender_faces(x: wp.vec3, k: int, flat_position: wp.array2d(dtype=float), flat_normal: wp.array2d(dtype=float)) -> bool:
+    """Whether the G-buffer pixel k (flat index into (H W, 3) float views) faces x: its Lo reaches x."""
+    y = wp.vec3(flat_position[k, 0], flat_position[k, 1], flat_position[k, 2])
+    n = wp.vec3(flat_normal[k, 0], flat_normal[k, 1], flat_normal[k, 2])
+    return wp.dot(n, x - y) > 0.0
+
+
 @wp.func
-def sender_radiance(x: wp.vec3, k: int, gb_position: wp.array(dtype=wp.vec3), gb_normal: wp.array(dtype=wp.vec3),
-                    direct: wp.array(dtype=wp.vec3)) -> wp.vec3:
-    """Lo of the G-buffer pixel k towards x: its direct exit radiance, 0 where its normal faces away from x."""
-    y = gb_position[k]
-    return wp.where(wp.dot(gb_normal[k], x - y) > 0.0, direct[k], wp.vec3(0.0))
+def group_marked(p: OcclusionParams, steps: wp.array3d(dtype=wp.uint32), row: int, c0: int, lanes: int) -> wp.uint32:
+    """The union of the marked bits of the `lanes` pixels from column c0 (past the edge: the last pixel)."""
+    m = wp.uint32(0)
+    for j in range(lanes):
+        cl = wp.min(c0 + j, p.width - 1)
+        for wd in range(steps.shape[2]):
+            m = m | steps[row, cl, wd]
+    return m
 
 
 @wp.func
@@ -101,219 +126,326 @@ def sector_edge_weight(i: int, base: float, cb: float, sb: float, nv: float, nd:
     return arc_weight(base + float(i) * (PI / FSECTORS), c, s, nv, nd)
 
 
-@wp.func
-def points_gathered(p: OcclusionParams, row: int, col: int, gb_position: wp.array2d(dtype=wp.vec3),
-                    gb_normal: wp.array2d(dtype=wp.vec3), flat_position: wp.array(dtype=wp.vec3),
-                    flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
-                    pattern: wp.array2d(dtype=wp.vec4), interleave: int, steps: wp.array3d(dtype=wp.uint32)) -> wp.vec3:
-    """e of pixel (row, col) from its occluded samples; pattern[set, i] = (tangent-frame offset of sample
-    i in units of R, c_i)."""
-    e = wp.vec3(0.0)
-    x = gb_position[row, col]
-    f = tangent_frame(gb_normal[row, col])
-    s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
-    for wd in range(steps.shape[2]):
-        m = steps[row, col, wd]
-        while m != wp.uint32(0):
-            rest = m & (m - wp.uint32(1))
-            q = pattern[s, wd * 32 + int(wp.bit_count((m ^ rest) - wp.uint32(1)))]
-            m = rest
-            sp = x + f * wp.vec3(q[0], q[1], q[2]) * p.radius
-            ds = -sp[2]
-            k = pixel_of(p, p.sx * sp[0] / ds + p.half_width, p.half_height - p.sy * sp[1] / ds)
-            e += q[3] * sender_radiance(x, k, flat_position, flat_normal, direct)
-    return e
+def _make_gatherers(lanes: int) -> dict:
+    """The gather kernels for `lanes` pixel lanes (``common``'s "pixel lanes"), keyed "points",
+    "bitmask" and "horizon". A group of lanes walks the union of its lanes' marked samples or steps in
+    order; a lane takes a sample or step only where its own bit is set (selects, no branch), so that
+    each lane sums exactly what the one-pixel walk sums, in the same order. Groups without a marked
+    bit write zeros at once."""
+    Mask = wp.types.vector(length=lanes, dtype=wp.uint32)
+    Ints = wp.types.vector(length=lanes, dtype=wp.int32)
+    Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
+    Inputs = lane_inputs_type(lanes)
+    Acc = wp.types.matrix(shape=(3, lanes), dtype=wp.float32)
+    Frames = wp.types.matrix(shape=(9, lanes), dtype=wp.float32)  # points: the tangent frame, row-major
+    PointRow = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # ``point_rows``
+    SliceRow = wp.types.matrix(shape=(3, lanes), dtype=wp.float32)  # ``horizon.horizon_rows``
+    # slices, per lane: |x| (0), x / |x| (1..3), the view frame's e1 (4..6) and e2 (7..9), t_max (10)
+    View = wp.types.matrix(shape=(11, lanes), dtype=wp.float32)
+    # per lane and slice: screen map d0, d1, u0, u1, v0, v1 (0..5), n.v, n.d, |n_p| (6..8), the walk
+    # lengths t+, t- (9, 10), the sector base angle and its cosine and sine (11..13), the horizon
+    # cosines (14, 15)
+    Slice = wp.types.matrix(shape=(16, lanes), dtype=wp.float32)
 
+    def gather_points(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
+                      gb_normal: wp.array3d(dtype=float), flat_position: wp.array2d(dtype=float),
+                      flat_normal: wp.array2d(dtype=float), direct: wp.array2d(dtype=float),
+                      pattern: wp.array2d(dtype=PointRow), steps: wp.array3d(dtype=wp.uint32),
+                      out_e: wp.array3d(dtype=float), out_groups: wp.array2d(dtype=wp.int32)):
+        r, group = wp.tid()
+        row = row0 + r
+        c0 = group * wp.static(lanes)
+        acc = Acc()
+        marked = group_marked(p, steps, row, c0, wp.static(lanes)) != wp.uint32(0)
+        out_groups[row, group] = wp.where(marked, 1, 0)
+        if marked:
+            gx = Inputs()
+            j = int(0)
+            while j < wp.static(lanes):
+                cl = wp.min(c0 + j, p.width - 1)
+                for k in range(3):
+                    gx[k, j] = gb_position[row, cl, k]
+                    gx[3 + k, j] = gb_normal[row, cl, k]
+                j += 1
+            fr = Frames()
+            j = int(0)
+            while j < wp.static(lanes):
+                f = tangent_frame(wp.vec3(gx[3, j], gx[4, j], gx[5, j]))
+                for a in range(3):
+                    for b in range(3):
+                        fr[a * 3 + b, j] = f[a, b]
+                j += 1
+            q = pattern_row(p, row, c0)
+            for wd in range(steps.shape[2]):
+                mask = Mask()
+                todo = wp.uint32(0)
+                j = int(0)
+                while j < wp.static(lanes):
+                    m = steps[row, wp.min(c0 + j, p.width - 1), wd]
+                    # nothing on background, nor past the image's edge
+                    mask[j] = wp.where(gx[2, j] < 0.0 and c0 + j < p.width, m, wp.uint32(0))
+                    todo = todo | mask[j]
+                    j += 1
+                while todo != wp.uint32(0):
+                    rest = todo & (todo - wp.uint32(1))
+                    low = todo ^ rest
+                    todo = rest
+                    pt = pattern[q, wd * 32 + int(wp.bit_count(low - wp.uint32(1)))]
+                    ks = Ints()
+                    j = int(0)
+                    while j < wp.static(lanes):  # where the sample lands, in every lane
+                        x = wp.vec3(gx[0, j], gx[1, j], gx[2, j])
+                        f = wp.mat33(fr[0, j], fr[1, j], fr[2, j], fr[3, j], fr[4, j], fr[5, j], fr[6, j], fr[7, j],
+                                     fr[8, j])
+                        sp = x + f * wp.vec3(pt[0, j], pt[1, j], pt[2, j]) * p.radius
+                        ds = -sp[2]
+                        ks[j] = pixel_of(p, p.sx * sp[0] / ds + p.half_width, p.half_height - p.sy * sp[1] / ds)
+                        j += 1
+                    j = int(0)
+                    while j < wp.static(lanes):  # the sender, read by the lanes that marked the sample only
+                        if (mask[j] & low) != wp.uint32(0):
+                            k = ks[j]
+                            if sender_faces(wp.vec3(gx[0, j], gx[1, j], gx[2, j]), k, flat_position, flat_normal):
+                                for ch in range(3):
+                                    acc[ch, j] = acc[ch, j] + pt[3, j] * direct[k, ch]
+                        j += 1
+        j = int(0)
+        while j < wp.static(lanes):
+            if c0 + j < p.width:
+                for ch in range(3):
+                    out_e[row, c0 + j, ch] = acc[ch, j]
+            j += 1
 
-@wp.func
-def slices_gathered(p: OcclusionParams, h: HorizonParams, bitmask: int, row: int, col: int,
-                    gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
-                    planes: wp.array2d(dtype=float), exits: wp.array(dtype=float), flat_position: wp.array(dtype=wp.vec3),
-                    flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
-                    pattern: wp.array2d(dtype=wp.vec3), interleave: int, steps: wp.array3d(dtype=wp.uint32)) -> wp.vec3:
-    """e of pixel (row, col): ``horizon``'s slice walk replayed at its marked steps (bit (slice * steps +
-    step) * 2 + side), bitmask (1) or horizon (0) visibility; pattern[set, slice * steps + step] =
-    (cos phi, sin phi, step fraction)."""
-    e = wp.vec3(0.0)
-    x = gb_position[row, col]
-    n = gb_normal[row, col]
-    xn = wp.max(wp.length(x), 1.0e-30)
-    ax = x / xn
-    fv = tangent_frame(-ax)
-    e1 = wp.vec3(fv[0, 0], fv[1, 0], fv[2, 0])
-    e2 = wp.vec3(fv[0, 1], fv[1, 1], fv[2, 1])
-    rr = p.radius / xn
-    tmax = wp.where(rr < 1.0, wp.min(rr / wp.sqrt(wp.max(1.0 - rr * rr, 1.0e-12)), h.t_cap), h.t_cap)
-    r2 = p.radius * p.radius
-    s = wp.where(interleave != 0, (row % 4) * 4 + col % 4, 0)
-    # the current slice's walk (``horizon``): screen map, normal in the slice, walk lengths
-    cur_sl = int(-1)
-    d0 = float(0.0)
-    d1 = float(0.0)
-    u0 = float(0.0)
-    u1 = float(0.0)
-    v0 = float(0.0)
-    v1 = float(0.0)
-    nv = float(0.0)
-    nd = float(0.0)
-    npl = float(1.0)
-    tp = float(0.0)
-    tm = float(0.0)
-    base = float(0.0)  # bitmask: sector 0 starts at g - pi/2, g the normal's angle in the slice
-    cb = float(0.0)
-    sb = float(0.0)
-    mask = wp.uint32(0)
-    hor0 = float(0.0)  # horizon: the two sides' horizon cosines
-    hor1 = float(0.0)
-    for wd in range(steps.shape[2]):
-        m = steps[row, col, wd]
-        while m != wp.uint32(0):
-            rest = m & (m - wp.uint32(1))
-            b = wd * 32 + int(wp.bit_count((m ^ rest) - wp.uint32(1)))
-            m = rest
-            sl = b // (2 * h.steps)
-            k = (b // 2) % h.steps
-            side = b % 2
-            if sl != cur_sl:
-                cur_sl = sl
-                pt0 = pattern[s, sl * h.steps]
-                d = pt0[0] * e1 + pt0[1] * e2
-                d0 = -ax[2]
-                d1 = -d[2]
-                u0 = p.sx * ax[0] + p.half_width * d0
-                u1 = p.sx * d[0] + p.half_width * d1
-                v0 = p.half_height * d0 - p.sy * ax[1]
-                v1 = p.half_height * d1 - p.sy * d[1]
-                nv = -wp.dot(n, ax)
-                nd = wp.dot(n, d)
-                npl = wp.max(wp.sqrt(nv * nv + nd * nd), 1.0e-30)
-                tp = tmax
-                tm = tmax
-                for bd in range(5):
-                    num = float(0.0)
-                    den = float(1.0)
-                    if bd < 2:
-                        num = float(bd) * p.fwidth * d0 - u0
-                        den = u1 - float(bd) * p.fwidth * d1
-                    elif bd < 4:
-                        num = float(bd - 2) * p.fheight * d0 - v0
-                        den = v1 - float(bd - 2) * p.fheight * d1
-                    else:
-                        num = -d0
-                        den = d1
-                    tb = num / wp.where(den != 0.0, den, 1.0e-30)
-                    tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
-                    tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
-                base = fast_atan2(nd, nv) - HALF_PI
-                cb = nd / npl
-                sb = -nv / npl
-                mask = wp.uint32(0)
-                hor0 = -nd / npl
-                hor1 = nd / npl
-            sgn = float(1 - 2 * side)
-            t = sgn * wp.where(side == 0, tp, tm) * pattern[s, sl * h.steps + k][2]
-            de = d0 + d1 * t
-            fc = (u0 + u1 * t) / de
-            fr = (v0 + v1 * t) / de
-            on_screen = de > 0.0 and fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight
-            kk = pixel_of(p, fc, fr)
-            ic = kk % p.width
-            ir = kk // p.width
-            inv0 = planes[kk, 0]
-            ig = inv0 + planes[kk, 1] * (fc - float(ic) - 0.5) + planes[kk, 2] * (fr - float(ir) - 0.5)
-            ig = wp.where(ig > 0.0, ig, inv0)
-            ok = on_screen and inv0 > 0.0
-            qs = wp.where(ok, ig * de, 1.0)
-            u = 1.0 + p.bias * ig
-            w = float(0.0)
-            if bitmask != 0:
-                bits = occluder_bits(ok, u, ig, exits[kk * h.use_exit], h.thickness, qs, xn, t, r2, base)
-                if bits != wp.uint32(0):
-                    fresh = bits & ~mask
-                    mask = mask | bits
-                    while fresh != wp.uint32(0):  # per run of new sectors [lo, end): G(end) - G(lo)
-                        low = fresh & (~fresh + wp.uint32(1))
-                        carry = fresh + low  # the run cleared, the bit just past it set (lost past bit 31)
-                        past = carry & ~fresh
-                        lo = int(wp.bit_count(low - wp.uint32(1)))
-                        end = wp.where(past != wp.uint32(0), int(wp.bit_count(past - wp.uint32(1))), 32)
-                        w += (sector_edge_weight(end, base, cb, sb, nv, nd)
-                              - sector_edge_weight(lo, base, cb, sb, nv, nd))
-                        fresh = fresh & carry
-            else:
-                fa = xn * qs - u
-                fb = t * u
-                rho = wp.sqrt(wp.max(fa * fa + fb * fb, 1.0e-30))
-                ok = ok and rho < p.radius * qs
-                hc = fa / rho
-                if h.inv_falloff > 0.0:
-                    lim = wp.where(side == 0, -nd / npl, nd / npl)
-                    hc = lim + (hc - lim) * wp.clamp((p.radius * qs - rho) * h.inv_falloff / qs, 0.0, 1.0)
-                cur = wp.where(side == 0, hor0, hor1)
-                if ok and hc > cur:
-                    # the arc between the old and the new horizon, on this side's half (th of sign sgn)
-                    s_old = sgn * wp.sqrt(wp.max(1.0 - cur * cur, 0.0))
-                    s_new = sgn * wp.sqrt(wp.max(1.0 - hc * hc, 0.0))
-                    w = sgn * (arc_weight(fast_atan2(s_old, cur), cur, s_old, nv, nd)
-                               - arc_weight(fast_atan2(s_new, hc), hc, s_new, nv, nd))
-                    if side == 0:
-                        hor0 = hc
-                    else:
-                        hor1 = hc
-            if w != 0.0:
-                e += (w * h.inv_slices) * sender_radiance(x, kk, flat_position, flat_normal, direct)
-    return e
+    def slices_kernel(kind: str):
+        def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, gb_position: wp.array3d(dtype=float),
+                          gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
+                          exits: wp.array(dtype=float), flat_position: wp.array2d(dtype=float),
+                          flat_normal: wp.array2d(dtype=float), direct: wp.array2d(dtype=float),
+                          pattern: wp.array2d(dtype=SliceRow), steps: wp.array3d(dtype=wp.uint32),
+                          out_e: wp.array3d(dtype=float), out_groups: wp.array2d(dtype=wp.int32)):
+            r, group = wp.tid()
+            row = row0 + r
+            c0 = group * wp.static(lanes)
+            acc = Acc()
+            marked = group_marked(p, steps, row, c0, wp.static(lanes)) != wp.uint32(0)
+            out_groups[row, group] = wp.where(marked, 1, 0)
+            if marked:
+                gx = Inputs()
+                j = int(0)
+                while j < wp.static(lanes):
+                    cl = wp.min(c0 + j, p.width - 1)
+                    for k in range(3):
+                        gx[k, j] = gb_position[row, cl, k]
+                        gx[3 + k, j] = gb_normal[row, cl, k]
+                    j += 1
+                vw = View()
+                j = int(0)
+                while j < wp.static(lanes):
+                    x = wp.vec3(gx[0, j], gx[1, j], gx[2, j])
+                    xn = wp.max(wp.length(x), 1.0e-30)
+                    ax = x / xn
+                    fv = tangent_frame(-ax)
+                    rr = p.radius / xn
+                    vw[0, j] = xn
+                    for a in range(3):
+                        vw[1 + a, j] = ax[a]
+                        vw[4 + a, j] = fv[a, 0]
+                        vw[7 + a, j] = fv[a, 1]
+                    vw[10, j] = wp.where(rr < 1.0, wp.min(rr / wp.sqrt(wp.max(1.0 - rr * rr, 1.0e-12)), h.t_cap), h.t_cap)
+                    j += 1
+                r2 = p.radius * p.radius
+                q = pattern_row(p, row, c0)
+                sv = Slice()
+                masks = Mask()  # bitmask: the sectors covered so far in the current slice
+                cur_sl = int(-1)
+                for wd in range(steps.shape[2]):
+                    marks = Mask()
+                    todo = wp.uint32(0)
+                    j = int(0)
+                    while j < wp.static(lanes):
+                        m = steps[row, wp.min(c0 + j, p.width - 1), wd]
+                        marks[j] = wp.where(gx[2, j] < 0.0 and c0 + j < p.width, m, wp.uint32(0))
+                        todo = todo | marks[j]
+                        j += 1
+                    while todo != wp.uint32(0):
+                        rest = todo & (todo - wp.uint32(1))
+                        low = todo ^ rest
+                        todo = rest
+                        b = wd * 32 + int(wp.bit_count(low - wp.uint32(1)))
+                        sl = b // (2 * h.steps)
+                        if sl != cur_sl:  # every lane sets up the slice (``horizon``'s walk)
+                            cur_sl = sl
+                            pt0 = pattern[q, sl * h.steps]
+                            j = int(0)
+                            while j < wp.static(lanes):
+                                ax = wp.vec3(vw[1, j], vw[2, j], vw[3, j])
+                                d = (pt0[0, j] * wp.vec3(vw[4, j], vw[5, j], vw[6, j])
+                                     + pt0[1, j] * wp.vec3(vw[7, j], vw[8, j], vw[9, j]))
+                                d0 = -ax[2]
+                                d1 = -d[2]
+                                u0 = p.sx * ax[0] + p.half_width * d0
+                                u1 = p.sx * d[0] + p.half_width * d1
+                                v0 = p.half_height * d0 - p.sy * ax[1]
+                                v1 = p.half_height * d1 - p.sy * d[1]
+                                n = wp.vec3(gx[3, j], gx[4, j], gx[5, j])
+                                nv = -wp.dot(n, ax)
+                                nd = wp.dot(n, d)
+                                npl = wp.max(wp.sqrt(nv * nv + nd * nd), 1.0e-30)
+                                tp = vw[10, j]
+                                tm = vw[10, j]
+                                for bd in range(5):
+                                    num = float(0.0)
+                                    den = float(1.0)
+                                    if bd < 2:
+                                        num = float(bd) * p.fwidth * d0 - u0
+                                        den = u1 - float(bd) * p.fwidth * d1
+                                    elif bd < 4:
+                                        num = float(bd - 2) * p.fheight * d0 - v0
+                                        den = v1 - float(bd - 2) * p.fheight * d1
+                                    else:
+                                        num = -d0
+                                        den = d1
+                                    tb = num / wp.where(den != 0.0, den, 1.0e-30)
+                                    tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
+                                    tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
+                                sv[0, j] = d0
+                                sv[1, j] = d1
+                                sv[2, j] = u0
+                                sv[3, j] = u1
+                                sv[4, j] = v0
+                                sv[5, j] = v1
+                                sv[6, j] = nv
+                                sv[7, j] = nd
+                                sv[8, j] = npl
+                                sv[9, j] = tp
+                                sv[10, j] = tm
+                                sv[11, j] = fast_atan2(nd, nv) - HALF_PI
+                                sv[12, j] = nd / npl
+                                sv[13, j] = -nv / npl
+                                sv[14, j] = -nd / npl
+                                sv[15, j] = nd / npl
+                                masks[j] = wp.uint32(0)
+                                j += 1
+                        k = (b // 2) % h.steps
+                        side = b % 2
+                        sgn = float(1 - 2 * side)
+                        frac = pattern[q, sl * h.steps + k]
+                        w = Lanes()
+                        kks = Ints()
+                        ts = Lanes()
+                        des = Lanes()
+                        seen = Mask()  # on screen
+                        dcs = Lanes()  # the step's offset from its pixel's centre
+                        drs = Lanes()
+                        j = int(0)
+                        while j < wp.static(lanes):  # where the step lands, in every lane
+                            t = sgn * wp.where(side == 0, sv[9, j], sv[10, j]) * frac[2, j]
+                            de = sv[0, j] + sv[1, j] * t
+                            fc = (sv[2, j] + sv[3, j] * t) / de
+                            fr = (sv[4, j] + sv[5, j] * t) / de
+                            on_screen = de > 0.0 and fc >= 0.0 and fr >= 0.0 and fc < p.fwidth and fr < p.fheight
+                            ic = int(wp.min(wp.where(fc > 0.0, fc, 0.0), p.fwidth - 1.0))
+                            ir = int(wp.min(wp.where(fr > 0.0, fr, 0.0), p.fheight - 1.0))
+                            kks[j] = ir * p.width + ic
+                            ts[j] = t
+                            des[j] = de
+                            seen[j] = wp.where(on_screen, wp.uint32(1), wp.uint32(0))
+                            dcs[j] = fc - float(ic) - 0.5
+                            drs[j] = fr - float(ir) - 0.5
+                            j += 1
+                        inv0s = Lanes()  # the depth plane there, read by the lanes that marked the step only (0: none)
+                        igs = Lanes()
+                        exs = Lanes()
+                        j = int(0)
+                        while j < wp.static(lanes):
+                            if (marks[j] & low) != wp.uint32(0):
+                                kk = kks[j]
+                                inv0 = planes[kk, 0]
+                                inv0s[j] = inv0
+                                igs[j] = inv0 + planes[kk, 1] * dcs[j] + planes[kk, 2] * drs[j]
+                                if wp.static(kind == "bitmask"):
+                                    exs[j] = exits[kk * h.use_exit]
+                            j += 1
+                        fresh = Mask()
+                        pending = wp.uint32(0)
+                        j = int(0)
+                        while j < wp.static(lanes):
+                            mine = (marks[j] & low) != wp.uint32(0)
+                            t = ts[j]
+                            de = des[j]
+                            inv0 = inv0s[j]
+                            ig = wp.where(igs[j] > 0.0, igs[j], inv0)
+                            ok = seen[j] != wp.uint32(0) and inv0 > 0.0
+                            qs = wp.where(ok, ig * de, 1.0)
+                            u = 1.0 + p.bias * ig
+                            xn = vw[0, j]
+                            if wp.static(kind == "bitmask"):
+                                bits = wp.where(mine, occluder_bits(ok, u, ig, exs[j], h.thickness, qs, xn, t, r2, sv[11, j]),
+                                                wp.uint32(0))
+                                fresh[j] = bits & ~masks[j]
+                                masks[j] = masks[j] | bits
+                                pending = pending | fresh[j]
+                            else:
+                                nv = sv[6, j]
+                                nd = sv[7, j]
+                                fa = xn * qs - u
+                                fb = t * u
+                                rho = wp.sqrt(wp.max(fa * fa + fb * fb, 1.0e-30))
+                                ok = ok and rho < p.radius * qs
+                                hc = fa / rho
+                                lim = wp.where(side == 0, -nd / sv[8, j], nd / sv[8, j])
+                                hf = lim + (hc - lim) * wp.clamp((p.radius * qs - rho) * h.inv_falloff / qs, 0.0, 1.0)
+                                hc = wp.where(h.inv_falloff > 0.0, hf, hc)
+                                cur = wp.where(side == 0, sv[14, j], sv[15, j])
+                                raise_ = mine and ok and hc > cur
+                                # the arc between the old and the new horizon, on this side's half (th of sign sgn)
+                                s_old = sgn * wp.sqrt(wp.max(1.0 - cur * cur, 0.0))
+                                s_new = sgn * wp.sqrt(wp.max(1.0 - hc * hc, 0.0))
+                                wa = sgn * (arc_weight(fast_atan2(s_old, cur), cur, s_old, nv, nd)
+                                            - arc_weight(fast_atan2(s_new, hc), hc, s_new, nv, nd))
+                                w[j] = wp.where(raise_, wa, 0.0)
+                                sv[14, j] = wp.where(raise_ and side == 0, hc, sv[14, j])
+                                sv[15, j] = wp.where(raise_ and side != 0, hc, sv[15, j])
+                            j += 1
+                        if wp.static(kind == "bitmask"):
+                            while pending != wp.uint32(0):  # per run of new sectors [lo, end): G(end) - G(lo)
+                                pending = wp.uint32(0)
+                                j = int(0)
+                                while j < wp.static(lanes):
+                                    fb = fresh[j]
+                                    low_b = fb & (~fb + wp.uint32(1))
+                                    carry = fb + low_b  # the run cleared, the bit just past it set (lost past bit 31)
+                                    past = carry & ~fb
+                                    lo = int(wp.bit_count(low_b - wp.uint32(1)))
+                                    end = wp.where(past != wp.uint32(0), int(wp.bit_count(past - wp.uint32(1))), 32)
+                                    g = (sector_edge_weight(end, sv[11, j], sv[12, j], sv[13, j], sv[6, j], sv[7, j])
+                                         - sector_edge_weight(lo, sv[11, j], sv[12, j], sv[13, j], sv[6, j], sv[7, j]))
+                                    w[j] = wp.where(fb != wp.uint32(0), w[j] + g, w[j])
+                                    fresh[j] = fb & carry
+                                    pending = pending | fresh[j]
+                                    j += 1
+                        j = int(0)
+                        while j < wp.static(lanes):  # the sender, read by the lanes the step gives weight to only
+                            if w[j] != 0.0:
+                                kk = kks[j]
+                                if sender_faces(wp.vec3(gx[0, j], gx[1, j], gx[2, j]), kk, flat_position, flat_normal):
+                                    for ch in range(3):
+                                        acc[ch, j] = acc[ch, j] + (w[j] * h.inv_slices) * direct[kk, ch]
+                            j += 1
+            j = int(0)
+            while j < wp.static(lanes):
+                if c0 + j < p.width:
+                    for ch in range(3):
+                        out_e[row, c0 + j, ch] = acc[ch, j]
+                j += 1
 
+        return gather_slices
 
-@wp.func
-def marked_steps(steps: wp.array3d(dtype=wp.uint32), row: int, col: int) -> wp.uint32:
-    m = wp.uint32(0)
-    for wd in range(steps.shape[2]):
-        m = m | steps[row, col, wd]
-    return m
-
-
-# The kernels only test a pixel's step bits and call the gather for the pixels that found occlusion
-# (figure1 640x360, bitmask defaults: 40% of the covered pixels, 0.6 marked steps per covered
-# pixel); a thread takes PIXELS_PER_THREAD pixels of a row, which spreads the per-thread cost of a
-# launch (the kernel arguments are copied per thread) over them.
-PIXELS_PER_THREAD = wp.constant(8)
-@wp.kernel
-def gather_points(row0: int, p: OcclusionParams, gb_position: wp.array2d(dtype=wp.vec3),
-                  gb_normal: wp.array2d(dtype=wp.vec3), flat_position: wp.array(dtype=wp.vec3),
-                  flat_normal: wp.array(dtype=wp.vec3), direct: wp.array(dtype=wp.vec3),
-                  pattern: wp.array2d(dtype=wp.vec4), interleave: int, steps: wp.array3d(dtype=wp.uint32),
-                  out_e: wp.array2d(dtype=wp.vec3)):
-    r, group = wp.tid()
-    row = row0 + r
-    for j in range(PIXELS_PER_THREAD):
-        col = group * PIXELS_PER_THREAD + j
-        if col < p.width:
-            e = wp.vec3(0.0)
-            # nothing to gather where no sample was occluded, nor on background (whose lanes a group may walk)
-            if marked_steps(steps, row, col) != wp.uint32(0) and gb_position[row, col][2] < 0.0:
-                e = points_gathered(p, row, col, gb_position, gb_normal, flat_position, flat_normal, direct,
-                                    pattern, interleave, steps)
-            out_e[row, col] = e
-
-
-@wp.kernel
-def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, bitmask: int,
-                  gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
-                  planes: wp.array2d(dtype=float), exits: wp.array(dtype=float),
-                  flat_position: wp.array(dtype=wp.vec3), flat_normal: wp.array(dtype=wp.vec3),
-                  direct: wp.array(dtype=wp.vec3), pattern: wp.array2d(dtype=wp.vec3), interleave: int,
-                  steps: wp.array3d(dtype=wp.uint32), out_e: wp.array2d(dtype=wp.vec3)):
-    r, group = wp.tid()
-    row = row0 + r
-    for j in range(PIXELS_PER_THREAD):
-        col = group * PIXELS_PER_THREAD + j
-        if col < p.width:
-            e = wp.vec3(0.0)
-            if marked_steps(steps, row, col) != wp.uint32(0) and gb_position[row, col][2] < 0.0:
-                e = slices_gathered(p, h, bitmask, row, col, gb_position, gb_normal, planes, exits, flat_position,
-                                    flat_normal, direct, pattern, interleave, steps)
-            out_e[row, col] = e
+    module = wp.get_module(lane_module(__name__, lanes, SIMD_OPTIONS))
+    out = {"points": wp.Kernel(gather_points, key=f"gather_points_{lanes}", module=module)}
+    for kind in ("bitmask", "horizon"):
+        out[kind] = wp.Kernel(slices_kernel(kind), key=f"gather_{kind}_{lanes}", module=module)
+    return out
 
 
 @wp.kernel
@@ -337,48 +469,56 @@ def visibility_of(settings: Settings) -> str:
     return settings.visibility
 
 
-def point_table(settings: Settings, device) -> wp.array:
-    """(sets, N) vec4 (tangent-frame offset in units of R, normalised cosine weight c_i): the direct
-    pass's seeded pattern (one set without interleave)."""
-    rows = sample_rows(seeded_pattern(settings))
-    tab = np.stack([rows["ox"], rows["oy"], rows["oz"], rows["c"]], -1)
-    return wp.array(np.ascontiguousarray(tab if settings.interleave else tab[:1], np.float32), dtype=wp.vec4,
-                    device=device)
+def point_rows(pattern: np.ndarray) -> np.ndarray:
+    """(4, sets, N): each sample's tangent-frame offset in units of R and its normalised cosine weight c_i."""
+    rows = sample_rows(pattern)
+    return np.stack([rows["ox"], rows["oy"], rows["oz"], rows["c"]])
 
 
-def slice_table(settings: Settings, device) -> wp.array:
-    rows = horizon_rows(settings)  # (3, 16, S K)
-    tab = np.moveaxis(rows, 0, -1)
-    return wp.array(np.ascontiguousarray(tab if settings.interleave else tab[:1], np.float32), dtype=wp.vec3,
-                    device=device)
+@functools.cache
+def gatherers(lanes: int) -> dict:
+    """The gather kernels for `lanes` pixel lanes (``_make_gatherers``), made on first use, all three at
+    once so that their module compiles once."""
+    return _make_gatherers(lanes)
 
 
 def gather(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp.array, sampled: OcclusionResult) -> wp.array:
     """(H, W) vec3 e = (1/pi) int over occluded directions of Lo cos, Lo read from `direct` (the frame's
     direct exit radiance), before the blur and the receiver's albedo. `sampled`: the direct pass's
     result with these settings and ``Frame.record_steps`` (its ``steps``). A new array; inputs untouched."""
+    return gather_groups(gbuffer, frame, settings, direct, sampled)[0]
+
+
+def gather_groups(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp.array,
+                  sampled: OcclusionResult) -> tuple[wp.array, wp.array]:
+    """``gather``'s e, and (H, ceil(W / lanes)) int32 per lane group of this device's lane count: 0
+    where none of its pixels has a marked sample or step (e is 0 there), else 1
+    (``filtering.deinterleave_indirect``'s `groups`)."""
     if sampled.steps is None:
         raise ValueError("the bounce needs the direct pass's recorded steps (Frame.record_steps)")
     device = gbuffer.device
-    ensure_loaded(__name__, device)
-    params = derive_params(settings, frame)
+    lanes = pixel_lanes(device)
+    params = derive_params(settings, frame, lanes)
     shape = gbuffer.shape
     out = buffers.empty(shape, wp.vec3, device)
+    groups = buffers.empty((shape[0], -(-shape[1] // lanes)), wp.int32, device)
     n = shape[0] * shape[1]
-    flat = [gbuffer.position.reshape(n), gbuffer.sh_normal.reshape(n), direct.reshape(n)]
+    views = [*lane_views(gbuffer)]
+    flat = [gbuffer.position.reshape(n).view(float), gbuffer.sh_normal.reshape(n).view(float),
+            direct.reshape(n).view(float)]
     visibility = visibility_of(settings)
+    kernel = gatherers(lanes)[visibility]
     if visibility == "points":
-        launch_rows(gather_points, shape, [params, gbuffer.position, gbuffer.sh_normal, *flat,
-                                           point_table(settings, device), int(settings.interleave), sampled.steps,
-                                           out], device, PIXELS_PER_THREAD)
+        table = cached_table(("gather",), settings, lanes, device, point_rows)
+        launch_rows(kernel, shape, [params, *views, *flat, table, sampled.steps, out.view(float), groups], device,
+                    lanes)
     else:
-        launch_rows(gather_slices, shape,
-                    [params, horizon_params(settings, frame, params), int(visibility == "bitmask"),
-                     gbuffer.position, gbuffer.sh_normal,
-                     gbuffer.plane, exits_of(gbuffer, settings, visibility == "bitmask"), *flat,
-                     slice_table(settings, device), int(settings.interleave), sampled.steps, out], device,
-                    PIXELS_PER_THREAD)
-    return out
+        launch_rows(kernel, shape,
+                    [params, horizon_params(settings, frame, params), *views, gbuffer.plane,
+                     exits_of(gbuffer, settings, visibility == "bitmask"), *flat,
+                     cached_horizon_table(settings, lanes, device), sampled.steps, out.view(float), groups], device,
+                    lanes)
+    return out, groups
 
 
 def add_indirect(e: wp.array, gbuffer: GBuffer, direct: wp.array) -> tuple[wp.array, wp.array]:

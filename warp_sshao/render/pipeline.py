@@ -1,7 +1,7 @@
 """``render()`` composes the stages and records per-stage times; it owns no algorithm itself.
 
     upload_scene -> rasterize -> resolve_gbuffer -> METHODS[method] -> deinterleave -> sh_lowpass
-    [-> temporal.History.accumulate] -> shade [-> indirect.gather -> deinterleave -> indirect.add_indirect]
+    [-> temporal.History.accumulate] -> shade [-> indirect.gather -> deinterleave_indirect]
 """
 from __future__ import annotations
 
@@ -18,7 +18,14 @@ from ..io import EXR_CHANNELS, split_channels
 from ..scene.camera import Camera
 from ..settings import AO_METHODS, Settings, resolve_radius
 from . import indirect as bounce
-from .filtering import deinterleave, deinterleave_shade, deinterleave_shade_ao, lowpass_vector, sh_lowpass
+from .filtering import (
+    deinterleave,
+    deinterleave_indirect,
+    deinterleave_shade,
+    deinterleave_shade_ao,
+    lowpass_vector,
+    sh_lowpass,
+)
 from .occlusion import METHODS, Frame, OcclusionResult
 from .raster import DeviceScene, GBuffer, rasterize, resolve_gbuffer, upload
 from .shading import (
@@ -278,11 +285,12 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
         # the one bounce: the direct pass's occluded samples or steps replayed on this frame's direct
         # image, blurred like the direct terms
         t0 = time.perf_counter()
-        e = bounce.gather(g, frame, sample_settings, result.rgb, sampled)
-        if settings.deinterleave:
-            e = deinterleave(e, g, radius)
+        e, groups = bounce.gather_groups(g, frame, sample_settings, result.rgb, sampled)
         result.direct = result.rgb
-        result.indirect, result.rgb = bounce.add_indirect(e, g, result.direct)
+        if settings.deinterleave:  # the second blur pass adds the bounce to the direct light too
+            result.indirect, result.rgb = deinterleave_indirect(e, g, radius, result.direct, groups)
+        else:
+            result.indirect, result.rgb = bounce.add_indirect(e, g, result.direct)
         _sync(device)
         timings["indirect"] = time.perf_counter() - t0
         done("indirect")
