@@ -119,19 +119,23 @@ def arc_weight(th: float, c: float, s: float, nv: float, nd: float) -> float:
 
 
 @wp.func
-def sector_edge_weight(i: int, base: float, cb: float, sb: float, nv: float, nd: float) -> float:
-    """G at the start of sector i (angle base + i pi / 32; cb, sb the cosine and sine of base)."""
-    c = cb * SECTOR_COS[i] - sb * SECTOR_SIN[i]
-    s = sb * SECTOR_COS[i] + cb * SECTOR_SIN[i]
+def sector_edge_weight(sectors: wp.array2d(dtype=float), i: int, base: float, cb: float, sb: float, nv: float,
+                       nd: float) -> float:
+    """G at the start of sector i (angle base + i pi / 32; cb, sb the cosine and sine of base), the
+    cosine and sine of i pi / 32 read from `sectors` (``sector_table``)."""
+    c = cb * sectors[i, 0] - sb * sectors[i, 1]
+    s = sb * sectors[i, 0] + cb * sectors[i, 1]
     return arc_weight(base + float(i) * (PI / FSECTORS), c, s, nv, nd)
 
 
 def _make_gatherers(lanes: int) -> dict:
     """The gather kernels for `lanes` pixel lanes (``common``'s "pixel lanes"), keyed "points",
     "bitmask" and "horizon". A group of lanes walks the union of its lanes' marked samples or steps in
-    order; a lane takes a sample or step only where its own bit is set (selects, no branch), so that
-    each lane sums exactly what the one-pixel walk sums, in the same order. Groups without a marked
-    bit write zeros at once."""
+    order; a lane takes a sample or step only where its own bit is set, so that each lane sums exactly
+    what the one-pixel walk sums, in the same order. Each step runs as loops over the lanes of one kind:
+    arithmetic in every lane, branch-free (SIMD); G-buffer reads in the lanes that need them only (a
+    plain loop: the reads would be gathers, which keep a loop scalar on CPUs whose gathers are slow,
+    ``common.lane_inputs_type``). Groups without a marked bit write zeros at once."""
     Mask = wp.types.vector(length=lanes, dtype=wp.uint32)
     Ints = wp.types.vector(length=lanes, dtype=wp.int32)
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
@@ -219,7 +223,8 @@ def _make_gatherers(lanes: int) -> dict:
     def slices_kernel(kind: str):
         def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, gb_position: wp.array3d(dtype=float),
                           gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
-                          exits: wp.array(dtype=float), flat_position: wp.array2d(dtype=float),
+                          exits: wp.array(dtype=float), sectors: wp.array2d(dtype=float),
+                          flat_position: wp.array2d(dtype=float),
                           flat_normal: wp.array2d(dtype=float), direct: wp.array2d(dtype=float),
                           pattern: wp.array2d(dtype=SliceRow), steps: wp.array3d(dtype=wp.uint32),
                           out_e: wp.array3d(dtype=float), out_groups: wp.array2d(dtype=wp.int32)):
@@ -418,8 +423,8 @@ def _make_gatherers(lanes: int) -> dict:
                                     past = carry & ~fb
                                     lo = int(wp.bit_count(low_b - wp.uint32(1)))
                                     end = wp.where(past != wp.uint32(0), int(wp.bit_count(past - wp.uint32(1))), 32)
-                                    g = (sector_edge_weight(end, sv[11, j], sv[12, j], sv[13, j], sv[6, j], sv[7, j])
-                                         - sector_edge_weight(lo, sv[11, j], sv[12, j], sv[13, j], sv[6, j], sv[7, j]))
+                                    g = (sector_edge_weight(sectors, end, sv[11, j], sv[12, j], sv[13, j], sv[6, j], sv[7, j])
+                                         - sector_edge_weight(sectors, lo, sv[11, j], sv[12, j], sv[13, j], sv[6, j], sv[7, j]))
                                     w[j] = wp.where(fb != wp.uint32(0), w[j] + g, w[j])
                                     fresh[j] = fb & carry
                                     pending = pending | fresh[j]
@@ -476,6 +481,15 @@ def point_rows(pattern: np.ndarray) -> np.ndarray:
 
 
 @functools.cache
+def sector_table(device: str) -> wp.array:
+    """(33, 2) the cosine and sine of i pi / 32, ``horizon.SECTOR_COS`` and ``SECTOR_SIN``, as an array:
+    the constant vectors indexed by a variable cost more (Warp makes them function-local constants;
+    bitmask gather 0.81x -> 0.61x the one-pixel kernel's time, figure1 640x360, one thread)."""
+    return wp.array(np.stack([np.array(SECTOR_COS), np.array(SECTOR_SIN)], -1).astype(np.float32), dtype=float,
+                    device=device)
+
+
+@functools.cache
 def gatherers(lanes: int) -> dict:
     """The gather kernels for `lanes` pixel lanes (``_make_gatherers``), made on first use, all three at
     once so that their module compiles once."""
@@ -515,7 +529,7 @@ def gather_groups(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp
     else:
         launch_rows(kernel, shape,
                     [params, horizon_params(settings, frame, params), *views, gbuffer.plane,
-                     exits_of(gbuffer, settings, visibility == "bitmask"), *flat,
+                     exits_of(gbuffer, settings, visibility == "bitmask"), sector_table(str(device)), *flat,
                      cached_horizon_table(settings, lanes, device), sampled.steps, out.view(float), groups], device,
                     lanes)
     return out, groups
