@@ -176,9 +176,10 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str, sparse: bool = False
     does; both write (rgb, ao). "indirect" (channels 3: the bounce's gather e) is the vertical pass
     that shades as ``blur_indirect_pass`` does, writing indirect to `out` and `addend` + indirect to
     `out_sum`. "" writes the blurred buffer. `sparse`: a group of lanes whose taps read only groups that
-    `groups` leaves unmarked (``groups_zero``: the buffer is 0 there) writes 0, the blurred value
-    exactly, without weighing them: the bounce's e is 0 wherever nothing occluded (figure1 1280x720:
-    two thirds of the groups)."""
+    `groups` leaves unmarked (``groups_zero``: the buffer is 0 there) writes nothing, its blurred
+    value being exactly 0: the caller fills `out` with 0 and `out_sum` with `addend` first (a memset
+    and a memcpy: the kernel's own stores took longer). The bounce's e is 0 wherever nothing occluded
+    (figure1 1280x720: two thirds of the groups)."""
     Acc = wp.types.matrix(shape=(channels, lanes), dtype=wp.float32)
     Centre = wp.types.matrix(shape=(7, lanes), dtype=wp.float32)  # x, n, n . x
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
@@ -198,16 +199,7 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str, sparse: bool = False
         w = src.shape[1]
         if wp.static(sparse):
             if groups_zero(groups, row, group, horizontal):
-                j = int(0)
-                while j < wp.static(lanes):
-                    col = c0 + j
-                    if col < w:
-                        for ch in range(wp.static(channels)):
-                            out[row, col, ch] = 0.0
-                            if wp.static(shade == "indirect"):
-                                out_sum[row, col, ch] = addend[row, col, ch]
-                    j += 1
-                return
+                return  # the caller filled `out` with 0 and `out_sum` with `addend`
         ctr = Centre()
         acc = Acc()
         wsum = Lanes()
@@ -450,6 +442,10 @@ def deinterleave_indirect(e: wp.array, gbuffer: GBuffer, radius: float, direct: 
     lanes = pixel_lanes(device)
     unit = _unit(wp.vec3)
     if lanes > 1:
+        if groups is not None:  # what the skipped groups would write (``_make_blur_lanes``)
+            tmp.zero_()
+            indirect.zero_()
+            wp.copy(rgb, direct)
         _blur_lanes(lanes, e, gbuffer, inv_tol, 1, unit, tmp, groups=groups)
         _blur_lanes(lanes, tmp, gbuffer, inv_tol, 0, unit, indirect, shade="indirect", groups=groups, addend=direct,
                     out_sum=rgb)
