@@ -22,7 +22,16 @@ import numpy as np
 import warp as wp
 
 from ..runtime import buffers
-from ..runtime.parallel import FMA_OPTIONS, SIMD_OPTIONS, ensure_loaded, lane_module, launch_rows, pixel_lanes
+from ..runtime.parallel import (
+    FMA_OPTIONS,
+    SIMD_OPTIONS,
+    ensure_loaded,
+    lane_module,
+    launch_items,
+    launch_rows,
+    nonzero_items,
+    pixel_lanes,
+)
 from ..sh import lowpass_factors, vec16
 from .raster import GBuffer
 from .shading import Quadric, exit_radiance, quadric_channel, quadric_irradiance
@@ -175,31 +184,29 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str, sparse: bool = False
     vertical pass that shades as ``blur_shade_pass`` does, "ao" (channels 1) as ``blur_shade_ao_pass``
     does; both write (rgb, ao). "indirect" (channels 3: the bounce's gather e) is the vertical pass
     that shades as ``blur_indirect_pass`` does, writing indirect to `out` and `addend` + indirect to
-    `out_sum`. "" writes the blurred buffer. `sparse`: a group of lanes whose taps read only groups that
-    `groups` leaves unmarked (``groups_zero``: the buffer is 0 there) writes nothing, its blurred
-    value being exactly 0: the caller fills `out` with 0 and `out_sum` with `addend` first (a memset
-    and a memcpy: the kernel's own stores took longer). The bounce's e is 0 wherever nothing occluded
-    (figure1 1280x720: two thirds of the groups)."""
+    `out_sum`. "" writes the blurred buffer. `sparse`: the kernel runs on the lane groups listed in
+    `items` only (``launch_items``); the caller fills `out` with 0 and `out_sum` with `addend` first,
+    the other groups' values exactly, their taps reading only 0: the bounce's e is 0 wherever nothing
+    occluded (figure1 1280x720: two thirds of the groups). Else `items` is not read."""
     Acc = wp.types.matrix(shape=(channels, lanes), dtype=wp.float32)
     Centre = wp.types.matrix(shape=(7, lanes), dtype=wp.float32)  # x, n, n . x
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Scale = wp.types.vector(length=channels, dtype=wp.float32)
     Shaded = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # rgb, ao
 
-    def blur_lanes(row0: int, src: wp.array3d(dtype=float), gb_position: wp.array3d(dtype=float),
-                   gb_normal: wp.array3d(dtype=float), gb_prim: wp.array2d(dtype=wp.int32),
-                   face_albedo: wp.array2d(dtype=float), inv_tol: float, horizontal: int, scale: Scale,
-                   quadric: Quadric, groups: wp.array2d(dtype=wp.int32), addend: wp.array3d(dtype=float),
-                   out: wp.array3d(dtype=float),
-                   out_ao: wp.array2d(dtype=float), out_sum: wp.array3d(dtype=float)):
+    def blur_lanes(row0: int, items: wp.array(dtype=wp.int32), ngroups: int, src: wp.array3d(dtype=float),
+                   gb_position: wp.array3d(dtype=float), gb_normal: wp.array3d(dtype=float),
+                   gb_prim: wp.array2d(dtype=wp.int32), face_albedo: wp.array2d(dtype=float), inv_tol: float,
+                   horizontal: int, scale: Scale, quadric: Quadric, addend: wp.array3d(dtype=float),
+                   out: wp.array3d(dtype=float), out_ao: wp.array2d(dtype=float), out_sum: wp.array3d(dtype=float)):
         r, group = wp.tid()
         row = row0 + r
+        if wp.static(sparse):  # thread r takes the listed group items[row0 + r] (row * ngroups + group)
+            row = items[row0 + r] // ngroups
+            group = items[row0 + r] - row * ngroups
         c0 = group * wp.static(lanes)
         h = src.shape[0]
         w = src.shape[1]
-        if wp.static(sparse):
-            if groups_zero(groups, row, group, horizontal):
-                return  # the caller filled `out` with 0 and `out_sum` with `addend`
         ctr = Centre()
         acc = Acc()
         wsum = Lanes()
@@ -289,24 +296,6 @@ def _make_blur_lanes(lanes: int, channels: int, shade: str, sparse: bool = False
     return wp.Kernel(blur_lanes, key=key, module=wp.get_module(module))
 
 
-@wp.func
-def groups_zero(groups: wp.array2d(dtype=wp.int32), row: int, group: int, horizontal: int) -> bool:
-    """Whether no lane group that the taps of group `group` of `row` read is marked in `groups` (the
-    gather's ``indirect.gather_groups``, one entry per group of the same lane count): the groups beside
-    it along the row (horizontal != 0), and those of rows row - 2 .. row + 2 (vertical: the horizontal
-    pass spread each marked group's values into the groups beside it)."""
-    r0 = row
-    r1 = row + 1
-    if horizontal == 0:
-        r0 = wp.max(row - 2, 0)
-        r1 = wp.min(row + 3, groups.shape[0])
-    marked = int(0)
-    for tr in range(r0, r1):
-        for g in range(wp.max(group - 1, 0), wp.min(group + 2, groups.shape[1])):
-            marked = marked | groups[tr, g]
-    return marked == 0
-
-
 @functools.cache
 def blur_lanes_kernels(lanes: int) -> dict:
     """The blur kernels for `lanes` pixel lanes, keyed (channels, shade, sparse), made on first use,
@@ -328,7 +317,8 @@ def _float_view(a: wp.array) -> wp.array:
 
 def _blur_lanes(lanes: int, src: wp.array, gbuffer: GBuffer, inv_tol: float, horizontal: int, scale,
                 out: wp.array, shade: str = "", out_ao: wp.array | None = None, quadric: Quadric | None = None,
-                groups: wp.array | None = None, addend: wp.array | None = None, out_sum: wp.array | None = None) -> None:
+                items: wp.array | None = None, addend: wp.array | None = None, out_sum: wp.array | None = None) -> None:
+    """One pass of the lane blur; with `items` (``parallel.nonzero_items``) over the listed lane groups only."""
     channels = _channels(src.dtype)
     scale_vec = wp.types.vector(length=channels, dtype=wp.float32)(
         *([scale] if channels == 1 else [scale[i] for i in range(channels)]))
@@ -336,16 +326,18 @@ def _blur_lanes(lanes: int, src: wp.array, gbuffer: GBuffer, inv_tol: float, hor
         out_ao = buffers.empty((1, 1), float, src.device)  # written by the shading variants only
     if out_sum is None:  # read and written by the bounce's variant only
         addend = out_sum = buffers.empty((1, 1), wp.vec3, src.device)
-    sparse = groups is not None
-    if groups is None:
-        groups = buffers.placeholder((1, 1), wp.int32, src.device)
     albedo = gbuffer.face_albedo
     if albedo.shape[0] == 0:  # the shading lanes read entry 0 for empty pixels (weighted 0): there must be one
         albedo = wp.zeros(1, dtype=wp.vec3, device=src.device)
-    launch_rows(blur_lanes_kernels(lanes)[channels, shade, sparse], gbuffer.shape,
-                [_float_view(src), gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.prim_index,
-                 albedo.view(float), inv_tol, horizontal, scale_vec, Quadric() if quadric is None else quadric, groups,
-                 _float_view(addend), _float_view(out), out_ao, _float_view(out_sum)], src.device, lanes)
+    inputs = [_float_view(src), gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.prim_index,
+              albedo.view(float), inv_tol, horizontal, scale_vec, Quadric() if quadric is None else quadric,
+              _float_view(addend), _float_view(out), out_ao, _float_view(out_sum)]
+    if items is None:
+        launch_rows(blur_lanes_kernels(lanes)[channels, shade, False], gbuffer.shape,
+                    [buffers.placeholder(1, wp.int32, src.device), 0, *inputs], src.device, lanes)
+    else:
+        launch_items(blur_lanes_kernels(lanes)[channels, shade, True], items, [-(-gbuffer.shape[1] // lanes), *inputs],
+                     src.device, lanes)
 
 
 def lowpass_vector(bands: int, sigma_rad: float) -> vec16:
@@ -431,8 +423,8 @@ def deinterleave_indirect(e: wp.array, gbuffer: GBuffer, radius: float, direct: 
                           groups: wp.array | None = None) -> tuple[wp.array, wp.array]:
     """``deinterleave`` of the bounce's gather e (vec3) followed by ``indirect.add_indirect``, the second
     blur pass and the shading in one kernel: (indirect, rgb = direct + indirect), equal to the two
-    stages in turn. `groups` (CPU lanes: ``indirect.gather_groups``'s, for this device's lane count):
-    the passes skip the lane groups whose taps read only 0 (``_make_blur_lanes``)."""
+    stages in turn. `groups` (``indirect.gather_groups``'s, for this device's lane count): on CPU the
+    passes run on the lane groups whose taps can read a nonzero e only (``_make_blur_lanes``)."""
     device = e.device
     ensure_loaded(__name__, device)
     inv_tol = _inv_tolerance(radius)
@@ -442,12 +434,16 @@ def deinterleave_indirect(e: wp.array, gbuffer: GBuffer, radius: float, direct: 
     lanes = pixel_lanes(device)
     unit = _unit(wp.vec3)
     if lanes > 1:
-        if groups is not None:  # what the skipped groups would write (``_make_blur_lanes``)
-            tmp.zero_()
+        along = across = None
+        if groups is not None:
+            # a tap reaches 2 pixels: the groups beside a marked one, and after the horizontal pass
+            # the rows within 2 of those
+            along, across = nonzero_items(groups, (0, 1)), nonzero_items(groups, (2, 1))
+            tmp.zero_()  # what the groups left out would write (``_make_blur_lanes``)
             indirect.zero_()
             wp.copy(rgb, direct)
-        _blur_lanes(lanes, e, gbuffer, inv_tol, 1, unit, tmp, groups=groups)
-        _blur_lanes(lanes, tmp, gbuffer, inv_tol, 0, unit, indirect, shade="indirect", groups=groups, addend=direct,
+        _blur_lanes(lanes, e, gbuffer, inv_tol, 1, unit, tmp, items=along)
+        _blur_lanes(lanes, tmp, gbuffer, inv_tol, 0, unit, indirect, shade="indirect", items=across, addend=direct,
                     out_sum=rgb)
         return indirect, rgb
     launch_rows(BLUR_PASS[wp.vec3], gbuffer.shape, [e, gbuffer.position, gbuffer.sh_normal, inv_tol, 1, unit, tmp],

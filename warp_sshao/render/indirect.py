@@ -47,7 +47,17 @@ import numpy as np
 import warp as wp
 
 from ..runtime import buffers
-from ..runtime.parallel import FMA_OPTIONS, SIMD_OPTIONS, ensure_loaded, lane_module, launch_rows, pixel_lanes
+from ..runtime.parallel import (
+    FMA_OPTIONS,
+    SIMD_OPTIONS,
+    all_items,
+    ensure_loaded,
+    lane_module,
+    launch_items,
+    launch_rows,
+    nonzero_items,
+    pixel_lanes,
+)
 from ..sampling import tangent_frame
 from ..settings import Settings
 from .occlusion.common import (
@@ -151,18 +161,17 @@ def _make_gatherers(lanes: int) -> dict:
     # cosines (14, 15)
     Slice = wp.types.matrix(shape=(16, lanes), dtype=wp.float32)
 
-    def gather_points(row0: int, p: OcclusionParams, gb_position: wp.array3d(dtype=float),
-                      gb_normal: wp.array3d(dtype=float), flat_position: wp.array2d(dtype=float),
-                      flat_normal: wp.array2d(dtype=float), direct: wp.array2d(dtype=float),
-                      pattern: wp.array2d(dtype=PointRow), steps: wp.array3d(dtype=wp.uint32),
-                      out_e: wp.array3d(dtype=float), out_groups: wp.array2d(dtype=wp.int32)):
-        r, group = wp.tid()
-        row = row0 + r
+    def gather_points(item0: int, items: wp.array(dtype=wp.int32), ngroups: int, p: OcclusionParams,
+                      gb_position: wp.array3d(dtype=float), gb_normal: wp.array3d(dtype=float),
+                      flat_position: wp.array2d(dtype=float), flat_normal: wp.array2d(dtype=float),
+                      direct: wp.array2d(dtype=float), pattern: wp.array2d(dtype=PointRow), steps: wp.array3d(dtype=wp.uint32),
+                      out_e: wp.array3d(dtype=float)):
+        i, _one = wp.tid()
+        row = items[item0 + i] // ngroups
+        group = items[item0 + i] - row * ngroups
         c0 = group * wp.static(lanes)
         acc = Acc()
-        marked = group_marked(p, steps, row, c0, wp.static(lanes)) != wp.uint32(0)
-        out_groups[row, group] = wp.where(marked, 1, 0)
-        if marked:
+        if group_marked(p, steps, row, c0, wp.static(lanes)) != wp.uint32(0):  # (CUDA lists every group)
             gx = Inputs()
             j = int(0)
             while j < wp.static(lanes):
@@ -213,28 +222,27 @@ def _make_gatherers(lanes: int) -> dict:
                                 for ch in range(3):
                                     acc[ch, j] = acc[ch, j] + pt[3, j] * direct[k, ch]
                         j += 1
-        j = int(0)
-        while j < wp.static(lanes):
-            if c0 + j < p.width:
-                for ch in range(3):
-                    out_e[row, c0 + j, ch] = acc[ch, j]
-            j += 1
+            j = int(0)
+            while j < wp.static(lanes):
+                if c0 + j < p.width:
+                    for ch in range(3):
+                        out_e[row, c0 + j, ch] = acc[ch, j]
+                j += 1
 
     def slices_kernel(kind: str):
-        def gather_slices(row0: int, p: OcclusionParams, h: HorizonParams, gb_position: wp.array3d(dtype=float),
-                          gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
-                          exits: wp.array(dtype=float), sectors: wp.array2d(dtype=float),
-                          flat_position: wp.array2d(dtype=float),
+        def gather_slices(item0: int, items: wp.array(dtype=wp.int32), ngroups: int, p: OcclusionParams,
+                          h: HorizonParams, gb_position: wp.array3d(dtype=float), gb_normal: wp.array3d(dtype=float),
+                          planes: wp.array2d(dtype=float), exits: wp.array(dtype=float),
+                          sectors: wp.array2d(dtype=float), flat_position: wp.array2d(dtype=float),
                           flat_normal: wp.array2d(dtype=float), direct: wp.array2d(dtype=float),
                           pattern: wp.array2d(dtype=SliceRow), steps: wp.array3d(dtype=wp.uint32),
-                          out_e: wp.array3d(dtype=float), out_groups: wp.array2d(dtype=wp.int32)):
-            r, group = wp.tid()
-            row = row0 + r
+                          out_e: wp.array3d(dtype=float)):
+            i, _one = wp.tid()
+            row = items[item0 + i] // ngroups
+            group = items[item0 + i] - row * ngroups
             c0 = group * wp.static(lanes)
             acc = Acc()
-            marked = group_marked(p, steps, row, c0, wp.static(lanes)) != wp.uint32(0)
-            out_groups[row, group] = wp.where(marked, 1, 0)
-            if marked:
+            if group_marked(p, steps, row, c0, wp.static(lanes)) != wp.uint32(0):  # (CUDA lists every group)
                 gx = Inputs()
                 j = int(0)
                 while j < wp.static(lanes):
@@ -437,12 +445,12 @@ def _make_gatherers(lanes: int) -> dict:
                                     for ch in range(3):
                                         acc[ch, j] = acc[ch, j] + (w[j] * h.inv_slices) * direct[kk, ch]
                             j += 1
-            j = int(0)
-            while j < wp.static(lanes):
-                if c0 + j < p.width:
-                    for ch in range(3):
-                        out_e[row, c0 + j, ch] = acc[ch, j]
-                j += 1
+                j = int(0)
+                while j < wp.static(lanes):
+                    if c0 + j < p.width:
+                        for ch in range(3):
+                            out_e[row, c0 + j, ch] = acc[ch, j]
+                    j += 1
 
         return gather_slices
 
@@ -451,6 +459,19 @@ def _make_gatherers(lanes: int) -> dict:
     for kind in ("bitmask", "horizon"):
         out[kind] = wp.Kernel(slices_kernel(kind), key=f"gather_{kind}_{lanes}", module=module)
     return out
+
+
+@wp.kernel
+def mark_groups(row0: int, steps: wp.array3d(dtype=wp.uint32), width: int, lanes: int,
+                out_groups: wp.array2d(dtype=wp.int32)):
+    """1 where any pixel of the group of `lanes` pixels from column group * lanes has a marked bit."""
+    r, group = wp.tid()
+    row = row0 + r
+    m = wp.uint32(0)
+    for c in range(group * lanes, wp.min(group * lanes + lanes, width)):
+        for wd in range(steps.shape[2]):
+            m = m | steps[row, c, wd]
+    out_groups[row, group] = wp.where(m != wp.uint32(0), 1, 0)
 
 
 @wp.kernel
@@ -511,27 +532,28 @@ def gather_groups(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp
     if sampled.steps is None:
         raise ValueError("the bounce needs the direct pass's recorded steps (Frame.record_steps)")
     device = gbuffer.device
+    ensure_loaded(__name__, device)
     lanes = pixel_lanes(device)
     params = derive_params(settings, frame, lanes)
     shape = gbuffer.shape
-    out = buffers.empty(shape, wp.vec3, device)
     groups = buffers.empty((shape[0], -(-shape[1] // lanes)), wp.int32, device)
+    launch_rows(mark_groups, groups.shape, [sampled.steps, shape[1], lanes, groups], device)
+    # the gather's threads: on CPU the marked groups only (the others are 0: the memset), on CUDA all
+    items = nonzero_items(groups) if wp.get_device(device).is_cpu else all_items(groups.shape, device)
+    out = buffers.empty(shape, wp.vec3, device)
+    out.zero_()
     n = shape[0] * shape[1]
-    views = [*lane_views(gbuffer)]
     flat = [gbuffer.position.reshape(n).view(float), gbuffer.sh_normal.reshape(n).view(float),
             direct.reshape(n).view(float)]
     visibility = visibility_of(settings)
-    kernel = gatherers(lanes)[visibility]
     if visibility == "points":
-        table = cached_table(("gather",), settings, lanes, device, point_rows)
-        launch_rows(kernel, shape, [params, *views, *flat, table, sampled.steps, out.view(float), groups], device,
-                    lanes)
+        inputs = [params, *lane_views(gbuffer), *flat, cached_table(("gather",), settings, lanes, device, point_rows)]
     else:
-        launch_rows(kernel, shape,
-                    [params, horizon_params(settings, frame, params), *views, gbuffer.plane,
-                     exits_of(gbuffer, settings, visibility == "bitmask"), sector_table(str(device)), *flat,
-                     cached_horizon_table(settings, lanes, device), sampled.steps, out.view(float), groups], device,
-                    lanes)
+        inputs = [params, horizon_params(settings, frame, params), *lane_views(gbuffer), gbuffer.plane,
+                  exits_of(gbuffer, settings, visibility == "bitmask"), sector_table(str(device)), *flat,
+                  cached_horizon_table(settings, lanes, device)]
+    launch_items(gatherers(lanes)[visibility], items, [groups.shape[1], *inputs, sampled.steps, out.view(float)],
+                 device, lanes)
     return out, groups
 
 

@@ -6,11 +6,13 @@ the device, so there is a single tile.
 """
 from __future__ import annotations
 
+import functools
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
+import numpy as np
 import warp as wp
 
 from ..errors import InputError
@@ -340,3 +342,46 @@ def launch_rows(kernel, shape: tuple[int, int], inputs: list, device, lanes: int
 
     run_tiles(work, height, device, per_thread=ROW_TILES_PER_THREAD, max_tiles=height * width // MIN_TILE_PIXELS)
 
+
+
+def launch_items(kernel, items: wp.array, inputs: list, device, pixels_per_item: int = 1) -> None:
+    """Launch a kernel over a list of work items (an int32 array its threads read, e.g.
+    ``nonzero_items``), one thread each, in tiles over the workers as ``launch_rows`` does. Its first
+    two arguments are `item0` and `items`: thread (i, 0) takes items[item0 + i]. `pixels_per_item`
+    sizes the tiles (``MIN_TILE_PIXELS``)."""
+    n = items.shape[0]
+    if n == 0:
+        return
+    ensure_loaded(kernel.module.name, device)
+
+    def work(_k: int, b: int, e: int) -> None:
+        wp.launch(kernel, dim=(e - b, 1), inputs=[b, items, *inputs], device=device)
+
+    run_tiles(work, n, device, per_thread=ROW_TILES_PER_THREAD, max_tiles=n * pixels_per_item // MIN_TILE_PIXELS)
+
+
+def nonzero_items(groups: wp.array, spread: tuple[int, int] = (0, 0)) -> wp.array:
+    """The flat indices (row * groups per row + group) of the nonzero entries of `groups` (H, G),
+    each first spread to its neighbours within `spread` = (rows, groups) either side, as int32."""
+    m = groups.numpy() != 0
+    for axis, k in enumerate(spread):
+        for _ in range(k):  # one step either side per round
+            grown = m.copy()
+            if axis == 0:
+                grown[1:] |= m[:-1]
+                grown[:-1] |= m[1:]
+            else:
+                grown[:, 1:] |= m[:, :-1]
+                grown[:, :-1] |= m[:, 1:]
+            m = grown
+    return wp.array(np.flatnonzero(m).astype(np.int32), dtype=wp.int32, device=groups.device)
+
+
+@functools.cache
+def _all_items(shape: tuple[int, int], device: str) -> wp.array:
+    return wp.array(np.arange(shape[0] * shape[1], dtype=np.int32), dtype=wp.int32, device=device)
+
+
+def all_items(shape: tuple[int, int], device) -> wp.array:
+    """Every flat index of an (H, G) array of groups, ``nonzero_items``' layout."""
+    return _all_items(tuple(shape), str(wp.get_device(device)))
