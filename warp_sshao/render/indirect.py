@@ -32,13 +32,15 @@ and multiplied by the receiver's albedo after the blur, so albedo edges stay sha
 pass does it and adds the direct light (``filtering.deinterleave_indirect``; ``add_indirect`` without
 the blur).
 
-Cost. Marked samples and steps are sparse (figure1 640x360: a third of the covered pixels mark any,
-0.95 samples per covered pixel at 16 points, 0.64 steps at the bitmask's 1 x 8), so the gather runs
-across pixel lanes (``_make_gatherers``) with the work split by kind: where a sample or step lands, and
-the depth test, in every lane (SIMD); the G-buffer reads, in a plain loop over the lanes that marked it
-only. Against one pixel per thread (8 per thread, a data-dependent loop over each pixel's own bits):
-points 0.76x, bitmask 0.79x, horizon 0.69x (one thread, in-process A/B, 15 interleaved repetitions).
-The lane groups with no mark are what the blur skips (``gather_groups``).
+Cost. Marked samples and steps are sparse (figure1 640x360, 16 points / bitmask 1 x 8: 33% / 24% of
+the covered pixels and 34% / 33% of the 16-pixel lane groups mark any; 0.95 samples / 0.64 steps per
+covered pixel). A pre-pass flags the lane groups with a mark (``mark_groups``); on CPU the gather
+runs one thread per flagged group only, and so do the blur's passes on the groups its taps reach
+(``filtering.deinterleave_indirect``). In a group the work is split by kind (``_make_gatherers``):
+where a sample or step lands and the depth test in every lane (SIMD), the G-buffer reads in a plain
+loop over the lanes that marked it. Against one pixel per thread (8 pixels a thread, a
+data-dependent loop over each pixel's own bits), figure1 1280x720, one thread, in-process A/B:
+points 0.74x, bitmask 0.52x, horizon 0.52x.
 """
 
 import functools
@@ -145,7 +147,8 @@ def _make_gatherers(lanes: int) -> dict:
     what the one-pixel walk sums, in the same order. Each step runs as loops over the lanes of one kind:
     arithmetic in every lane, branch-free (SIMD); G-buffer reads in the lanes that need them only (a
     plain loop: the reads would be gathers, which keep a loop scalar on CPUs whose gathers are slow,
-    ``common.lane_inputs_type``). Groups without a marked bit write zeros at once."""
+    ``common.lane_inputs_type``). A group without a marked bit (CUDA runs every group) returns at once;
+    e is zeroed before the launch."""
     Mask = wp.types.vector(length=lanes, dtype=wp.uint32)
     Ints = wp.types.vector(length=lanes, dtype=wp.int32)
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
