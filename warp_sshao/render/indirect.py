@@ -465,15 +465,16 @@ def _make_gatherers(lanes: int) -> dict:
 
 
 @wp.kernel
-def mark_groups(row0: int, steps: wp.array3d(dtype=wp.uint32), width: int, lanes: int,
+def mark_groups(row0: int, steps: wp.array2d(dtype=wp.uint32), width: int, lanes: int,
                 out_groups: wp.array2d(dtype=wp.int32)):
-    """1 where any pixel of the group of `lanes` pixels from column group * lanes has a marked bit."""
+    """1 where any pixel of the group of `lanes` pixels from column group * lanes has a marked bit;
+    `steps` (H, W words): ``OcclusionResult.steps`` with each row's words in one run."""
     r, group = wp.tid()
     row = row0 + r
+    words = steps.shape[1] // width
     m = wp.uint32(0)
-    for c in range(group * lanes, wp.min(group * lanes + lanes, width)):
-        for wd in range(steps.shape[2]):
-            m = m | steps[row, c, wd]
+    for i in range(group * lanes * words, wp.min(group * lanes + lanes, width) * words):
+        m = m | steps[row, i]
     out_groups[row, group] = wp.where(m != wp.uint32(0), 1, 0)
 
 
@@ -540,7 +541,9 @@ def gather_groups(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp
     params = derive_params(settings, frame, lanes)
     shape = gbuffer.shape
     groups = buffers.empty((shape[0], -(-shape[1] // lanes)), wp.int32, device)
-    launch_rows(mark_groups, groups.shape, [sampled.steps, shape[1], lanes, groups], device)
+    steps = sampled.steps
+    launch_rows(mark_groups, groups.shape, [steps.reshape((shape[0], shape[1] * steps.shape[2])), shape[1], lanes, groups],
+                device)
     # the gather's threads: on CPU the marked groups only (the others are 0: the memset), on CUDA all
     items = nonzero_items(groups) if wp.get_device(device).is_cpu else all_items(groups.shape, device)
     out = buffers.empty(shape, wp.vec3, device)
