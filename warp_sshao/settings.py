@@ -181,7 +181,8 @@ class Settings:
     space: the direct pass marks its occluded samples or slice steps, and they are replayed on its
     direct image (sender radiance), blurred, times the albedo; indirect RMSE against the on-screen
     truth 0.20-0.37x that of leaving it out (sshao bitmask, nine scenes, 160x120). Cost: the frame
-    1.83x (points) / 1.60x (bitmask) the frame without (bench, figure1 1280x720, AVX2, 2 threads)."""
+    1.29-1.37x (points) / 1.29-1.47x (bitmask) the frame without (bench, figure1 1280x720, AVX2, 2
+    threads, three runs)."""
 
     def __post_init__(self):
         unset = frozenset(n for n in PER_ESTIMATOR if getattr(self, n) is None)

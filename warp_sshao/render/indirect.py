@@ -42,7 +42,8 @@ loop over the lanes that marked it. Against one pixel per thread (8 pixels a thr
 data-dependent loop over each pixel's own bits), figure1 1280x720, one thread, in-process A/B:
 points 0.74x, bitmask 0.52x, horizon 0.52x.
 """
-
+# no ``from __future__ import annotations``: Warp evaluates the lane kernels' annotations, which name
+# types local to ``_make_gatherers``
 import functools
 
 import numpy as np

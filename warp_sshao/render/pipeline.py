@@ -1,7 +1,7 @@
 """``render()`` composes the stages and records per-stage times; it owns no algorithm itself.
 
     upload_scene -> rasterize -> resolve_gbuffer -> METHODS[method] -> deinterleave -> sh_lowpass
-    [-> temporal.History.accumulate] -> shade [-> indirect.gather -> deinterleave_indirect]
+    [-> temporal.History.accumulate] -> shade [-> indirect.gather_groups -> deinterleave_indirect]
 """
 from __future__ import annotations
 

@@ -343,7 +343,6 @@ def launch_rows(kernel, shape: tuple[int, int], inputs: list, device, lanes: int
     run_tiles(work, height, device, per_thread=ROW_TILES_PER_THREAD, max_tiles=height * width // MIN_TILE_PIXELS)
 
 
-
 def launch_items(kernel, items: wp.array, inputs: list, device, pixels_per_item: int = 1) -> None:
     """Launch a kernel over a list of work items (an int32 array its threads read, e.g.
     ``nonzero_items``), one thread each, in tiles over the workers as ``launch_rows`` does. Its first
