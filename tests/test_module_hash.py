@@ -8,7 +8,7 @@ import warp as wp
 
 MODULES = ["warp_sshao.render.raster", "warp_sshao.render.raster.lanes16", "warp_sshao.render.filtering",
            "warp_sshao.render.filtering.lanes16", "warp_sshao.render.shading", "warp_sshao.study.probes",
-           "warp_sshao.study.peers", "warp_sshao.render.occlusion.raytraced", "warp_sshao.render.temporal",
+           "warp_sshao.study.peers", "warp_sshao.render.occlusion.raytraced", "warp_sshao.render.temporal.lanes16",
            "warp_sshao.study.temporal", "warp_sshao.render.indirect",
            *[f"warp_sshao.render.occlusion.{m}.lanes{n}" for m in ("ssao", "sshao", "ssdo") for n in (1, 16)]]
 
@@ -21,6 +21,8 @@ def test_kernel_module_hashes_without_codegen(name):
         module.resolve_lanes_kernel(16)
     elif lanes and hasattr(module, "samplers"):
         module.samplers(int(lanes))
+    elif lanes and hasattr(module, "blend_kernels"):
+        module.blend_kernels(int(lanes))
     kernels = list(wp.get_module(name).kernels.values())
     assert kernels, f"{name} has no kernels"
     deferred = [k.key for k in kernels if k.adj.has_unresolved_static_expressions]

@@ -120,6 +120,31 @@ def test_blend_equals_twin(dynamic, method, bands):
     assert np.array_equal(view(out)[rejected], view(cur)[rejected])
 
 
+@pytest.mark.parametrize("method,bands,want_sh", [("sshao", 3, False), ("sshao", 4, True), ("ssdo", 2, True)])
+def test_blend_lane_counts_give_the_same_outputs(dynamic, monkeypatch, method, bands, want_sh):
+    """The blend's 16-lane build (CPU) and its one-lane build (the CUDA shape), every other stage the
+    same, on an image width (37) that leaves a partial group: the same bits (both builds leave out FP
+    contraction)."""
+    scene, cam = dynamic
+    cam = cam.with_size(37, 19)
+    s = Settings(method=method, samples=4, bands=bands)
+    h = History(4)
+    h.prime(-1 / 24, orbit_camera(cam, -0.2))
+    render(scene, s, cam, t=0.0, history=h, want_sh=want_sh)
+    state, frame, pose = h.state, h.frame, h._pose
+    out = {}
+    for lanes in (16, 1):
+        monkeypatch.setattr(temporal, "pixel_lanes", lambda _device, n=lanes: n)
+        h.state, h.frame, h._pose = state, frame, pose
+        r = render(scene, s, orbit_camera(cam, 0.2), t=1 / 24, history=h, want_sh=want_sh)
+        out[lanes] = {k: v.numpy().copy() for k, v in h.state.items() if hasattr(v, "numpy")}
+        out[lanes].update(motion=r.gbuffer.motion.numpy().copy(), rgb=r.rgb.numpy().copy())
+    assert out[16].keys() == out[1].keys()
+    for k in out[16]:
+        assert np.array_equal(out[16][k], out[1][k]), k
+    assert (out[16]["count"] == 2).any() and (out[16]["count"] == 1).any()  # blended and rejected pixels
+
+
 def test_still_view_converges():
     """Noise-dominated settings (no blur): 16 frames of 4 samples reach the error of one 64-sample frame."""
     scene = load_scene("corner")

@@ -700,10 +700,11 @@ def derive_attributes(row0: int, gb_position: wp.array2d(dtype=wp.vec3), gb_prim
 def motion_of(p: RasterParams, x: wp.vec3, row: int, col: int) -> wp.vec2:
     """Pixel (row, col)'s motion vector (GBuffer.motion) when its point is x in the camera space of
     the previous frame (p): x's projection there minus the pixel's centre; 0 behind that camera."""
-    iz = -1.0 / wp.where(x[2] < 0.0, x[2], -1.0)
-    m = wp.vec2(0.5 * float(p.width) + x[0] * iz * float(p.sx) - (float(col) + 0.5),
-                0.5 * float(p.height) - x[1] * iz * float(p.sy) - (float(row) + 0.5))
-    return wp.where(x[2] < 0.0, m, wp.vec2(0.0))
+    ahead = x[2] < 0.0
+    iz = -1.0 / wp.where(ahead, x[2], -1.0)
+    # scalar selects: one of a whole vector keeps a lane loop (temporal's blend) scalar
+    return wp.vec2(wp.where(ahead, 0.5 * float(p.width) + x[0] * iz * float(p.sx) - (float(col) + 0.5), 0.0),
+                   wp.where(ahead, 0.5 * float(p.height) - x[1] * iz * float(p.sy) - (float(row) + 0.5), 0.0))
 
 
 @wp.kernel

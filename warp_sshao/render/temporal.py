@@ -28,17 +28,19 @@ horizon methods their slices) from seed + (k mod PATTERN_CYCLE) (``History.frame
 frame's 16 sets are new, each stratified as the seeded one.
 """
 
+import functools
+
 import numpy as np
 import warp as wp
 
 from .. import sh
 from ..errors import InputError
 from ..runtime import buffers
-from ..runtime.parallel import ensure_loaded, launch_rows
+from ..runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ..scene.camera import Camera
 from ..settings import DEFAULT_HISTORY, MAX_HISTORY
 from .raster import GBuffer, RasterParams, motion_of, raster_params, reproject
-from .shading import exit_radiance, shade_fused
+from .shading import shade_fused
 
 wp.set_module_options({"enable_backward": False})
 
@@ -61,126 +63,175 @@ class BlendParams:
     min_weight: float
 
 
-@wp.func
-def accepted(hist_position: wp.array2d(dtype=wp.vec3), hist_normal: wp.array2d(dtype=wp.vec3), p: BlendParams,
+@wp.func(inline=True)
+def load_vec3(a: wp.array3d(dtype=float), row: int, col: int) -> wp.vec3:
+    return wp.vec3(a[row, col, 0], a[row, col, 1], a[row, col, 2])
+
+
+@wp.func(inline=True)
+def accepted(hist_position: wp.array3d(dtype=float), hist_normal: wp.array3d(dtype=float), p: BlendParams,
              row: int, col: int, xe: wp.vec3, ne: wp.vec3) -> float:
     """1 where tap (row, col) of the previous frame holds the surface the expected point xe (normal
-    ne, previous camera space) lies on, else 0."""
-    if row < 0 or row >= p.height or col < 0 or col >= p.width:
-        return 0.0
-    xp = hist_position[row, col]
-    if xp[2] >= 0.0:
-        return 0.0
-    n = hist_normal[row, col]
-    if wp.abs(wp.dot(n, xe - xp)) > p.plane_tol * (-xe[2]) or wp.dot(n, ne) < p.normal_cos:
-        return 0.0
-    return 1.0
+    ne, previous camera space) lies on, else 0 (also outside the image)."""
+    inside = row >= 0 and row < p.height and col >= 0 and col < p.width
+    j = wp.clamp(row, 0, p.height - 1)
+    i = wp.clamp(col, 0, p.width - 1)
+    xp = load_vec3(hist_position, j, i)
+    n = load_vec3(hist_normal, j, i)
+    off = wp.abs(wp.dot(n, xe - xp)) > p.plane_tol * (-xe[2]) or wp.dot(n, ne) < p.normal_cos
+    return wp.where(inside and xp[2] < 0.0 and not off, 1.0, 0.0)
 
 
-def _make_blend(channels: int, rotate: bool, shade: bool = False) -> wp.Kernel:
+# The blend across pixel lanes (occlusion.common: "pixel lanes"): on CPU a thread blends `lanes`
+# consecutive pixels of a row, so that the lane loops run in SIMD registers; on CUDA `lanes` is 1.
+# Every branch is a select and every buffer a float view (a load or select of a whole vector keeps
+# a loop scalar). The 4x4 window's range is taken separably: the extremes of each of the lanes + 3
+# columns the lanes' windows span (over their 4 rows), then per lane those of 4 neighbouring
+# columns. The options leave out -ffp-contract=fast: every lane count gives the same bits.
+BLEND_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": SIMD_OPTIONS["cpu_compiler_flags"].replace(
+    " -ffp-contract=fast", "")}
+
+
+def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) -> wp.Kernel:
     """The blend of a buffer whose first `channels` floats per pixel are blended (the rest are
     written 0: SH entries past bands^2), rotated between the cameras' frames when `rotate` (SH). The
     reprojection (``raster.reproject``'s) runs in the same kernel, which writes the motion vectors.
     `shade`: the buffer is the fused SSSHO frame's (irradiance, ao), also shaded as
     ``shading.shade_fused`` does it (out_rgb, out_ao): one pass less."""
-    Vec = wp.types.vector(length=channels, dtype=wp.float32)
+    span = lanes + 3  # the columns of the lanes' windows
     Rot = wp.types.matrix(shape=(channels, channels), dtype=wp.float32)
+    Span = wp.types.matrix(shape=(channels, span), dtype=wp.float32)
+    Acc = wp.types.matrix(shape=(channels, lanes), dtype=wp.float32)
+    Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
+    Pair = wp.types.matrix(shape=(2, lanes), dtype=wp.float32)
+    Shaded = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # rgb, ao
 
     def blend_history(row0: int, p: BlendParams, prev: RasterParams, cur: wp.array3d(dtype=float),
                       hist: wp.array3d(dtype=float), hist_count: wp.array2d(dtype=float),
-                      hist_position: wp.array2d(dtype=wp.vec3), hist_normal: wp.array2d(dtype=wp.vec3),
-                      gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
+                      hist_position: wp.array3d(dtype=float), hist_normal: wp.array3d(dtype=float),
+                      gb_position: wp.array3d(dtype=float), gb_normal: wp.array3d(dtype=float),
                       gb_prim: wp.array2d(dtype=wp.int32), face_group: wp.array(dtype=wp.int32),
-                      to_prev: wp.array(dtype=wp.mat44), rot: Rot, face_albedo: wp.array(dtype=wp.vec3),
+                      to_prev: wp.array3d(dtype=float), rot: Rot, face_albedo: wp.array2d(dtype=float),
                       out: wp.array3d(dtype=float), out_count: wp.array2d(dtype=float),
-                      out_motion: wp.array2d(dtype=wp.vec2), out_rgb: wp.array2d(dtype=wp.vec3),
+                      out_motion: wp.array3d(dtype=float), out_rgb: wp.array3d(dtype=float),
                       out_ao: wp.array2d(dtype=float)):
-        r, col = wp.tid()
+        r, group = wp.tid()
         row = row0 + r
-        for k in range(wp.static(channels), cur.shape[2]):
-            out[row, col, k] = 0.0
-        tri = gb_prim[row, col]
-        if tri < 0:  # background
+        c0 = group * wp.static(lanes)
+        # the current neighbourhood's range, the blur's 4x4 window (columns and rows -2..+1, clamped
+        # to the image), covered pixels only: first each column's over the window's rows
+        clo = Span()
+        chi = Span()
+        j = int(0)
+        while j < wp.static(span):
+            i = wp.clamp(c0 - 2 + j, 0, p.width - 1)
             for k in range(wp.static(channels)):
-                out[row, col, k] = cur[row, col, k]
-            out_count[row, col] = 0.0
-            out_motion[row, col] = wp.vec2(0.0)
-            if wp.static(shade):
-                out_rgb[row, col] = wp.vec3(0.0)
-                out_ao[row, col] = 0.0
-            return
-        # the current neighbourhood's range: the blur's 4x4 window, covered pixels only
-        lo = Vec()
-        hi = Vec()
-        for k in range(wp.static(channels)):
-            lo[k] = cur[row, col, k]
-            hi[k] = lo[k]
-        for dj in range(wp.static(-2), wp.static(2)):
-            for di in range(wp.static(-2), wp.static(2)):
-                j = wp.clamp(row + dj, 0, p.height - 1)
-                i = wp.clamp(col + di, 0, p.width - 1)
-                if gb_prim[j, i] >= 0:
-                    for k in range(wp.static(channels)):
-                        v = cur[j, i, k]
-                        lo[k] = wp.min(lo[k], v)
-                        hi[k] = wp.max(hi[k], v)
-        # the point and its normal in the previous frame, and where it was seen there
-        m = to_prev[face_group[tri]]
-        xe = wp.transform_point(m, gb_position[row, col])
-        ne = wp.transform_vector(m, gb_normal[row, col])
-        motion = motion_of(prev, xe, row, col)
-        out_motion[row, col] = motion
-        # bilinear fetch at the reprojected position, disoccluded taps left out
-        qx = float(col) + motion[0]  # tap i's centre is at i + 0.5: the taps around col + 0.5 + motion
-        qy = float(row) + motion[1]
-        x0 = int(wp.floor(qx))
-        y0 = int(wp.floor(qy))
-        fx = qx - float(x0)
-        fy = qy - float(y0)
-        h = Vec()
-        wsum = float(0.0)
-        csum = float(0.0)
-        if xe[2] < 0.0:
+                clo[k, j] = wp.inf
+                chi[k, j] = -wp.inf
+            for dj in range(wp.static(-2), wp.static(2)):
+                y = wp.clamp(row + dj, 0, p.height - 1)
+                seen = gb_prim[y, i] >= 0
+                for k in range(wp.static(channels)):
+                    v = cur[y, i, k]
+                    clo[k, j] = wp.where(seen, wp.min(clo[k, j], v), clo[k, j])
+                    chi[k, j] = wp.where(seen, wp.max(chi[k, j], v), chi[k, j])
+            j += 1
+        h = Acc()
+        res = Acc()
+        count = Lanes()
+        motion = Pair()
+        shaded = Shaded()
+        j = int(0)
+        while j < wp.static(lanes):
+            col = wp.min(c0 + j, p.width - 1)
+            tri = gb_prim[row, col]
+            covered = tri >= 0
+            # the point and its normal in the previous frame, and where it was seen there
+            g = face_group[wp.max(tri, 0)]
+            m = wp.mat44(to_prev[g, 0, 0], to_prev[g, 0, 1], to_prev[g, 0, 2], to_prev[g, 0, 3],
+                         to_prev[g, 1, 0], to_prev[g, 1, 1], to_prev[g, 1, 2], to_prev[g, 1, 3],
+                         to_prev[g, 2, 0], to_prev[g, 2, 1], to_prev[g, 2, 2], to_prev[g, 2, 3],
+                         to_prev[g, 3, 0], to_prev[g, 3, 1], to_prev[g, 3, 2], to_prev[g, 3, 3])
+            xe = wp.transform_point(m, load_vec3(gb_position, row, col))
+            ne = wp.transform_vector(m, load_vec3(gb_normal, row, col))
+            mv = motion_of(prev, xe, row, col)
+            motion[0, j] = wp.where(covered, mv[0], 0.0)
+            motion[1, j] = wp.where(covered, mv[1], 0.0)
+            # bilinear fetch at the reprojected position, disoccluded taps left out
+            qx = float(col) + mv[0]  # tap i's centre is at i + 0.5: the taps around col + 0.5 + motion
+            qy = float(row) + mv[1]
+            x0 = int(wp.floor(qx))
+            y0 = int(wp.floor(qy))
+            fx = qx - float(x0)
+            fy = qy - float(y0)
+            wsum = float(0.0)
+            csum = float(0.0)
             for t in range(4):
                 tx = x0 + t % 2
                 ty = y0 + t // 2
                 wt = wp.where(t % 2 == 1, fx, 1.0 - fx) * wp.where(t // 2 == 1, fy, 1.0 - fy)
-                wt = wt * accepted(hist_position, hist_normal, p, ty, tx, xe, ne)
-                if wt > 0.0:
-                    for k in range(wp.static(channels)):
-                        h[k] = h[k] + wt * hist[ty, tx, k]
-                    csum += wt * hist_count[ty, tx]
-                    wsum += wt
-        n = float(1.0)
-        if wsum >= p.min_weight:
+                wt = wt * wp.where(xe[2] < 0.0, accepted(hist_position, hist_normal, p, ty, tx, xe, ne), 0.0)
+                use = wt > 0.0
+                ty = wp.clamp(ty, 0, p.height - 1)
+                tx = wp.clamp(tx, 0, p.width - 1)
+                for k in range(wp.static(channels)):
+                    h[k, j] = h[k, j] + wp.where(use, wt * hist[ty, tx, k], 0.0)
+                csum += wp.where(use, wt * hist_count[ty, tx], 0.0)
+                wsum += wp.where(use, wt, 0.0)
+            keep = covered and wsum >= p.min_weight
             inv = 1.0 / wsum
-            h = h * inv
-            if wp.static(rotate):
-                h = rot * h
+            for k in range(wp.static(channels)):
+                h[k, j] = h[k, j] * inv
             n = wp.min(csum * inv + 1.0, p.length)
             a = 1.0 / n
             for k in range(wp.static(channels)):
-                v = wp.clamp(h[k], lo[k], hi[k])
-                h[k] = v + (cur[row, col, k] - v) * a
-        else:
-            for k in range(wp.static(channels)):
-                h[k] = cur[row, col, k]
-        for k in range(wp.static(channels)):
-            out[row, col, k] = h[k]
-        out_count[row, col] = n
-        if wp.static(shade):
-            out_rgb[row, col] = exit_radiance(tri, face_albedo, wp.vec3(h[0], h[1], h[2]))
-            out_ao[row, col] = wp.clamp(h[3], 0.0, 1.0)
+                v = h[k, j]
+                if wp.static(rotate):  # rot * h, in the order of Warp's matrix-vector product
+                    v = rot[k, 0] * h[0, j]
+                    for c in range(1, wp.static(channels)):
+                        v = v + rot[k, c] * h[c, j]
+                lo = wp.min(wp.min(wp.min(clo[k, j], clo[k, j + 1]), clo[k, j + 2]), clo[k, j + 3])
+                hi = wp.max(wp.max(wp.max(chi[k, j], chi[k, j + 1]), chi[k, j + 2]), chi[k, j + 3])
+                v = wp.clamp(v, lo, hi)
+                now = cur[row, col, k]
+                res[k, j] = wp.where(keep, v + (now - v) * a, now)
+            count[j] = wp.where(keep, n, wp.where(covered, 1.0, 0.0))
+            if wp.static(shade):  # shading.exit_radiance, 0 on background
+                face = wp.max(tri, 0)
+                for ch in range(3):
+                    shaded[ch, j] = wp.where(covered, face_albedo[face, ch] * wp.max(res[ch, j], 0.0), 0.0)
+                shaded[3, j] = wp.where(covered, wp.clamp(res[3, j], 0.0, 1.0), 0.0)
+            j += 1
+        j = int(0)
+        while j < wp.static(lanes):
+            col = c0 + j
+            if col < p.width:
+                for k in range(wp.static(channels)):
+                    out[row, col, k] = res[k, j]
+                for k in range(wp.static(channels), cur.shape[2]):
+                    out[row, col, k] = 0.0
+                out_count[row, col] = count[j]
+                out_motion[row, col, 0] = motion[0, j]
+                out_motion[row, col, 1] = motion[1, j]
+                if wp.static(shade):
+                    for ch in range(3):
+                        out_rgb[row, col, ch] = shaded[ch, j]
+                    out_ao[row, col] = shaded[3, j]
+            j += 1
 
-    return wp.Kernel(blend_history, key=f"blend_history_{channels}{'_sh' if rotate else ''}{'_lit' if shade else ''}",
-                     module=wp.get_module(__name__))
+    module = lane_module(__name__, lanes, BLEND_OPTIONS)
+    key = f"blend_history_{lanes}_{channels}{'_sh' if rotate else ''}{'_lit' if shade else ''}"
+    return wp.Kernel(blend_history, key=key, module=wp.get_module(module))
 
 
-# every variant built at import, so that the module compiles once: ao (1), radiance (3), the fused
-# frame's (irradiance, ao) (4, shaded), and shT of 1..4 bands (1, 4, 9, 16; rotated past band 0)
-BLEND = {(c, rot, lit): _make_blend(c, rot, lit) for c, rot, lit in ((1, False, False), (3, False, False),
-                                                                     (4, False, True), (4, True, False),
-                                                                     (9, True, False), (16, True, False))}
+@functools.cache
+def blend_kernels(lanes: int) -> dict:
+    """The blend kernels for `lanes` pixel lanes, keyed (channels, rotate, shade), made on first use,
+    every variant of a lane count at once so that its module compiles once: ao (1), radiance (3),
+    the fused frame's (irradiance, ao) (4, shaded), and shT of 1..4 bands (1, 4, 9, 16; rotated
+    past band 0)."""
+    return {(c, rot, lit): _make_blend(lanes, c, rot, lit) for c, rot, lit in (
+        (1, False, False), (3, False, False), (4, False, True), (4, True, False), (9, True, False), (16, True, False))}
 
 
 def _float_view(a: wp.array) -> wp.array:
@@ -253,10 +304,15 @@ class History:
         if pose is not None and not names:  # nothing to blend: the motion vectors alone
             motion_vectors(g, scene, t, camera, *pose)
         elif names:
-            ensure_loaded(__name__, device)
+            lanes = pixel_lanes(device)
             g.motion = buffers.empty(g.shape, wp.vec2, device)
             groups = _face_groups(scene, device)
-            to_prev = scene.motion_to(t, pose[0], camera.view_matrix(), pose[1].view_matrix()).astype(np.float32)
+            # the lanes read triangle 0 for empty pixels: there must be one
+            albedo = g.face_albedo if g.face_albedo.shape[0] else buffers.placeholder(1, wp.vec3, device)
+            if not groups.shape[0]:
+                groups = buffers.placeholder(1, wp.int32, device)
+            to_prev = wp.array(scene.motion_to(t, pose[0], camera.view_matrix(), pose[1].view_matrix()).astype(
+                np.float32), dtype=float, device=device)
             rel = camera.view_rotation() @ np.asarray(prev["camera"].view_rotation()).T
             p = BlendParams()
             p.height, p.width = g.shape
@@ -274,11 +330,11 @@ class History:
             lit = name == "lit"
             rgb = buffers.empty(g.shape if lit else (1, 1), wp.vec3, device)
             ao = buffers.empty(g.shape if lit else (1, 1), float, device)
-            launch_rows(BLEND[channels, rotate, lit], g.shape,
+            launch_rows(blend_kernels(lanes)[channels, rotate, lit], g.shape,
                         [p, raster_params(pose[1]), _float_view(cur), _float_view(prev[name]), prev["count"],
-                         prev["position"], prev["normal"], g.position, g.sh_normal, g.prim_index, groups,
-                         wp.array(to_prev, dtype=wp.mat44, device=device), rot, g.face_albedo, _float_view(out),
-                         count, g.motion, rgb, ao], device)
+                         prev["position"].view(float), prev["normal"].view(float), g.position.view(float),
+                         g.sh_normal.view(float), g.prim_index, groups, to_prev, rot, albedo.view(float),
+                         _float_view(out), count, g.motion.view(float), rgb.view(float), ao], device, lanes)
             if lit:
                 shaded = (rgb, ao)
             setattr(occ, name, out)
