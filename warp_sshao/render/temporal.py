@@ -311,12 +311,13 @@ class History:
             lanes = pixel_lanes(device)
             g.motion = buffers.empty(g.shape, wp.vec2, device)
             groups = _face_groups(scene, device)
-            # the lanes read triangle 0 for empty pixels: there must be one
+            # the lanes read triangle 0 (and its mesh's map) for empty pixels: there must be one
             albedo = g.face_albedo if g.face_albedo.shape[0] else buffers.placeholder(1, wp.vec3, device)
             if not groups.shape[0]:
                 groups = buffers.placeholder(1, wp.int32, device)
-            to_prev = wp.array(scene.motion_to(t, pose[0], camera.view_matrix(), pose[1].view_matrix()).astype(
-                np.float32), dtype=float, device=device)
+            maps = scene.motion_to(t, pose[0], camera.view_matrix(), pose[1].view_matrix()).astype(np.float32)
+            to_prev = wp.array(maps, dtype=float, device=device) if len(maps) else \
+                buffers.placeholder((1, 4, 4), float, device)
             rel = camera.view_rotation() @ np.asarray(prev["camera"].view_rotation()).T
             p = BlendParams()
             p.height, p.width = g.shape
