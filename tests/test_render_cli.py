@@ -1,5 +1,5 @@
 """The render command end to end: EXR channels and header as docs/conventions.md fixes them, PNG,
---compare, --orbit with an animated scene, --bands 1 equal to AO times the light's average."""
+--compare, --orbit with an animated scene, --bands 1 equal to AO times the light's average, the summary line."""
 import json
 from pathlib import Path
 
@@ -121,3 +121,15 @@ def test_prim_index_names_the_files_triangles_when_degenerate_ones_are_skipped(t
     prim = ch["prim_index"].astype(int)
     assert (ref >= 0).sum() > 100
     assert np.mean(prim == ref) > 0.995
+
+
+def test_the_summary_names_the_budget_and_the_frames_written(tmp_path, capsys):
+    assert run("render", "corner", "--width", "16", "--height", "12", "--out", str(tmp_path / "a.png")) == 0
+    assert "1 x 8 slices x steps" in capsys.readouterr().out  # the default slice walk ignores --samples
+    assert run("render", "corner", "--width", "16", "--height", "12", "--visibility", "points", "--samples", "4",
+               "--out", str(tmp_path / "b.png")) == 0
+    assert "4 samples" in capsys.readouterr().out
+    assert run("render", "corner", "--orbit", "3", "--width", "16", "--height", "12",
+               "--out", str(tmp_path / "f%03d.png")) == 0
+    assert f"wrote {tmp_path / 'f000.png'} .. f002.png (3 frames" in capsys.readouterr().out
+    assert sorted(p.name for p in tmp_path.glob("f*.png")) == ["f000.png", "f001.png", "f002.png"]

@@ -43,6 +43,7 @@ MAX_SIDE = 16384
 ESTIMATORS = {"ssao": ("ssao", "points"), "ssdo": ("ssdo", "points"), "sshao": ("sshao", "points"),
               "sshao_horizon": ("sshao", "horizon"), "sshao_bitmask": ("sshao", "bitmask"),
               "gtao": ("gtao", "horizon"), "vbao": ("vbao", "bitmask")}
+SLICE_WALKS = ("sshao_horizon", "sshao_bitmask", "gtao", "vbao")  # their budget: slices x steps, not samples
 # Defaults that depend on the estimator: the values `validate --tune` chose on training views and
 # checked on held-out ones (study.tune; docs/study.md, "Held-out tuning"). A field left unset (None)
 # takes its estimator's value, else the shared one under None; a value given is never replaced.
@@ -57,6 +58,17 @@ PER_ESTIMATOR = tuple(ESTIMATOR_DEFAULTS[None])
 def estimator_of(method: str, visibility: str) -> str:
     """The study's name of `method` with `visibility` (a key of ESTIMATORS for the screen-space ones)."""
     return method if method != "sshao" or visibility == "points" else f"sshao_{visibility}"
+
+
+def walks_slices(settings) -> bool:
+    """Whether `settings` run a slice walk (SLICE_WALKS), whose budget is slices x steps, not samples."""
+    return estimator_of(settings.method, settings.visibility) in SLICE_WALKS
+
+
+def budget_text(settings) -> str:
+    """The per-pixel budget in words: "1 x 8 slices x steps" or "16 samples"."""
+    return (f"{settings.slices} x {settings.steps} slices x steps" if walks_slices(settings)
+            else f"{settings.samples} samples")
 
 
 def default_text(name: str) -> str:

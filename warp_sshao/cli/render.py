@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from ..errors import InputError
-from ..settings import DEFAULT_HISTORY, MAX_HISTORY, RAY_TRACED
+from ..settings import DEFAULT_HISTORY, MAX_HISTORY, RAY_TRACED, budget_text
 from . import options
 
 MIN_FPS, MAX_FPS = 0.01, 100.0  # GIF frame delays of 100 s .. 1/100 s
@@ -171,12 +171,14 @@ def _render(args, scene, camera, settings, device, methods, out: Path, history: 
                                     exposure=args.exposure)
         what = f"{', '.join(methods)} side by side, {camera.width}x{camera.height}"
     elif args.orbit:
-        from ..viz.animate import render_orbit
+        from ..viz.animate import frame_path, render_orbit
 
         timings = render_orbit(scene, camera, settings, device, out, args.orbit, args.fps, progress=not args.quiet,
                                history=history, exposure=args.exposure)
         what = f"{args.orbit} frames of {settings.method}" + (f", temporal (history {history})" if history else "") \
             + f", median frame {timings['frame'] * 1e3:.1f} ms"
+        if "%" in str(out):  # one file per frame: name the first and the last
+            out = f"{frame_path(out, 0)} .. {frame_path(out, args.orbit - 1).name}"
     else:
         from tqdm import tqdm
 
@@ -201,7 +203,7 @@ def _render(args, scene, camera, settings, device, methods, out: Path, history: 
             raise
         write_result(result, out, scene.lighting, args.exposure)
         timings = result.timings
-        count = f"{settings.gt_rays} rays" if settings.method in ("gt", "reference") else f"{settings.samples} samples"
+        count = f"{settings.gt_rays} rays" if settings.method in ("gt", "reference") else budget_text(settings)
         what = f"{settings.method}, {camera.width}x{camera.height}, {count}, {settings.bands} bands, " \
                f"R={result.radius:.3g}, device {device}"
         empty = result.gbuffer.coverage.numpy().sum() == 0

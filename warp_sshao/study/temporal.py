@@ -28,15 +28,12 @@ from pathlib import Path
 
 import warp as wp
 
+from ..settings import budget_text, walks_slices
+
 HISTORIES = (1, 4, 16, 64)
 GHOST_FRAMES = 3
 STILL_FRAMES = 64
 SUMMARY_FROM = 8  # the orbit's figures are means over frames SUMMARY_FROM.. (the histories filled)
-
-
-def walks_slices(s) -> bool:
-    """Whether `s` (Settings) runs a slice walk, whose budget is its slices, not its samples."""
-    return s.method in ("gtao", "vbao") or (s.method == "sshao" and s.visibility != "points")
 
 
 def scaled(s, k: int):
@@ -47,10 +44,6 @@ def scaled(s, k: int):
 def budget_ratio(s, base) -> float:
     """The budget of `s` as a multiple of `base`'s (``scaled`` caps it)."""
     return s.slices / base.slices if walks_slices(s) else s.samples / base.samples
-
-
-def budget_label(s) -> str:
-    return f"{s.slices} x {s.steps} slices x steps" if walks_slices(s) else f"{s.samples} samples"
 
 
 @wp.kernel
@@ -169,7 +162,7 @@ def run_study(scene, cam, samples: int, frames: int, fps: float, gt_rays: int, d
         rows.append({"case": "still", "run": "single", "history": 0, "frame": 0, "budget": budget_ratio(more, base),
                      "accumulated": 1, "ao_rmse": _rmse(ao, gt, cov), "moved_rmse": float("nan"),
                      "moved_pixels": 0, "noise_rmse": float("nan")})
-    return rows, {"budget": budget_label(base), "history_default": history_default, "still_history": still_h}
+    return rows, {"budget": budget_text(base), "history_default": history_default, "still_history": still_h}
 
 
 def _orbit_mean(rows, run: str, key: str) -> float:

@@ -36,7 +36,7 @@ def search_space(method: str) -> list[tuple[str, tuple]]:
     radius is not searched: R is the truth's, shared by every estimator, and a scaled estimator radius
     trades one error for another (0.75 R lowered gtao's and vbao's shaded error by raising their AO
     error: gtao held-out AO PSNR 27.17 -> 23.98 dB)."""
-    from .validate import SLICE_WALKS
+    from ..settings import SLICE_WALKS
 
     space = []
     if method in ("sshao_bitmask", "vbao"):

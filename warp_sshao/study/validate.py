@@ -18,7 +18,7 @@ import math
 from dataclasses import asdict
 from pathlib import Path
 
-from ..settings import ESTIMATORS
+from ..settings import ESTIMATORS, SLICE_WALKS
 
 FILTERS = {
     "on": dict(deinterleave=True, lowpass_sigma_deg=None),
@@ -28,7 +28,6 @@ FILTERS = {
 }
 # validate's method names are settings.ESTIMATORS: "sshao" is the paper's point estimator there
 # whatever sshao's default visibility, so that the paper's claims below compare the paper's estimator
-SLICE_WALKS = ("sshao_horizon", "sshao_bitmask", "gtao", "vbao")
 README_BEGIN = "<!-- validate:begin -->"
 README_END = "<!-- validate:end -->"
 
