@@ -5,9 +5,19 @@ import contextlib
 import sys
 from pathlib import Path
 
-from ..settings import ESTIMATORS
-from ..study.validate import README_BEGIN, README_END
+from ..settings import ESTIMATORS, SLICE_WALKS
+from ..study.validate import README_BEGIN, README_END, slice_split
 from . import options
+
+FETCHES = "8,16,32,64"
+
+
+def _splits() -> str:
+    """The default budgets' slices x steps per slice walk, methods with the same ones together."""
+    by: dict = {}
+    for m in SLICE_WALKS:
+        by.setdefault(", ".join(f"{a}x{b}" for a, b in (slice_split(int(f), m) for f in FETCHES.split(","))), []).append(m)
+    return "; ".join(f"{' '.join(ms)} {splits}" for splits, ms in by.items())
 
 
 def add_arguments(p) -> None:
@@ -26,10 +36,10 @@ def add_arguments(p) -> None:
     p.add_argument("--methods", default=",".join(ESTIMATORS),
                    help="comma-separated methods: ssao, ssdo, sshao (the paper's point estimator), sshao_horizon, "
                         "sshao_bitmask, gtao, vbao (default: all)")
-    p.add_argument("--fetches", default="8,16,32,64",
+    p.add_argument("--fetches", default=FETCHES,
                    help="depth fetches per pixel of the slice walks (sshao_horizon, sshao_bitmask, gtao, vbao), "
-                        "comma-separated: 2 x slices x steps, steps up to 16 first (default 8,16,32,64: 1x4, 1x8, "
-                        "1x16, 2x16)")
+                        "comma-separated: 2 x slices x steps, from each method's default slices, steps up to 16 "
+                        f"first (default {FETCHES}: {_splits()})")
     p.add_argument("--gt-rays", type=int, dest="gt_rays", help="rays per pixel of the truth (default 256, --full 1024)")
     p.add_argument("--repeat", type=int, default=3, help="timed repetitions per row, median reported (default 3)")
     p.add_argument("--readme", metavar="README.md",
