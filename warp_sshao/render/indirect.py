@@ -86,11 +86,11 @@ from .occlusion.horizon import (
     fast_atan2,
     horizon_params,
     occluder_bits,
+    walk_lengths,
 )
 from .raster import GBuffer, pixel_albedo
 
 wp.set_module_options(FMA_OPTIONS)
-
 
 
 @wp.func
@@ -308,23 +308,7 @@ def _make_gatherers(lanes: int) -> dict:
                                 nv = -wp.dot(n, ax)
                                 nd = wp.dot(n, d)
                                 npl = wp.max(wp.sqrt(nv * nv + nd * nd), 1.0e-30)
-                                tp = vw[10, j]
-                                tm = vw[10, j]
-                                for bd in range(5):
-                                    num = float(0.0)
-                                    den = float(1.0)
-                                    if bd < 2:
-                                        num = float(bd) * p.fwidth * d0 - u0
-                                        den = u1 - float(bd) * p.fwidth * d1
-                                    elif bd < 4:
-                                        num = float(bd - 2) * p.fheight * d0 - v0
-                                        den = v1 - float(bd - 2) * p.fheight * d1
-                                    else:
-                                        num = -d0
-                                        den = d1
-                                    tb = num / wp.where(den != 0.0, den, 1.0e-30)
-                                    tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
-                                    tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
+                                reach = walk_lengths(p, u0, u1, v0, v1, d0, d1, vw[10, j])
                                 sv[0, j] = d0
                                 sv[1, j] = d1
                                 sv[2, j] = u0
@@ -334,8 +318,8 @@ def _make_gatherers(lanes: int) -> dict:
                                 sv[6, j] = nv
                                 sv[7, j] = nd
                                 sv[8, j] = npl
-                                sv[9, j] = tp
-                                sv[10, j] = tm
+                                sv[9, j] = reach[0]
+                                sv[10, j] = reach[1]
                                 sv[11, j] = fast_atan2(nd, nv) - HALF_PI
                                 sv[12, j] = nd / npl
                                 sv[13, j] = -nv / npl

@@ -204,6 +204,35 @@ def fast_atan2(y: float, x: float) -> float:
     r = wp.where(x < 0.0, PI - r, r)
     return wp.where(y < 0.0, -r, r)
 
+
+@wp.func(inline=True)
+def walk_lengths(p: OcclusionParams, u0: float, u1: float, v0: float, v1: float, d0: float, d1: float,
+                 t_max: float) -> wp.vec2:
+    """How far (in t) each side of a slice walks, the ray e(t) = a + t d mapped to depth D0 + D1 t,
+    column (U0 + U1 t) / depth and row (V0 + V1 t) / depth: t_max, or less where the screen line
+    leaves the image or the ray the front of the camera (no step is spent off screen). Shared by the
+    walk and the bounce's replay."""
+    tp = t_max
+    tm = t_max
+    for e in range(5):
+        # t at which column (e 0, 1), row (2, 3) reaches a border, or the depth 0 (4)
+        num = float(0.0)
+        den = float(1.0)
+        if e < 2:
+            num = float(e) * p.fwidth * d0 - u0
+            den = u1 - float(e) * p.fwidth * d1
+        elif e < 4:
+            num = float(e - 2) * p.fheight * d0 - v0
+            den = v1 - float(e - 2) * p.fheight * d1
+        else:
+            num = -d0
+            den = d1
+        tb = num / wp.where(den != 0.0, den, 1.0e-30)
+        tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
+        tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
+    return wp.vec2(tp, tm)
+
+
 @wp.func(inline=True)
 def occluder_bits(ok: bool, u: float, ig: float, ie: float, thickness: float, qs: float, xn: float, t: float,
                   r2: float, base: float) -> wp.uint32:
@@ -369,28 +398,9 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                     sv[14, j] = sv[10, j]
                 sv[11, j] = cp
                 sv[12, j] = sp
-                # each side walks to R or to where its screen line leaves the image (or its ray the
-                # front of the camera), whichever comes first: no step is spent off screen
-                tp = st[16, j]
-                tm = st[16, j]
-                for e in range(5):
-                    # t at which column (e 0, 1), row (2, 3) reaches a border, or the depth 0 (4)
-                    num = float(0.0)
-                    den = float(1.0)
-                    if e < 2:
-                        num = float(e) * p.fwidth * sv[4, j] - sv[0, j]
-                        den = sv[1, j] - float(e) * p.fwidth * sv[5, j]
-                    elif e < 4:
-                        num = float(e - 2) * p.fheight * sv[4, j] - sv[2, j]
-                        den = sv[3, j] - float(e - 2) * p.fheight * sv[5, j]
-                    else:
-                        num = -sv[4, j]
-                        den = sv[5, j]
-                    tb = num / wp.where(den != 0.0, den, 1.0e-30)
-                    tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
-                    tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
-                sv[15, j] = tp
-                sv[16, j] = tm
+                reach = walk_lengths(p, sv[0, j], sv[1, j], sv[2, j], sv[3, j], sv[4, j], sv[5, j], st[16, j])
+                sv[15, j] = reach[0]
+                sv[16, j] = reach[1]
                 j += 1
             k = int(0)
             while k < h.steps:
