@@ -80,13 +80,23 @@ VECTOR_FLOATS = {"avx512": 16, "avx2": 8, "sse": 4, "neon": 4, "generic": 4}
 # kernel 15.1 -> 14.0 ms). -mstackrealign -mstack-alignment=64 puts the lane matrices kept on the
 # stack at a fixed cache-line offset: without it a kernel's speed followed the caller's stack depth (a
 # one-line change in run_tiles moved the SSAO kernel 18 -> 16 ms, SSSHO not at all). CUDA ignores these.
+# max_unroll 64: every fixed-size loop inside a lane loop unrolls (Warp keeps loops over 16 as loops,
+# which made the slice walk's 20-moment rotation scalar: bitmask kernel 640x360, one thread, AVX2,
+# 40.8 -> 34.5 ms; SSAO unchanged).
 _WIDTH_FLAG = (f" -mprefer-vector-width={VECTOR_FLOATS[HOST_ISA] * 32}"
                if HOST_ISA in ("avx512", "avx2", "sse") else "")
 SIMD_OPTIONS = {
     "enable_backward": False,
+    "max_unroll": 64,
     "cpu_compiler_flags": (f"{_CPU_FLAGS} -ffp-contract=fast -mllvm -force-vector-interleave=1"
                            f"{_WIDTH_FLAG} -mstackrealign -mstack-alignment=64"),
 }
+# The slice walks' step loop (horizon.py; both sides of a step in one lane loop): two vector bodies
+# interleaved overlap more of its long chains (plane fetch, square root, arctangents). 640x360, one
+# thread, AVX2: bitmask kernel 30.6 -> 27.5 ms, horizon 23.2 -> 19.0, gtao 14.6 -> 12.9; SSAO's is
+# faster with one (above).
+INTERLEAVED_OPTIONS = {**SIMD_OPTIONS, "cpu_compiler_flags": SIMD_OPTIONS["cpu_compiler_flags"].replace(
+    "-force-vector-interleave=1", "-force-vector-interleave=2")}
 # Arithmetic-bound per-pixel kernels without a sample loop: FMAs only (the blur: ~5%).
 FMA_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": f"{_CPU_FLAGS} -ffp-contract=fast"}
 

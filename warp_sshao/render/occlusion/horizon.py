@@ -57,7 +57,7 @@ import numpy as np
 import warp as wp
 
 from ...runtime import buffers
-from ...runtime.parallel import SIMD_OPTIONS, lane_module, launch_rows, pixel_lanes
+from ...runtime.parallel import INTERLEAVED_OPTIONS, lane_module, launch_rows, pixel_lanes
 from ...sampling import PATTERN_SETS, tangent_frame
 from ...settings import Settings, thickness_world
 from ...sh import clamped_cosine_zonal, hemisphere_zonal, rotated_monomials, sh_from_monomials, sh_zonal_rotate, vec16
@@ -331,20 +331,25 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
         row = row0 + r
         c0 = group * wp.static(lanes)
         st = State()
-        covered = int(0)
+        # the G-buffer reads in a loop of their own (their clamped column keeps a loop scalar), so that
+        # the frame setup below runs in SIMD lanes (bitmask kernel 640x360, one thread, AVX2: -1.5 ms)
         j = int(0)
         while j < wp.static(lanes):
             cl = wp.min(c0 + j, p.width - 1)
-            x = wp.vec3(gb_position[row, cl, 0], gb_position[row, cl, 1], gb_position[row, cl, 2])
-            n = wp.vec3(gb_normal[row, cl, 0], gb_normal[row, cl, 1], gb_normal[row, cl, 2])
+            for e in range(3):
+                st[e, j] = gb_position[row, cl, e]
+                st[13 + e, j] = gb_normal[row, cl, e]
+            j += 1
+        covered = int(0)
+        j = int(0)
+        while j < wp.static(lanes):
+            x = wp.vec3(st[0, j], st[1, j], st[2, j])
             xn = wp.max(wp.length(x), 1.0e-30)
             f = tangent_frame(x * (-1.0 / xn))
             for e in range(3):
-                st[e, j] = x[e]
                 st[4 + e, j] = f[e, 0]
                 st[7 + e, j] = f[e, 1]
                 st[10 + e, j] = f[e, 2]
-                st[13 + e, j] = n[e]
             st[3, j] = xn
             # the ray angle (tan) of the circle of radius R about x, at most the screen's
             rr = p.radius / xn
@@ -405,12 +410,14 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
             k = int(0)
             while k < h.steps:
                 frac = pattern[q, sl * h.steps + k]
-                for side in range(2):
-                    sgn = float(1 - 2 * side)
-                    b = (sl * h.steps + k) * 2 + side  # this step's bit, in walk order
-                    step_bit = wp.uint32(1) << wp.uint32(b % 32)
-                    j = int(0)
-                    while j < wp.static(lanes):
+                b0 = (sl * h.steps + k) * 2  # side 0's bit, in walk order (side 1: b0 + 1)
+                j = int(0)
+                # both sides in one lane loop: two independent chains per lane (against a loop per side,
+                # 640x360, one thread, AVX2: gtao kernel 33.5 -> 14.6 ms, horizon 41.2 -> 23.2)
+                while j < wp.static(lanes):
+                    for side in range(2):
+                        sgn = float(1 - 2 * side)
+                        step_bit = wp.uint32(1) << wp.uint32((b0 + side) % 32)
                         t = sgn * wp.where(side == 0, sv[15, j], sv[16, j]) * frac[FRAC, j]
                         de = sv[4, j] + sv[5, j] * t
                         inv_de = 1.0 / de
@@ -458,15 +465,16 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                             upd = wp.where(ok, wp.max(cur, hc), cur)
                             sv[9, j] = wp.where(side == 0, upd, h0)
                             sv[10, j] = wp.where(side == 0, h1, upd)
-                        j += 1
-                    if wp.static(record):
-                        if b % 32 == 31 or b == 2 * h.slices * h.steps - 1:
-                            j = int(0)
-                            while j < wp.static(lanes):
-                                if c0 + j < p.width:
-                                    out_steps[row, c0 + j, b // 32] = rec[j]
-                                rec[j] = wp.uint32(0)
-                                j += 1
+                    j += 1
+                if wp.static(record):
+                    b = b0 + 1  # the words fill at odd bits
+                    if b % 32 == 31 or b == 2 * h.slices * h.steps - 1:
+                        j = int(0)
+                        while j < wp.static(lanes):
+                            if c0 + j < p.width:
+                                out_steps[row, c0 + j, b // 32] = rec[j]
+                            rec[j] = wp.uint32(0)
+                            j += 1
                 k += 1
             # the slice's occluded arcs -> Q: sum over their ends of +-J(th). Horizon: [g - pi/2, th_-] and
             # [th_+, g + pi/2], four ends, the limits evaluated as the horizons are so that an open
@@ -612,7 +620,7 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
             j += 1
 
     tag = variant_tag(bitmask, bands, bands_v, fused, ao_only, falloff) + ("_rec" if record else "")
-    module = lane_module(f"{__name__}.{tag}", lanes, SIMD_OPTIONS)
+    module = lane_module(f"{__name__}.{tag}", lanes, INTERLEAVED_OPTIONS)
     key = f"sample_slices_{tag}_{lanes}"
     return wp.Kernel(sample_slices, key=key, module=wp.get_module(module))
 
