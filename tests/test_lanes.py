@@ -22,6 +22,14 @@ def test_isa_and_lanes_of_this_host(monkeypatch):
         assert lanes % b == 0 and b <= parallel.VECTOR_FLOATS[parallel.HOST_ISA]
 
 
+def test_slice_walks_interleave_two_vector_bodies_only_where_the_lanes_fill_two_registers():
+    floats = parallel.VECTOR_FLOATS[parallel.HOST_ISA]
+    assert parallel.interleaved_options(floats) is parallel.SIMD_OPTIONS  # two bodies: a scalar loop
+    flags = parallel.interleaved_options(2 * floats)["cpu_compiler_flags"]
+    assert "-force-vector-interleave=2" in flags and "interleave=1" not in flags
+    assert parallel.interleaved_options(2 * floats)["max_unroll"] == parallel.SIMD_OPTIONS["max_unroll"]
+
+
 @pytest.mark.parametrize("method,bands,fused", [("ssao", 1, False), ("sshao", 3, True), ("sshao", 4, False),
                                                 ("ssdo", 2, False)])
 def test_lane_counts_give_the_same_outputs(monkeypatch, method, bands, fused):

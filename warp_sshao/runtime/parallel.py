@@ -91,12 +91,21 @@ SIMD_OPTIONS = {
     "cpu_compiler_flags": (f"{_CPU_FLAGS} -ffp-contract=fast -mllvm -force-vector-interleave=1"
                            f"{_WIDTH_FLAG} -mstackrealign -mstack-alignment=64"),
 }
-# The slice walks' step loop (horizon.py; both sides of a step in one lane loop): two vector bodies
-# interleaved overlap more of its long chains (plane fetch, square root, arctangents). 640x360, one
-# thread, AVX2: bitmask kernel 30.6 -> 27.5 ms, horizon 23.2 -> 19.0, gtao 14.6 -> 12.9; SSAO's is
-# faster with one (above).
-INTERLEAVED_OPTIONS = {**SIMD_OPTIONS, "cpu_compiler_flags": SIMD_OPTIONS["cpu_compiler_flags"].replace(
-    "-force-vector-interleave=1", "-force-vector-interleave=2")}
+
+
+def interleaved_options(lanes: int) -> dict:
+    """SIMD_OPTIONS for the slice walks (horizon.py), whose step loop holds both sides of a step (long
+    chains: plane fetch, square root, arctangents): two vector bodies interleaved where `lanes` fill
+    two registers (AVX2's 16 lanes), which overlaps more of the chains. 640x360, one thread, AVX2:
+    bitmask kernel 30.6 -> 27.5 ms, horizon 23.2 -> 19.0, gtao 14.6 -> 12.9; SSAO's is faster with
+    one (above). Where `lanes` fill one register (AVX-512's 16) two leave the loop scalar (8 lanes on
+    AVX2: bitmask kernel 8x slower)."""
+    if lanes < 2 * VECTOR_FLOATS[HOST_ISA]:
+        return SIMD_OPTIONS
+    flags = SIMD_OPTIONS["cpu_compiler_flags"].replace("-force-vector-interleave=1", "-force-vector-interleave=2")
+    return {**SIMD_OPTIONS, "cpu_compiler_flags": flags}
+
+
 # Arithmetic-bound per-pixel kernels without a sample loop: FMAs only (the blur: ~5%).
 FMA_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": f"{_CPU_FLAGS} -ffp-contract=fast"}
 
@@ -340,15 +349,18 @@ def lane_module(name: str, lanes: int, options: dict) -> str:
     return module
 
 
-def launch_rows(kernel, shape: tuple[int, int], inputs: list, device, lanes: int = 1) -> None:
+def launch_rows(kernel, shape: tuple[int, int], inputs: list, device, lanes: int = 1,
+                column_major: bool = False) -> None:
     """Launch a 2D per-pixel kernel whose first argument is `row0`, one tile of rows per worker.
     Kernels index their full-size outputs with ``row0 + row`` (``row, col = wp.tid()``); with `lanes`
-    > 1 each thread shades `lanes` consecutive pixels from column ``col * lanes``."""
+    > 1 each thread shades `lanes` consecutive pixels from column ``col * lanes``. `column_major`: the
+    kernel reads ``col, row = wp.tid()``, so that a worker runs down each column of its tile in turn."""
     height, width = shape
     ensure_loaded(kernel.module.name, device)
 
     def work(_k: int, r0: int, r1: int) -> None:
-        wp.launch(kernel, dim=(r1 - r0, -(-width // lanes)), inputs=[r0, *inputs], device=device)
+        dim = (r1 - r0, -(-width // lanes))
+        wp.launch(kernel, dim=dim[::-1] if column_major else dim, inputs=[r0, *inputs], device=device)
 
     run_tiles(work, height, device, per_thread=ROW_TILES_PER_THREAD, max_tiles=height * width // MIN_TILE_PIXELS)
 

@@ -57,7 +57,7 @@ import numpy as np
 import warp as wp
 
 from ...runtime import buffers
-from ...runtime.parallel import INTERLEAVED_OPTIONS, lane_module, launch_rows, pixel_lanes
+from ...runtime.parallel import interleaved_options, lane_module, launch_rows, pixel_lanes
 from ...sampling import PATTERN_SETS, tangent_frame
 from ...settings import Settings, thickness_world
 from ...sh import clamped_cosine_zonal, hemisphere_zonal, rotated_monomials, sh_from_monomials, sh_zonal_rotate, vec16
@@ -327,7 +327,9 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                       light_open: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
                       out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16),
                       out_lit: wp.array2d(dtype=wp.vec4), out_steps: wp.array3d(dtype=wp.uint32)):
-        r, group = wp.tid()
+        # down the columns of lane groups (``launch_rows(column_major=True)``): the walks of a group
+        # and of the one below share cache lines (1280x720, 2 threads, AVX2: bitmask kernel -2 to -4%)
+        group, r = wp.tid()
         row = row0 + r
         c0 = group * wp.static(lanes)
         st = State()
@@ -620,7 +622,7 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
             j += 1
 
     tag = variant_tag(bitmask, bands, bands_v, fused, ao_only, falloff) + ("_rec" if record else "")
-    module = lane_module(f"{__name__}.{tag}", lanes, INTERLEAVED_OPTIONS)
+    module = lane_module(f"{__name__}.{tag}", lanes, interleaved_options(lanes))
     key = f"sample_slices_{tag}_{lanes}"
     return wp.Kernel(sample_slices, key=key, module=wp.get_module(module))
 
@@ -670,7 +672,7 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     launch_rows(sampler(lanes, bitmask, bands, bands_v, fused, ao_only, settings.falloff > 0.0, frame.record_steps),
                 shape, [params, hp, gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.plane, exits,
                         table, light_matrix(light, device), light_matrix(light_open, device), res.ao, res.shV, res.shT,
-                        res.lit, res.steps], device, lanes)
+                        res.lit, res.steps], device, lanes, column_major=True)
     if fused:
         res.ao = res.shT = None
     else:
