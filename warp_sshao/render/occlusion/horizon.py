@@ -320,8 +320,8 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
     open_t = wp.constant(zonal_vec4(clamped_cosine_zonal(bands)))
     open_v = wp.constant(zonal_vec4(hemisphere_zonal(max(bands_v, 1))))
 
-    def sample_slices(row0: int, p: OcclusionParams, h: HorizonParams, gb_position: wp.array3d(dtype=float),
-                      gb_normal: wp.array3d(dtype=float), planes: wp.array2d(dtype=float),
+    def sample_slices(row0: int, p: OcclusionParams, h: HorizonParams, gb_position: wp.array2d(dtype=wp.vec3),
+                      gb_normal: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=float),
                       exits: wp.array(dtype=float), pattern: wp.array2d(dtype=Pattern),
                       light: wp.array(dtype=LightMatrix),
                       light_open: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
@@ -334,13 +334,16 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
         c0 = group * wp.static(lanes)
         st = State()
         # the G-buffer reads in a loop of their own (their clamped column keeps a loop scalar), so that
-        # the frame setup below runs in SIMD lanes (bitmask kernel 640x360, one thread, AVX2: -1.5 ms)
+        # the frame setup below runs in SIMD lanes (bitmask kernel 640x360, one thread, AVX2: -1.5 ms);
+        # vec3 reads, one address each (1280x720 1 x 1: -2%)
         j = int(0)
         while j < wp.static(lanes):
             cl = wp.min(c0 + j, p.width - 1)
+            x = gb_position[row, cl]
+            n = gb_normal[row, cl]
             for e in range(3):
-                st[e, j] = gb_position[row, cl, e]
-                st[13 + e, j] = gb_normal[row, cl, e]
+                st[e, j] = x[e]
+                st[13 + e, j] = n[e]
             j += 1
         covered = int(0)
         j = int(0)
@@ -670,7 +673,7 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     t0 = time.perf_counter()
     exits = exits_of(gbuffer, settings, bitmask)
     launch_rows(sampler(lanes, bitmask, bands, bands_v, fused, ao_only, settings.falloff > 0.0, frame.record_steps),
-                shape, [params, hp, gbuffer.position.view(float), gbuffer.sh_normal.view(float), gbuffer.plane, exits,
+                shape, [params, hp, gbuffer.position, gbuffer.sh_normal, gbuffer.plane, exits,
                         table, light_matrix(light, device), light_matrix(light_open, device), res.ao, res.shV, res.shT,
                         res.lit, res.steps], device, lanes, column_major=True)
     if fused:
