@@ -133,7 +133,7 @@ def gather_slices_np(gb: dict, planes, direct, camera, radius: float, settings, 
                         if bitmask:
                             lam_b = (1 / ig + bias + thick) / de
                             if settings.exit_layer and exits is not None and exits[kk] > 0:
-                                lam_b = max(lam_b, (1 / exits[kk] + bias) / de)
+                                lam_b = max(lam_b, (exits[kk] + bias) / de)
                             # the segment [lam, lam_b] of the ray, cut to |p - x| < R
                             w2 = 1 + t * t
                             disc = radius ** 2 * w2 - t * t * xn * xn

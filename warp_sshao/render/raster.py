@@ -134,7 +134,7 @@ class GBuffer:
                         as an affine function of the screen position, (1/depth at the pixel centre,
                         d/dcol, d/drow); 0 if empty. The occlusion test reads it at sub-pixel
                         positions; a flat float table so that SIMD sample loops can gather from it.
-    exit       float32  (height * width,) inverse depth where the pixel ray leaves the closed surface
+    exit       float32  (height * width,) depth where the pixel ray leaves the closed surface
                         it sees (``exit_layer``), 0 if unknown; made on first use
     face_albedo vec3    (F,) the scene's per-triangle albedo, which prim_index points into
     face_group int32    (F,) each triangle's mesh (DeviceScene.face_group), or None
@@ -192,7 +192,7 @@ class GBuffer:
 
     @property
     def exit(self) -> wp.array:
-        """``exit_layer``'s (H * W,) inverse exit depths, made on first use (the bitmask reads them)."""
+        """``exit_layer``'s (H * W,) exit depths, made on first use (the bitmask reads them)."""
         if self._exit is None:
             self._exit = exit_layer(self)
         return self._exit
@@ -436,7 +436,7 @@ def resolve_exits(row0: int, keys: wp.array3d(dtype=wp.int64), gb_prim: wp.array
     row = row0 + r
     k = visible_key(keys, row, col)
     tri = gb_prim[row, col]
-    inv = float(0.0)
+    depth = float(0.0)
     if k != _EMPTY_KEY and tri >= 0:
         f = faces[tri]
         a = cam_vertices[f[0]]
@@ -446,8 +446,8 @@ def resolve_exits(row0: int, keys: wp.array3d(dtype=wp.int64), gb_prim: wp.array
         if face_group.shape[0] == faces.shape[0]:
             same = face_group[tri] == face_group[wp.int32(k & _TRI_MASK)]
         if same and wp.dot(wp.cross(cam_vertices[f[1]] - a, cam_vertices[f[2]] - a), a) < 0.0:
-            inv = 1.0 / bits_float(wp.int32(k >> wp.int64(32)))
-    out_exit[row * keys.shape[2] + col] = inv
+            depth = bits_float(wp.int32(k >> wp.int64(32)))
+    out_exit[row * keys.shape[2] + col] = depth
 
 
 @wp.kernel
@@ -772,7 +772,7 @@ def _raster_keys(verts: wp.array, faces: wp.array, camera: Camera, behind: wp.ar
 
 
 def exit_layer(g: GBuffer) -> wp.array:
-    """(H * W,) float32, row-major pixels: the inverse depth of where the pixel ray leaves the closed
+    """(H * W,) float32, row-major pixels: the depth of where the pixel ray leaves the closed
     surface it sees, the nearest triangle behind the visible one (by more than ``EXIT_GAP``) whose
     winding faces away from the camera; 0 where there is none or the visible triangle itself faces
     away (an open surface or one seen from inside). The occluder's thickness along the ray, which

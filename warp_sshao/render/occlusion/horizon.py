@@ -234,17 +234,17 @@ def walk_lengths(p: OcclusionParams, u0: float, u1: float, v0: float, v1: float,
 
 
 @wp.func(inline=True)
-def occluder_bits(ok: bool, u: float, ig: float, ie: float, thickness: float, qs: float, xn: float, t: float,
+def occluder_bits(ok: bool, u: float, ig: float, ze: float, thickness: float, qs: float, xn: float, t: float,
                   r2: float, base: float) -> wp.uint32:
     """The bitmask sectors one step's occluder covers (0: none), shared by the walk and the bounce's replay.
     The occluder is the segment from the step's point to its back end along the pixel ray, lambda q in
-    [u, ub]: where the exit layer has the ray leave its closed surface (inverse depth ie > 0: lambda q =
-    (1/ie + bias) ig) or the thickness behind the front, whichever is farther. Only its part inside the
+    [u, ub]: where the exit layer has the ray leave its closed surface (depth ze > 0: lambda q =
+    (ze + bias) ig) or the thickness behind the front, whichever is farther. Only its part inside the
     ball of radius R about x occludes (the hard cut): lambda (1 + t^2) in xn -+ sqrt(disc), all taken times
     (1 + t^2) (the angles are scale-free): no division. Sectors whose centres (i + 1/2) lie between the
     two ends' angles are set. Branch-free, as the lane loop it runs in."""
     ub = u + thickness * ig
-    ub = wp.where(ie > 0.0, wp.max(u + ig / wp.where(ie > 0.0, ie, 1.0) - 1.0, ub), ub)
+    ub = wp.where(ze > 0.0, wp.max(u + ig * ze - 1.0, ub), ub)
     w2 = 1.0 + t * t
     disc = r2 * w2 - t * t * xn * xn
     sq = wp.sqrt(wp.max(disc, 0.0))
@@ -260,7 +260,7 @@ def occluder_bits(ok: bool, u: float, ig: float, ie: float, thickness: float, qs
     b_lo = wp.uint32(wp.clamp(first, 0, 31))
     b_hi = wp.uint32(wp.clamp(last, 0, 31))
     bits = (ONES >> (wp.uint32(31) - b_hi)) & (ONES << b_lo)
-    valid = ok and disc > 0.0 and lf < lb and last >= first and last >= 0 and first <= 31
+    valid = ok and disc > 0.0 and lf < lb and last >= first  # first <= 32, last >= -1: both in 0..31
     return wp.where(valid, bits, wp.uint32(0))
 
 
