@@ -105,9 +105,10 @@ class Settings:
     (320x240, R = 0.5, defaults, filters on) corner / spheres / thin / stairs / terrain 35.1 / 31.8 /
     30.1 / 33.0 / 36.5 dB against the points' 26.7 / 22.2 / 18.1 / 22.9 / 30.7 (horizon, 2 x 4: 32.8 /
     26.1 / 24.2 / 30.1 / 33.9), and on figure1 the shaded RMSE 0.28x SSAO's (horizon 0.53x, points
-    0.90x). Cost: points ~N
-    depth fetches (sampling kernel ~1.3x SSAO's at 16); horizon and bitmask 2 x slices x steps
-    fetches (``steps``), the bitmask one raster pass more (the exit layer)."""
+    0.90x). Cost: points ~N depth fetches (sampling kernel 1.11-1.13x SSAO's at 16; figure1
+    1280x720, AVX2, four bench runs); horizon and bitmask 2 x slices x steps fetches (``steps``; at
+    the defaults horizon 1.47-1.55x, bitmask 2.04-2.16x), the bitmask one raster pass more (the exit
+    layer)."""
     samples: int = 16
     """Screen-space samples per pixel, N >= 1 (1..4096). Cost: linear in N for ssao/sshao/ssdo."""
     bands: int = 3
@@ -151,16 +152,17 @@ class Settings:
     per estimator (held-out tuning, docs/study.md): 2 for sshao horizon (2 x 4: held-out shaded RMSE
     0.01791 at 1 x 8 -> 0.01656, while its AO PSNR falls, five-scene mean 30.55 -> 29.39 dB), else 1:
     at equal fetches steps before slices (sshao bitmask, mean AO PSNR against the ray-traced truth of
-    five scenes, 320x240, R = 0.5: 32 fetches 1 x 16 32.42 dB, 2 x 8 32.40; 64 fetches 2 x 16 33.65, 4 x 8 32.47), and
-    a slice costs more than 8 steps (its setup and SH projection). Cost: linear."""
+    five scenes, 320x240, R = 0.5: 32 fetches 1 x 16 34.83 dB, 2 x 8 34.50; 64 fetches 2 x 16 36.56),
+    and a slice costs more than 8 steps (its setup and SH projection: 2 x 8 3.79x SSAO-16's kernel,
+    1 x 16 3.63x). Cost: linear."""
     steps: int | None = None
     """Depth fetches per slice and side (gtao, vbao, horizon/bitmask sshao), 1..256, evenly spread out
     to the screen extent of R, jittered per pattern set. Default per estimator: 4 for sshao horizon,
     else 8; the defaults (1 x 8 or 2 x 4, x 2 sides) fetch as often as SSAO's 16 samples: sshao
-    bitmask mean AO PSNR (as for slices) 1 x 2 24.03, 1 x 4 28.86, 1 x 8 31.45, 1 x 16 32.42 dB
-    (ssao-16 24.13). Cost: linear, ~0.2x SSAO-16's sampling kernel per step
-    (both sides) plus ~0.6x per pixel and slice (figure1 1280x720, 2 threads on a loaded host: 1 x 2
-    ~0.9x, 1 x 8 2.2-2.9x; 3.56x in a bench run on a quieter host, where SSAO runs faster)."""
+    bitmask five-scene mean AO PSNR (320x240, R = 0.5, exit layer, 0.3R) 1 x 2 23.29, 1 x 3 26.19,
+    1 x 4 28.59, 1 x 8 33.30, 1 x 16 34.83 dB (ssao-16 24.13). Cost: linear, ~0.18x SSAO-16's
+    sampling kernel per step (both sides) plus ~0.6x per pixel and slice (figure1 1280x720, 2
+    threads, AVX2, one process: 1 x 1 0.79x, 1 x 2 0.98x, 1 x 4 1.39x, 1 x 8 2.18x, 1 x 16 3.63x)."""
     thickness: float | str | None = None
     """Occluder thickness of the bitmask (vbao, sshao --visibility bitmask) where the exit layer has
     none or less (open surfaces, planes, thin boards): a sample occludes the sectors between its
