@@ -327,9 +327,12 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                       light_open: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
                       out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16),
                       out_lit: wp.array2d(dtype=wp.vec4), out_steps: wp.array3d(dtype=wp.uint32)):
-        # down the columns of lane groups (``launch_rows(column_major=True)``): the walks of a group
-        # and of the one below share cache lines (1280x720, 2 threads, AVX2: bitmask kernel -2 to -4%)
-        group, r = wp.tid()
+        if wp.static(lanes > 1):
+            # CPU: down the columns of lane groups (``launch_rows(column_major=True)``), the walks of a
+            # group and of the one below share cache lines (1280x720, 2 threads, AVX2: bitmask -2 to -4%)
+            group, r = wp.tid()
+        else:  # CUDA: neighbouring threads along a row, whose reads coalesce
+            r, group = wp.tid()
         row = row0 + r
         c0 = group * wp.static(lanes)
         st = State()
@@ -675,7 +678,7 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     launch_rows(sampler(lanes, bitmask, bands, bands_v, fused, ao_only, settings.falloff > 0.0, frame.record_steps),
                 shape, [params, hp, gbuffer.position, gbuffer.sh_normal, gbuffer.plane, exits,
                         table, light_matrix(light, device), light_matrix(light_open, device), res.ao, res.shV, res.shT,
-                        res.lit, res.steps], device, lanes, column_major=True)
+                        res.lit, res.steps], device, lanes, column_major=lanes > 1)
     if fused:
         res.ao = res.shT = None
     else:
