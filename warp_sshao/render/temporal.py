@@ -109,6 +109,10 @@ def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) ->
     Lanes = wp.types.vector(length=lanes, dtype=wp.float32)
     Pair = wp.types.matrix(shape=(2, lanes), dtype=wp.float32)
     Shaded = wp.types.matrix(shape=(4, lanes), dtype=wp.float32)  # rgb, ao
+    # per lane: its point (0..2), normal (3..5) and its mesh's map to the previous camera space (rows
+    # 0..2 of the 4x4, 6..17)
+    Pixel = wp.types.matrix(shape=(18, lanes), dtype=wp.float32)
+    Tris = wp.types.vector(length=lanes, dtype=wp.int32)
 
     def blend_history(row0: int, p: BlendParams, prev: RasterParams, cur: wp.array3d(dtype=float),
                       hist: wp.array3d(dtype=float), hist_count: wp.array2d(dtype=float),
@@ -140,6 +144,36 @@ def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) ->
                     clo[k, j] = wp.where(seen, wp.min(clo[k, j], v), clo[k, j])
                     chi[k, j] = wp.where(seen, wp.max(chi[k, j], v), chi[k, j])
             j += 1
+        # the lanes' G-buffer and maps first, in loops of their own (their data-dependent reads keep a
+        # loop scalar), so that the blend below reads them in SIMD lanes; a group on one mesh reads
+        # its map once
+        px = Pixel()
+        tris = Tris()
+        g0 = face_group[wp.max(gb_prim[row, wp.min(c0, p.width - 1)], 0)]
+        one_mesh = bool(True)
+        j = int(0)
+        while j < wp.static(lanes):
+            col = wp.min(c0 + j, p.width - 1)
+            tris[j] = gb_prim[row, col]
+            one_mesh = one_mesh and face_group[wp.max(tris[j], 0)] == g0
+            for e in range(3):
+                px[e, j] = gb_position[row, col, e]
+                px[3 + e, j] = gb_normal[row, col, e]
+            j += 1
+        if one_mesh:
+            for e in range(12):
+                v = to_prev[g0, e // 4, e % 4]
+                j = int(0)
+                while j < wp.static(lanes):
+                    px[6 + e, j] = v
+                    j += 1
+        else:
+            j = int(0)
+            while j < wp.static(lanes):
+                g = face_group[wp.max(tris[j], 0)]
+                for e in range(12):
+                    px[6 + e, j] = to_prev[g, e // 4, e % 4]
+                j += 1
         h = Acc()
         res = Acc()
         count = Lanes()
@@ -148,16 +182,13 @@ def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) ->
         j = int(0)
         while j < wp.static(lanes):
             col = wp.min(c0 + j, p.width - 1)
-            tri = gb_prim[row, col]
+            tri = tris[j]
             covered = tri >= 0
             # the point and its normal in the previous frame, and where it was seen there
-            g = face_group[wp.max(tri, 0)]
-            m = wp.mat44(to_prev[g, 0, 0], to_prev[g, 0, 1], to_prev[g, 0, 2], to_prev[g, 0, 3],
-                         to_prev[g, 1, 0], to_prev[g, 1, 1], to_prev[g, 1, 2], to_prev[g, 1, 3],
-                         to_prev[g, 2, 0], to_prev[g, 2, 1], to_prev[g, 2, 2], to_prev[g, 2, 3],
-                         to_prev[g, 3, 0], to_prev[g, 3, 1], to_prev[g, 3, 2], to_prev[g, 3, 3])
-            xe = wp.transform_point(m, load_vec3(gb_position, row, col))
-            ne = wp.transform_vector(m, load_vec3(gb_normal, row, col))
+            m = wp.mat44(px[6, j], px[7, j], px[8, j], px[9, j], px[10, j], px[11, j], px[12, j], px[13, j],
+                         px[14, j], px[15, j], px[16, j], px[17, j], 0.0, 0.0, 0.0, 1.0)
+            xe = wp.transform_point(m, wp.vec3(px[0, j], px[1, j], px[2, j]))
+            ne = wp.transform_vector(m, wp.vec3(px[3, j], px[4, j], px[5, j]))
             mv = motion_of(prev, xe, row, col)
             motion[0, j] = wp.where(covered, mv[0], 0.0)
             motion[1, j] = wp.where(covered, mv[1], 0.0)
