@@ -68,20 +68,10 @@ class BlendParams:
 
 
 @wp.func(inline=True)
-def load_vec3(a: wp.array3d(dtype=float), row: int, col: int) -> wp.vec3:
-    return wp.vec3(a[row, col, 0], a[row, col, 1], a[row, col, 2])
-
-
-@wp.func(inline=True)
-def accepted(hist_position: wp.array3d(dtype=float), hist_normal: wp.array3d(dtype=float), p: BlendParams,
-             row: int, col: int, xe: wp.vec3, ne: wp.vec3) -> float:
-    """1 where tap (row, col) of the previous frame holds the surface the expected point xe (normal
-    ne, previous camera space) lies on, else 0 (also outside the image)."""
+def accepted(p: BlendParams, row: int, col: int, xp: wp.vec3, n: wp.vec3, xe: wp.vec3, ne: wp.vec3) -> float:
+    """1 where tap (row, col) of the previous frame, its point xp and normal n, holds the surface the
+    expected point xe (normal ne, previous camera space) lies on, else 0 (also outside the image)."""
     inside = row >= 0 and row < p.height and col >= 0 and col < p.width
-    j = wp.clamp(row, 0, p.height - 1)
-    i = wp.clamp(col, 0, p.width - 1)
-    xp = load_vec3(hist_position, j, i)
-    n = load_vec3(hist_normal, j, i)
     off = wp.abs(wp.dot(n, xe - xp)) > p.plane_tol * (-xe[2]) or wp.dot(n, ne) < p.normal_cos
     return wp.where(inside and xp[2] < 0.0 and not off, 1.0, 0.0)
 
@@ -113,6 +103,12 @@ def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) ->
     # 0..2 of the 4x4, 6..17)
     Pixel = wp.types.matrix(shape=(18, lanes), dtype=wp.float32)
     Tris = wp.types.vector(length=lanes, dtype=wp.int32)
+    # per lane: where its point was (xe 0..2, ne 3..5) and the bilinear weights' fractions (6, 7)
+    Reproj = wp.types.matrix(shape=(8, lanes), dtype=wp.float32)
+    # per lane and tap t (rows t * tap ...): the previous frame's point (0..2), normal (3..5), count (6)
+    # and the blended channels there
+    tap = 7 + channels
+    Taps = wp.types.matrix(shape=(4 * tap, lanes), dtype=wp.float32)
 
     def blend_history(row0: int, p: BlendParams, prev: RasterParams, cur: wp.array3d(dtype=float),
                       hist: wp.array3d(dtype=float), hist_count: wp.array2d(dtype=float),
@@ -179,11 +175,13 @@ def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) ->
         count = Lanes()
         motion = Pair()
         shaded = Shaded()
+        rp = Reproj()
+        x0s = Tris()
+        y0s = Tris()
         j = int(0)
         while j < wp.static(lanes):
             col = wp.min(c0 + j, p.width - 1)
-            tri = tris[j]
-            covered = tri >= 0
+            covered = tris[j] >= 0
             # the point and its normal in the previous frame, and where it was seen there
             m = wp.mat44(px[6, j], px[7, j], px[8, j], px[9, j], px[10, j], px[11, j], px[12, j], px[13, j],
                          px[14, j], px[15, j], px[16, j], px[17, j], 0.0, 0.0, 0.0, 1.0)
@@ -195,23 +193,51 @@ def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) ->
             # bilinear fetch at the reprojected position, disoccluded taps left out
             qx = float(col) + mv[0]  # tap i's centre is at i + 0.5: the taps around col + 0.5 + motion
             qy = float(row) + mv[1]
-            x0 = int(wp.floor(qx))
-            y0 = int(wp.floor(qy))
-            fx = qx - float(x0)
-            fy = qy - float(y0)
+            x0s[j] = int(wp.floor(qx))
+            y0s[j] = int(wp.floor(qy))
+            rp[6, j] = qx - float(x0s[j])
+            rp[7, j] = qy - float(y0s[j])
+            for e in range(3):
+                rp[e, j] = xe[e]
+                rp[3 + e, j] = ne[e]
+            j += 1
+        # the taps' history, in a loop of its own (data-dependent reads keep a loop scalar)
+        taps = Taps()
+        j = int(0)
+        while j < wp.static(lanes):
+            for t in range(4):
+                ty = wp.clamp(y0s[j] + t // 2, 0, p.height - 1)
+                tx = wp.clamp(x0s[j] + t % 2, 0, p.width - 1)
+                for e in range(3):
+                    taps[t * tap + e, j] = hist_position[ty, tx, e]
+                    taps[t * tap + 3 + e, j] = hist_normal[ty, tx, e]
+                taps[t * tap + 6, j] = hist_count[ty, tx]
+                for k in range(wp.static(channels)):
+                    taps[t * tap + 7 + k, j] = hist[ty, tx, k]
+            j += 1
+        j = int(0)
+        while j < wp.static(lanes):
+            col = wp.min(c0 + j, p.width - 1)
+            tri = tris[j]
+            covered = tri >= 0
+            xe = wp.vec3(rp[0, j], rp[1, j], rp[2, j])
+            ne = wp.vec3(rp[3, j], rp[4, j], rp[5, j])
+            fx = rp[6, j]
+            fy = rp[7, j]
             wsum = float(0.0)
             csum = float(0.0)
             for t in range(4):
-                tx = x0 + t % 2
-                ty = y0 + t // 2
+                tx = x0s[j] + t % 2
+                ty = y0s[j] + t // 2
+                o = t * tap
                 wt = wp.where(t % 2 == 1, fx, 1.0 - fx) * wp.where(t // 2 == 1, fy, 1.0 - fy)
-                wt = wt * wp.where(xe[2] < 0.0, accepted(hist_position, hist_normal, p, ty, tx, xe, ne), 0.0)
+                xp = wp.vec3(taps[o, j], taps[o + 1, j], taps[o + 2, j])
+                nt = wp.vec3(taps[o + 3, j], taps[o + 4, j], taps[o + 5, j])
+                wt = wt * wp.where(xe[2] < 0.0, accepted(p, ty, tx, xp, nt, xe, ne), 0.0)
                 use = wt > 0.0
-                ty = wp.clamp(ty, 0, p.height - 1)
-                tx = wp.clamp(tx, 0, p.width - 1)
                 for k in range(wp.static(channels)):
-                    h[k, j] = h[k, j] + wp.where(use, wt * hist[ty, tx, k], 0.0)
-                csum += wp.where(use, wt * hist_count[ty, tx], 0.0)
+                    h[k, j] = h[k, j] + wp.where(use, wt * taps[o + 7 + k, j], 0.0)
+                csum += wp.where(use, wt * taps[o + 6, j], 0.0)
                 wsum += wp.where(use, wt, 0.0)
             keep = covered and wsum >= p.min_weight
             inv = 1.0 / wsum
