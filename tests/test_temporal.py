@@ -120,6 +120,34 @@ def test_blend_equals_twin(dynamic, method, bands):
     assert np.array_equal(view(out)[rejected], view(cur)[rejected])
 
 
+def test_still_frames_blend_without_the_clamp():
+    """Nothing moved since the history's frame (the same camera, the same time): the history is exact,
+    and the blend leaves out the clamp. The twin without it matches; with it, pixels would move."""
+    scene = load_scene("corner")
+    cam = scene.camera.with_size(W, H)
+    s = Settings(method="ssao", samples=4)
+    h = History(16)
+    h.prime(0.0, cam)
+    for _ in range(8):  # a history smoother than one frame, which the clamp would cut into
+        render(scene, s, cam, t=0.0, history=h)
+    prev = {k: (v.numpy() if hasattr(v, "numpy") else v) for k, v in h.state.items()}
+    r = render(scene, h.frame_settings(s), cam, t=0.0)
+    cur = r.occlusion.ao.numpy()
+    h.accumulate(r.occlusion, r.gbuffer, scene, 0.0, cam)
+    out = r.occlusion.ao.numpy()
+    g = r.gbuffer
+    motion_vectors(g, scene, 0.0, cam, 0.0, cam)
+    view = lambda a: a.reshape(*a.shape[:2], -1).astype(np.float64)  # noqa: E731
+    args = (view(cur), view(prev["ao"]), prev["count"], prev["position"], prev["normal"], g.position.numpy(),
+            g.motion.numpy(), g.prev_position.numpy(), g.prev_normal.numpy(), np.eye(1), 1, 16.0,
+            temporal.PLANE_TOLERANCE, temporal.NORMAL_COS, temporal.MIN_WEIGHT)
+    free, count = blend_np(*args, clamp=False)
+    clamped, _ = blend_np(*args)
+    assert (count[g.coverage.numpy() > 0] == 9).mean() > 0.9  # the history is taken nearly everywhere
+    assert np.allclose(view(out), free, atol=2e-5)
+    assert np.abs(view(out) - clamped).max() > 1e-3
+
+
 @pytest.mark.parametrize("method,bands,want_sh", [("sshao", 3, False), ("sshao", 4, True), ("ssdo", 2, True)])
 def test_blend_lane_counts_give_the_same_outputs(dynamic, monkeypatch, method, bands, want_sh):
     """The blend's 16-lane build (CPU) and its one-lane build (the CUDA shape), every other stage the

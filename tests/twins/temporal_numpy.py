@@ -8,8 +8,9 @@ import numpy as np
 
 
 def blend_np(cur, hist, hist_count, hist_position, hist_normal, position, motion, prev_position, prev_normal,
-             rot, channels, length, plane_tol, normal_cos, min_weight):
-    """cur, hist (H, W, C); the rest as ``blend_history``'s inputs. Returns (out (H, W, C), count (H, W))."""
+             rot, channels, length, plane_tol, normal_cos, min_weight, clamp=True):
+    """cur, hist (H, W, C); the rest as ``blend_history``'s inputs; `clamp` False: nothing moved since
+    the history's frame (no clamp). Returns (out (H, W, C), count (H, W))."""
     h, w, c = cur.shape
     out = np.zeros((h, w, c))
     count = np.zeros((h, w))
@@ -41,7 +42,8 @@ def blend_np(cur, hist, hist_count, hist_position, hist_normal, position, motion
                         wsum += wt
             if wsum >= min_weight:
                 n = min(csum / wsum + 1, length)
-                v = np.clip(rot @ (acc / wsum), lo, hi)
+                v = rot @ (acc / wsum)
+                v = np.clip(v, lo, hi) if clamp else v
                 out[row, col, :channels] = v + (cur[row, col, :channels] - v) / n
                 count[row, col] = n
             else:

@@ -14,7 +14,12 @@ Per covered pixel, after the 4x4 blur (``pipeline.render`` with a ``History``):
 4. Clamping. Each channel of the history is clamped to the min/max of the current filtered values
    over the 4x4 window of the blur (columns and rows -2..+1, covered pixels only): history that
    disagrees with what this frame sees (a moving contact shadow, a surface that changed) is pulled
-   into this frame's range instead of ghosting.
+   into this frame's range instead of ghosting. Not where nothing moved since the previous frame
+   (camera and every mesh where they were: ``History.accumulate``): there the history is exact, and
+   a frame whose pattern reads a region too dark or too bright would pull it into its own error
+   (`dynamic`, still camera, 64 frames: ao RMSE 0.0198 with the clamp, 0.0160 without, one frame at
+   16x the slices 0.0157; widening the clamp by a quarter of the window's range instead gives
+   0.0169 but the orbit's 0.0241 -> 0.0255).
 5. Blend. out = h + (current - h) / n with n = min(count + 1, length): a plain mean over the first
    frames, an exponential average with weight 1 / length after that. The count is kept per pixel
    (bilinearly reprojected), 1 where the history was rejected.
@@ -28,7 +33,7 @@ horizon methods their slices) from seed + (k mod PATTERN_CYCLE) (``History.frame
 frame's 16 sets are new, each stratified as the seeded one.
 
 Cost: the five steps and the shading run as one kernel (``_make_blend``, pixel lanes on CPU). At
-1280x720 (``bench``, AVX2, 2 threads) the fused SSSHO frame with accumulation takes 1.5-1.7x the
+1280x720 (``bench``, AVX2, 2 threads) the fused SSSHO frame with accumulation takes 1.51-1.53x the
 frame without, most of it the blend's gathers (docs/performance.md).
 """
 
@@ -65,6 +70,7 @@ class BlendParams:
     plane_tol: float
     normal_cos: float
     min_weight: float
+    clamp: int  # 1: clamp the history to the current window's range; 0: nothing moved since its frame
 
 
 @wp.func(inline=True)
@@ -253,7 +259,7 @@ def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) ->
                         v = v + rot[k, c] * h[c, j]
                 lo = wp.min(wp.min(wp.min(clo[k, j], clo[k, j + 1]), clo[k, j + 2]), clo[k, j + 3])
                 hi = wp.max(wp.max(wp.max(chi[k, j], chi[k, j + 1]), chi[k, j + 2]), chi[k, j + 3])
-                v = wp.clamp(v, lo, hi)
+                v = wp.where(p.clamp != 0, wp.clamp(v, lo, hi), v)
                 now = cur[row, col, k]
                 res[k, j] = wp.where(keep, v + (now - v) * a, now)
             count[j] = wp.where(keep, n, wp.where(covered, 1.0, 0.0))
@@ -372,14 +378,18 @@ class History:
             albedo = g.face_albedo if g.face_albedo.shape[0] else buffers.placeholder(1, wp.vec3, device)
             if not groups.shape[0]:
                 groups = buffers.placeholder(1, wp.int32, device)
-            maps = scene.motion_to(t, pose[0], camera.view_matrix(), pose[1].view_matrix()).astype(np.float32)
+            motion = scene.motion_to(t, pose[0], camera.view_matrix(), pose[1].view_matrix())
+            maps = motion.astype(np.float32)
             to_prev = wp.array(maps, dtype=float, device=device) if len(maps) else \
                 buffers.placeholder((1, 4, 4), float, device)
+            # nothing moved (the same camera, every mesh where it was): the history is exact there
+            still = pose[1] == camera and bool(np.allclose(motion, np.eye(4), rtol=0.0, atol=1e-9))
             rel = camera.view_rotation() @ np.asarray(prev["camera"].view_rotation()).T
             p = BlendParams()
             p.height, p.width = g.shape
             p.length = float(self.length)
             p.plane_tol, p.normal_cos, p.min_weight = PLANE_TOLERANCE, NORMAL_COS, MIN_WEIGHT
+            p.clamp = 0 if still else 1
             count = buffers.empty(g.shape, float, device)
         for name in names:
             cur = getattr(occ, name)
