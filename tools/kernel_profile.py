@@ -1,8 +1,10 @@
-"""Where a CPU sampling kernel spends its time: `perf record` (cpu-clock samples) of SSAO's or SSSHO's
-fused kernel running on one thread, the samples mapped onto the kernel's machine code in Warp's
-cache, summed per loop (``tools/kernel_asm.py``'s loops: the innermost one holding each sample).
+"""Where a CPU sampling kernel spends its time: `perf record` (cpu-clock samples) of one estimator's
+kernel as `bench` runs it (the fused frame for the SSSHO ones) on one thread, the samples mapped onto
+the kernel's machine code in Warp's cache, summed per loop (``tools/kernel_asm.py``'s loops: the
+innermost one holding each sample).
 
-    python tools/kernel_profile.py {ssao,sshao} [--lanes 16] [--width 640 --height 360] [--seconds 10]
+    python tools/kernel_profile.py {ssao,sshao,sshao_horizon,sshao_bitmask,gtao,vbao} [--lanes 16]
+        [--width 640 --height 360] [--seconds 10] [--steps K]
 
 Needs perf (perf_event_paranoid <= 2 for one's own process) and objdump.
 """
@@ -34,11 +36,12 @@ def forward_addresses(kernel) -> list[int]:
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("method", choices=("ssao", "sshao"))
+    ap.add_argument("method", choices=("ssao", "sshao", "sshao_horizon", "sshao_bitmask", "gtao", "vbao"))
     ap.add_argument("--lanes", type=int, default=16)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=360)
     ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--steps", type=int, default=None, help="a slice walk's steps (default: its own)")
     a = ap.parse_args()
 
     import importlib
@@ -55,7 +58,10 @@ def main():
     wp.init()
     parallel.set_threads(1)
     parallel.CPU_LANES = a.lanes
-    settings = Settings(samples=16)
+    method, _, visibility = a.method.partition("_")
+    settings = Settings(samples=16, method=method, visibility=visibility or "points")
+    if a.steps:
+        settings = settings.with_(steps=a.steps)
     scene = load_scene("figure1")
     cam = scene.camera.with_size(a.width, a.height)
     ds = upload_scene(*scene.flatten(), device="cpu")
@@ -65,11 +71,17 @@ def main():
                   lighting=scene.lighting, world_to_camera=cam.view_rotation(), want_shv=False,
                   fused_light=light_sh * np.array(g_l)[: settings.bands ** 2, None])
     g = render_gbuffer(ds, cam)
-    run = lambda: METHODS[a.method](g, frame, settings)  # noqa: E731
+    run = lambda: METHODS[method](g, frame, settings)  # noqa: E731
     run()
-    mod = importlib.import_module(f"warp_sshao.render.occlusion.{a.method}")
-    kernels = mod.samplers(a.lanes)
-    kernel = kernels if isinstance(kernels, wp.Kernel) else kernels[settings.bands, False, True]
+    if a.method in ("ssao", "sshao"):
+        kernels = importlib.import_module(f"warp_sshao.render.occlusion.{method}").samplers(a.lanes)
+        kernel = kernels if isinstance(kernels, wp.Kernel) else kernels[settings.bands, False, True]
+    else:  # a slice walk: the fused SSSHO frame, or gtao / vbao's ao
+        from warp_sshao.render.occlusion import horizon
+
+        ao_only = method in ("gtao", "vbao")
+        kernel = horizon.sampler(a.lanes, a.method in ("sshao_bitmask", "vbao"), 1 if ao_only else settings.bands, 0,
+                                 not ao_only, ao_only)
     obj = next(e for e in kernel.module.execs.values() if e is not None and e.device.is_cpu).binary_path
     lines = function_lines(obj, kernel.key)
     sym0 = lines[0][0]
