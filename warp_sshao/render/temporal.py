@@ -84,21 +84,25 @@ def accepted(p: BlendParams, row: int, col: int, xp: wp.vec3, n: wp.vec3, xe: wp
 
 # The blend across pixel lanes (occlusion.common: "pixel lanes"): on CPU a thread blends `lanes`
 # consecutive pixels of a row, so that the lane loops run in SIMD registers; on CUDA `lanes` is 1.
-# Every branch is a select and every buffer a float view (a load or select of a whole vector keeps
-# a loop scalar). The 4x4 window's range is taken separably: the extremes of each of the lanes + 3
-# columns the lanes' windows span (over their 4 rows), then per lane those of 4 neighbouring
-# columns. The options leave out -ffp-contract=fast: every lane count gives the same bits.
+# Every branch is a select, and the buffers the SIMD loops read are float views (a load or select
+# of a whole vector keeps a loop scalar); the loops that are scalar anyway (the G-buffer, the taps,
+# the stores) read and write whole vectors, one address each (blend stage, 1280x720, 2 threads,
+# AVX2: 36.9 -> 34.2 ms). The 4x4 window's range is taken separably: the extremes of each of the
+# lanes + 3 columns the lanes' windows span (over their 4 rows), then per lane those of 4
+# neighbouring columns. The options leave out -ffp-contract=fast: every lane count gives the same
+# bits.
 BLEND_OPTIONS = {"enable_backward": False, "cpu_compiler_flags": SIMD_OPTIONS["cpu_compiler_flags"].replace(
     " -ffp-contract=fast", "")}
 
 
-def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) -> wp.Kernel:
-    """The blend of a buffer whose first `channels` floats per pixel are blended (the rest are
-    written 0: SH entries past bands^2), rotated between the cameras' frames when `rotate` (SH). The
-    reprojection (``raster.reproject``'s) runs in the same kernel, which writes the motion vectors.
+def _make_blend(lanes: int, width: int, channels: int, rotate: bool, shade: bool = False) -> wp.Kernel:
+    """The blend of a buffer of `width` floats per pixel whose first `channels` are blended (the rest
+    are written 0: SH entries past bands^2), rotated between the cameras' frames when `rotate` (SH).
+    The reprojection (``raster.reproject``'s) runs in the same kernel, which writes the motion vectors.
     `shade`: the buffer is the fused SSSHO frame's (irradiance, ao), also shaded as
     ``shading.shade_fused`` does it (out_rgb, out_ao): one pass less."""
     span = lanes + 3  # the columns of the lanes' windows
+    Chan = wp.types.vector(length=width, dtype=wp.float32)  # a pixel of the blended buffer
     Rot = wp.types.matrix(shape=(channels, channels), dtype=wp.float32)
     Span = wp.types.matrix(shape=(channels, span), dtype=wp.float32)
     Acc = wp.types.matrix(shape=(channels, lanes), dtype=wp.float32)
@@ -117,13 +121,13 @@ def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) ->
     Taps = wp.types.matrix(shape=(4 * tap, lanes), dtype=wp.float32)
 
     def blend_history(row0: int, p: BlendParams, prev: RasterParams, cur: wp.array3d(dtype=float),
-                      hist: wp.array3d(dtype=float), hist_count: wp.array2d(dtype=float),
-                      hist_position: wp.array3d(dtype=float), hist_normal: wp.array3d(dtype=float),
-                      gb_position: wp.array3d(dtype=float), gb_normal: wp.array3d(dtype=float),
+                      hist: wp.array2d(dtype=Chan), hist_count: wp.array2d(dtype=float),
+                      hist_position: wp.array2d(dtype=wp.vec3), hist_normal: wp.array2d(dtype=wp.vec3),
+                      gb_position: wp.array2d(dtype=wp.vec3), gb_normal: wp.array2d(dtype=wp.vec3),
                       gb_prim: wp.array2d(dtype=wp.int32), face_group: wp.array(dtype=wp.int32),
                       to_prev: wp.array3d(dtype=float), rot: Rot, face_albedo: wp.array2d(dtype=float),
-                      out: wp.array3d(dtype=float), out_count: wp.array2d(dtype=float),
-                      out_motion: wp.array3d(dtype=float), out_rgb: wp.array3d(dtype=float),
+                      out: wp.array2d(dtype=Chan), out_count: wp.array2d(dtype=float),
+                      out_motion: wp.array2d(dtype=wp.vec2), out_rgb: wp.array2d(dtype=wp.vec3),
                       out_ao: wp.array2d(dtype=float)):
         r, group = wp.tid()
         row = row0 + r
@@ -158,9 +162,11 @@ def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) ->
             col = wp.min(c0 + j, p.width - 1)
             tris[j] = gb_prim[row, col]
             one_mesh = one_mesh and face_group[wp.max(tris[j], 0)] == g0
+            xg = gb_position[row, col]
+            ng = gb_normal[row, col]
             for e in range(3):
-                px[e, j] = gb_position[row, col, e]
-                px[3 + e, j] = gb_normal[row, col, e]
+                px[e, j] = xg[e]
+                px[3 + e, j] = ng[e]
             j += 1
         if one_mesh:
             for e in range(12):
@@ -214,12 +220,15 @@ def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) ->
             for t in range(4):
                 ty = wp.clamp(y0s[j] + t // 2, 0, p.height - 1)
                 tx = wp.clamp(x0s[j] + t % 2, 0, p.width - 1)
+                xp = hist_position[ty, tx]
+                nt = hist_normal[ty, tx]
+                hv = hist[ty, tx]
                 for e in range(3):
-                    taps[t * tap + e, j] = hist_position[ty, tx, e]
-                    taps[t * tap + 3 + e, j] = hist_normal[ty, tx, e]
+                    taps[t * tap + e, j] = xp[e]
+                    taps[t * tap + 3 + e, j] = nt[e]
                 taps[t * tap + 6, j] = hist_count[ty, tx]
                 for k in range(wp.static(channels)):
-                    taps[t * tap + 7 + k, j] = hist[ty, tx, k]
+                    taps[t * tap + 7 + k, j] = hv[k]
             j += 1
         j = int(0)
         while j < wp.static(lanes):
@@ -273,36 +282,40 @@ def _make_blend(lanes: int, channels: int, rotate: bool, shade: bool = False) ->
         while j < wp.static(lanes):
             col = c0 + j
             if col < p.width:
+                ov = Chan()
                 for k in range(wp.static(channels)):
-                    out[row, col, k] = res[k, j]
-                for k in range(wp.static(channels), cur.shape[2]):
-                    out[row, col, k] = 0.0
+                    ov[k] = res[k, j]
+                out[row, col] = ov
                 out_count[row, col] = count[j]
-                out_motion[row, col, 0] = motion[0, j]
-                out_motion[row, col, 1] = motion[1, j]
+                out_motion[row, col] = wp.vec2(motion[0, j], motion[1, j])
                 if wp.static(shade):
-                    for ch in range(3):
-                        out_rgb[row, col, ch] = shaded[ch, j]
+                    out_rgb[row, col] = wp.vec3(shaded[0, j], shaded[1, j], shaded[2, j])
                     out_ao[row, col] = shaded[3, j]
             j += 1
 
     module = lane_module(__name__, lanes, BLEND_OPTIONS)
-    key = f"blend_history_{lanes}_{channels}{'_sh' if rotate else ''}{'_lit' if shade else ''}"
+    key = f"blend_history_{lanes}_{width}_{channels}{'_sh' if rotate else ''}{'_lit' if shade else ''}"
     return wp.Kernel(blend_history, key=key, module=wp.get_module(module))
 
 
 @functools.cache
 def blend_kernels(lanes: int) -> dict:
-    """The blend kernels for `lanes` pixel lanes, keyed (channels, rotate, shade), made on first use,
+    """The blend kernels for `lanes` pixel lanes, keyed (width, channels, rotate, shade), made on first use,
     every variant of a lane count at once so that its module compiles once: ao (1), radiance (3),
-    the fused frame's (irradiance, ao) (4, shaded), and shT of 1..4 bands (1, 4, 9, 16; rotated
-    past band 0)."""
-    return {(c, rot, lit): _make_blend(lanes, c, rot, lit) for c, rot, lit in (
-        (1, False, False), (3, False, False), (4, False, True), (4, True, False), (9, True, False), (16, True, False))}
+    the fused frame's (irradiance, ao) (4, shaded), and shT's vec16 of 1..4 bands (1, 4, 9, 16;
+    rotated past band 0)."""
+    return {(w, c, rot, lit): _make_blend(lanes, w, c, rot, lit) for w, c, rot, lit in (
+        (1, 1, False, False), (3, 3, False, False), (4, 4, False, True), (16, 1, False, False), (16, 4, True, False),
+        (16, 9, True, False), (16, 16, True, False))}
 
 
 def _float_view(a: wp.array) -> wp.array:
     return a.reshape((*a.shape, 1)) if a.dtype == wp.float32 else a.view(float)
+
+
+def _vector_view(a: wp.array) -> wp.array:
+    """`a` with a vector of floats per pixel (a float buffer's of length 1)."""
+    return a.view(wp.types.vector(length=1, dtype=wp.float32)) if a.dtype == wp.float32 else a
 
 
 # the per-pixel outputs that are blended, and whether they hold SH vectors
@@ -394,7 +407,8 @@ class History:
         for name in names:
             cur = getattr(occ, name)
             is_sh = dict(BLENDED)[name]
-            channels = occ.bands * occ.bands if is_sh else _float_view(cur).shape[2]
+            width = _vector_view(cur).dtype._length_
+            channels = occ.bands * occ.bands if is_sh else width
             rotate = is_sh and occ.bands > 1
             rot = wp.types.matrix(shape=(channels, channels), dtype=wp.float32)(*np.asarray(
                 sh.rotation_matrix(rel, occ.bands) if rotate else np.eye(channels), np.float32).ravel())
@@ -402,11 +416,10 @@ class History:
             lit = name == "lit"
             rgb = buffers.empty(g.shape if lit else (1, 1), wp.vec3, device)
             ao = buffers.empty(g.shape if lit else (1, 1), float, device)
-            launch_rows(blend_kernels(lanes)[channels, rotate, lit], g.shape,
-                        [p, raster_params(pose[1]), _float_view(cur), _float_view(prev[name]), prev["count"],
-                         prev["position"].view(float), prev["normal"].view(float), g.position.view(float),
-                         g.sh_normal.view(float), g.prim_index, groups, to_prev, rot, albedo.view(float),
-                         _float_view(out), count, g.motion.view(float), rgb.view(float), ao], device, lanes)
+            launch_rows(blend_kernels(lanes)[width, channels, rotate, lit], g.shape,
+                        [p, raster_params(pose[1]), _float_view(cur), _vector_view(prev[name]), prev["count"],
+                         prev["position"], prev["normal"], g.position, g.sh_normal, g.prim_index, groups, to_prev,
+                         rot, albedo.view(float), _vector_view(out), count, g.motion, rgb, ao], device, lanes)
             if lit:
                 shaded = (rgb, ao)
             setattr(occ, name, out)
