@@ -45,7 +45,7 @@ def test_gather_matches_numpy_twin(method, visibility):
         twin = gather_points_np(gb, planes, direct, cam, r.radius, s)
     else:
         twin = gather_slices_np(gb, planes, direct, cam, r.radius, s, bitmask=visibility == "bitmask",
-                                exits=r.gbuffer.exit.numpy())
+                                exits=r.gbuffer.exit.numpy()[:, 3])
     assert twin.max() > 0.02  # something bounces
     # float32 against float64: a step on a sector or pixel boundary may fall to the other side (measured
     # here: every pixel within 5e-7, the image sums equal to 1e-6)

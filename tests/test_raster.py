@@ -197,7 +197,7 @@ def _exit_depths(v, f, cam, groups=None):
     ds = upload_scene(v, f, np.zeros((len(f), 3, 3), np.float32) + [0, 1, 0], np.full((len(f), 3), 0.5, np.float32),
                       device="cpu", face_group=groups)
     g = resolve_gbuffer(rasterize(ds, cam), ds)
-    return exit_layer(g).numpy().reshape(cam.height, cam.width), g.numpy()["depth"]
+    return exit_layer(g).numpy()[:, 3].reshape(cam.height, cam.width), g.numpy()["depth"]
 
 
 def test_exit_layer_is_where_the_ray_leaves_a_closed_mesh():

@@ -82,11 +82,11 @@ from .occlusion.horizon import (
     SECTOR_SIN,
     HorizonParams,
     cached_horizon_table,
-    exits_of,
     fast_atan2,
     horizon_params,
     occluder_bits,
     walk_lengths,
+    walk_planes,
 )
 from .raster import GBuffer, pixel_albedo
 
@@ -236,9 +236,9 @@ def _make_gatherers(lanes: int) -> dict:
     def slices_kernel(kind: str):
         def gather_slices(item0: int, items: wp.array(dtype=wp.int32), ngroups: int, p: OcclusionParams,
                           h: HorizonParams, gb_position: wp.array3d(dtype=float), gb_normal: wp.array3d(dtype=float),
-                          planes: wp.array2d(dtype=float), exits: wp.array(dtype=float),
-                          sectors: wp.array2d(dtype=float), flat_position: wp.array2d(dtype=float),
-                          flat_normal: wp.array2d(dtype=float), direct: wp.array2d(dtype=float),
+                          planes: wp.array2d(dtype=float), sectors: wp.array2d(dtype=float),
+                          flat_position: wp.array2d(dtype=float), flat_normal: wp.array2d(dtype=float),
+                          direct: wp.array2d(dtype=float),
                           pattern: wp.array2d(dtype=SliceRow), steps: wp.array3d(dtype=wp.uint32),
                           out_e: wp.array3d(dtype=float)):
             i, _one = wp.tid()
@@ -365,7 +365,7 @@ def _make_gatherers(lanes: int) -> dict:
                                 inv0s[j] = inv0
                                 igs[j] = inv0 + planes[kk, 1] * dcs[j] + planes[kk, 2] * drs[j]
                                 if wp.static(kind == "bitmask"):
-                                    exs[j] = exits[kk * h.use_exit]
+                                    exs[j] = planes[kk, 3]
                             j += 1
                         fresh = Mask()
                         pending = wp.uint32(0)
@@ -540,8 +540,8 @@ def gather_groups(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp
     if visibility == "points":
         inputs = [params, *lane_views(gbuffer), *flat, cached_table(("gather",), settings, lanes, device, point_rows)]
     else:
-        inputs = [params, horizon_params(settings, frame, params), *lane_views(gbuffer), gbuffer.plane,
-                  exits_of(gbuffer, settings, visibility == "bitmask"), sector_table(str(device)), *flat,
+        inputs = [params, horizon_params(settings, frame, params), *lane_views(gbuffer),
+                  walk_planes(gbuffer, settings, visibility == "bitmask"), sector_table(str(device)), *flat,
                   cached_horizon_table(settings, lanes, device)]
     launch_items(gatherers(lanes)[visibility], items, [groups.shape[1], *inputs, sampled.steps, out.view(float)],
                  device, lanes)

@@ -134,8 +134,11 @@ class GBuffer:
                         as an affine function of the screen position, (1/depth at the pixel centre,
                         d/dcol, d/drow); 0 if empty. The occlusion test reads it at sub-pixel
                         positions; a flat float table so that SIMD sample loops can gather from it.
-    exit       float32  (height * width,) depth where the pixel ray leaves the closed surface
-                        it sees (``exit_layer``), 0 if unknown; made on first use
+    exit       float32  (height * width, 4), row-major pixels: ``plane``'s three columns, then the
+                        depth where the pixel ray leaves the closed surface it sees (``exit_layer``),
+                        0 if unknown; made on first use. One row per bitmask sample: a single
+                        address and cache line for both (1280x720 bitmask kernel 0.87x the time of
+                        the two tables)
     face_albedo vec3    (F,) the scene's per-triangle albedo, which prim_index points into
     face_group int32    (F,) each triangle's mesh (DeviceScene.face_group), or None
     vertices, faces     the frame's camera-space vertices and the scene's faces
@@ -192,7 +195,7 @@ class GBuffer:
 
     @property
     def exit(self) -> wp.array:
-        """``exit_layer``'s (H * W,) exit depths, made on first use (the bitmask reads them)."""
+        """``exit_layer``'s (H * W, 4) planes and exit depths, made on first use (the bitmask reads them)."""
         if self._exit is None:
             self._exit = exit_layer(self)
         return self._exit
@@ -431,9 +434,11 @@ def visible_key(keys: wp.array3d(dtype=wp.int64), row: int, col: int) -> wp.int6
 @wp.kernel
 def resolve_exits(row0: int, keys: wp.array3d(dtype=wp.int64), gb_prim: wp.array2d(dtype=wp.int32),
                   cam_vertices: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i),
-                  face_group: wp.array(dtype=wp.int32), out_exit: wp.array(dtype=float)):
+                  face_group: wp.array(dtype=wp.int32), plane: wp.array2d(dtype=float),
+                  out_exit: wp.array2d(dtype=float)):
     r, col = wp.tid()
     row = row0 + r
+    pix = row * keys.shape[2] + col
     k = visible_key(keys, row, col)
     tri = gb_prim[row, col]
     depth = float(0.0)
@@ -447,7 +452,18 @@ def resolve_exits(row0: int, keys: wp.array3d(dtype=wp.int64), gb_prim: wp.array
             same = face_group[tri] == face_group[wp.int32(k & _TRI_MASK)]
         if same and wp.dot(wp.cross(cam_vertices[f[1]] - a, cam_vertices[f[2]] - a), a) < 0.0:
             depth = bits_float(wp.int32(k >> wp.int64(32)))
-    out_exit[row * keys.shape[2] + col] = depth
+    for e in range(3):
+        out_exit[pix, e] = plane[pix, e]
+    out_exit[pix, 3] = depth
+
+
+@wp.kernel
+def copy_plane(plane: wp.array2d(dtype=float), out_rows: wp.array2d(dtype=float)):
+    """``exit``'s rows without exits: the plane, then 0."""
+    pix = wp.tid()
+    for e in range(3):
+        out_rows[pix, e] = plane[pix, e]
+    out_rows[pix, 3] = 0.0
 
 
 @wp.kernel
@@ -772,8 +788,8 @@ def _raster_keys(verts: wp.array, faces: wp.array, camera: Camera, behind: wp.ar
 
 
 def exit_layer(g: GBuffer) -> wp.array:
-    """(H * W,) float32, row-major pixels: the depth of where the pixel ray leaves the closed
-    surface it sees, the nearest triangle behind the visible one (by more than ``EXIT_GAP``) whose
+    """(H * W, 4) float32, row-major pixels: ``GBuffer.plane``'s row, then the depth of where the
+    pixel ray leaves the closed surface it sees, the nearest triangle behind the visible one (by more than ``EXIT_GAP``) whose
     winding faces away from the camera; 0 where there is none or the visible triangle itself faces
     away (an open surface or one seen from inside). The occluder's thickness along the ray, which
     the visibility bitmask otherwise guesses (docs/horizon.md, "Exit layer"). Needs meshes whose
@@ -782,9 +798,18 @@ def exit_layer(g: GBuffer) -> wp.array:
     device = g.device
     ensure_loaded(__name__, device)
     keys = _raster_keys(g.vertices, g.faces, g.camera, g.plane)
-    out = buffers.empty(g.shape[0] * g.shape[1], float, device)
+    out = buffers.empty((g.shape[0] * g.shape[1], 4), float, device)
     groups = g.face_group if g.face_group is not None else buffers.placeholder(1, wp.int32, device)
-    launch_rows(resolve_exits, g.shape, [keys, g.prim_index, g.vertices, g.faces, groups, out], device)
+    launch_rows(resolve_exits, g.shape, [keys, g.prim_index, g.vertices, g.faces, groups, g.plane, out], device)
+    return out
+
+
+def plane_rows(g: GBuffer) -> wp.array:
+    """``exit_layer``'s (H * W, 4) layout with no exits (column 3 all 0), for the bitmask without the
+    exit layer."""
+    ensure_loaded(__name__, g.device)
+    out = buffers.empty((g.plane.shape[0], 4), float, g.device)
+    wp.launch(copy_plane, dim=g.plane.shape[0], inputs=[g.plane, out], device=g.device)
     return out
 
 

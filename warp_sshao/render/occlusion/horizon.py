@@ -61,7 +61,7 @@ from ...runtime.parallel import interleaved_options, lane_module, launch_rows, p
 from ...sampling import PATTERN_SETS, tangent_frame
 from ...settings import Settings, thickness_world
 from ...sh import clamped_cosine_zonal, hemisphere_zonal, rotated_monomials, sh_from_monomials, sh_zonal_rotate, vec16
-from ..raster import GBuffer
+from ..raster import GBuffer, plane_rows
 from .common import (
     Frame,
     LightMatrix,
@@ -101,7 +101,6 @@ class HorizonParams:
     steps: int
     t_cap: float  # the widest ray angle a walk goes to (tan), the screen's diagonal
     thickness: float  # world units (bitmask)
-    use_exit: int  # 1: the bitmask takes the exit layer's thickness where it has one
     inv_falloff: float  # 1 / (falloff R), the falloff's slope (kernels built with the falloff)
     inv_slices: float
 
@@ -111,7 +110,6 @@ def horizon_params(settings: Settings, frame: Frame, p: OcclusionParams) -> Hori
     h.slices, h.steps = settings.slices, settings.steps
     h.t_cap = math.tan(min(2.0 * math.atan(math.hypot(p.tan_x, p.tan_y)), math.radians(89.0)))
     h.thickness = thickness_world(settings, p.radius)
-    h.use_exit = int(settings.exit_layer)
     h.inv_falloff = 1.0 / (settings.falloff * p.radius) if settings.falloff > 0.0 else 0.0
     h.inv_slices = 1.0 / settings.slices
     return h
@@ -322,7 +320,7 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
 
     def sample_slices(row0: int, p: OcclusionParams, h: HorizonParams, gb_position: wp.array2d(dtype=wp.vec3),
                       gb_normal: wp.array2d(dtype=wp.vec3), planes: wp.array2d(dtype=float),
-                      exits: wp.array(dtype=float), pattern: wp.array2d(dtype=Pattern),
+                      pattern: wp.array2d(dtype=Pattern),
                       light: wp.array(dtype=LightMatrix),
                       light_open: wp.array(dtype=LightMatrix), out_ao: wp.array2d(dtype=float),
                       out_shv: wp.array2d(dtype=vec16), out_sht: wp.array2d(dtype=vec16),
@@ -450,8 +448,7 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                         fb = t * u
                         rho2 = fa * fa + fb * fb
                         if wp.static(bitmask):
-                            bits = occluder_bits(ok, u, ig, exits[kk * h.use_exit], h.thickness, qs, xn, t, st[17, j],
-                                                 sv[9, j])
+                            bits = occluder_bits(ok, u, ig, planes[kk, 3], h.thickness, qs, xn, t, st[17, j], sv[9, j])
                             if wp.static(record):  # the step covers a sector not yet covered
                                 fresh = bits & ~masks[j]
                                 rec[j] = rec[j] | wp.where(fresh != wp.uint32(0), step_bit, wp.uint32(0))
@@ -674,9 +671,9 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     light = fused_light_matrix(frame.fused_light, bands) if fused else np.zeros((0, 3))
     light_open = frame.fused_light if fused else np.zeros((0, 3))
     t0 = time.perf_counter()
-    exits = exits_of(gbuffer, settings, bitmask)
+    planes = walk_planes(gbuffer, settings, bitmask)
     launch_rows(sampler(lanes, bitmask, bands, bands_v, fused, ao_only, settings.falloff > 0.0, frame.record_steps),
-                shape, [params, hp, gbuffer.position, gbuffer.sh_normal, gbuffer.plane, exits,
+                shape, [params, hp, gbuffer.position, gbuffer.sh_normal, planes,
                         table, light_matrix(light, device), light_matrix(light_open, device), res.ao, res.shV, res.shT,
                         res.lit, res.steps], device, lanes, column_major=lanes > 1)
     if fused:
@@ -694,12 +691,13 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     return res
 
 
-def exits_of(gbuffer: GBuffer, settings: Settings, bitmask: bool) -> wp.array:
-    """The walk's `exits`: the G-buffer's exit layer for the bitmask with ``exit_layer``, else a
-    placeholder it never reads."""
-    if bitmask and settings.exit_layer:
-        return gbuffer.exit
-    return buffers.placeholder(1, float, gbuffer.device)
+def walk_planes(gbuffer: GBuffer, settings: Settings, bitmask: bool) -> wp.array:
+    """The walk's `planes`: for the bitmask the (H * W, 4) rows of plane and exit depth, ``GBuffer.exit``
+    with ``exit_layer``, else with no exits (``raster.plane_rows``); the horizon reads
+    ``GBuffer.plane``."""
+    if not bitmask:
+        return gbuffer.plane
+    return gbuffer.exit if settings.exit_layer else plane_rows(gbuffer)
 
 
 def gtao(gbuffer: GBuffer, frame: Frame, settings: Settings) -> OcclusionResult:
