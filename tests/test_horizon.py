@@ -188,3 +188,49 @@ def test_floor_under_a_floating_sphere(method, visibility, kw, mean_range, max_t
     res = run(method, visibility, g, frame_for(SPHERE_CAMERA, radius, bands=1), bands=1, **kw)
     err = res.ao.numpy()[floor][near] - want[near]
     assert mean_range[0] < err.mean() < mean_range[1] and np.abs(err).max() < max_tol, (err.mean(), np.abs(err).max())
+
+
+PANEL_SCENE = """
+name = "panel"
+description = "a 2 cm panel standing on a floor"
+[camera]
+eye = [0.0, 0.9, 1.3]
+target = [0.0, 0.05, 0.0]
+fov_y_deg = 45.0
+width = 48
+height = 36
+[render]
+radius = 0.5
+[[mesh]]
+name = "floor"
+shape = "plane"
+size = 4.0
+[[mesh]]
+name = "panel"
+shape = "box"
+size = [0.8, 0.4, 0.02]
+translate = [0.0, 0.2, 0.0]
+"""
+
+
+def test_gtao_thin_compensation_behind_a_thin_panel(tmp_path):
+    """The floor seen behind a 2 cm panel, R = 0.5, against the ray-traced truth (512 rays): GTAO's
+    heightfield puts solid matter behind the panel's visible face and darkens that floor (mean -0.022,
+    RMSE 0.059 measured); where the exit layer shows the occluder thin, XeGTAO's thin-occluder
+    compensation halves the RMSE (0.029, mean -0.008)."""
+    from warp_sshao.render.pipeline import render
+    from warp_sshao.scene.files import load_scene
+    path = tmp_path / "panel.toml"
+    path.write_text(PANEL_SCENE)
+    scene = load_scene(str(path))
+    truth = render(scene, Settings(method="gt", gt_rays=512), device="cpu")
+    cam = scene.camera
+    xw = truth.gbuffer.position.numpy().astype(np.float64) @ cam.view_rotation() + np.asarray(cam.eye)
+    behind = (truth.gbuffer.prim_index.numpy() >= 0) & (np.abs(xw[..., 1]) < 1e-4) & (xw[..., 2] < -0.01)
+    assert behind.sum() > 300
+    want = truth.occlusion.ao.numpy()[behind]
+    plain, thin = (render(scene, Settings(method="gtao", exit_layer=ex), device="cpu").occlusion.ao.numpy()[behind]
+                   - want for ex in (False, True))
+    assert plain.mean() < -0.01 and np.sqrt(np.mean(plain ** 2)) > 0.04  # the heightfield's error is there
+    assert np.sqrt(np.mean(thin ** 2)) < 0.7 * np.sqrt(np.mean(plain ** 2))
+    assert abs(thin.mean()) < 0.5 * abs(plain.mean())

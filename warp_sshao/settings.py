@@ -172,15 +172,19 @@ class Settings:
     0.25R / 0.3R / 0.35R / 0.4R / 0.5R: 32.29 / 33.03 / 33.30 / 33.30 / 33.14 / 32.68 dB; 0.3R has
     the best worst scene (thin 30.11; 0.35R 29.68), and the held-out tuning keeps it (0.2R, 0.3R, 0.5R,
     1R for sshao bitmask and vbao). Held out: figure1 26.84, bunny 34.84 (0.5R
-    without the exit layer: 24.94, 30.85). Cost: 0."""
+    without the exit layer: 24.94, 30.85). gtao: an occluder the exit layer shows thinner than this
+    is thin, and its samples get XeGTAO's thin-occluder compensation (``horizon.THIN_COMPENSATION``;
+    AO PSNR at 0.15R / 0.3R / 0.5R: thin 27.61 / 27.62 / 27.61, spheres 26.96 / 26.79 / 26.11 dB;
+    without it 24.42, 26.99). Cost: 0."""
     exit_layer: bool = True
     """Bitmask occluders (vbao, sshao --visibility bitmask) as thick as they are: where a sample lands
     on a closed surface seen from outside, its sectors run from the visible point to where its pixel
     ray leaves that surface (the exit layer: a second raster pass of the faces turned away from the
     camera, ``raster.exit_layer``), or ``thickness`` if that is more. Needs meshes wound
     counter-clockwise seen from outside. AO PSNR on (off, 0.5R): spheres 31.8 (25.8), thin 30.1
-    (27.4), five-scene mean 33.30 (31.45) dB; figure1 shaded RMSE 0.29x SSAO's (0.54x). Cost: one more
-    raster pass of the scene (about the first pass's time) and one more fetch per step."""
+    (27.4), five-scene mean 33.30 (31.45) dB; figure1 shaded RMSE 0.29x SSAO's (0.54x). gtao: the
+    thin-occluder test (``thickness``); off, plain GTAO: thin 24.42 dB (on: 27.62). Cost: one more
+    raster pass of the scene (about the first pass's time); the exit depth shares the plane's row."""
     falloff: float = 0.0
     """Horizon falloff (gtao, sshao --visibility horizon) as a fraction of R, 0..1: samples farther than
     (1 - falloff) R raise the horizon less, to nothing at R (XeGTAO's falloff, its default 0.615);

@@ -115,8 +115,8 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
     p.add_argument("--no-interleave", dest="interleave", action="store_false", default=None,
                    help="every pixel uses the same direction set (default: 4x4 interleaved pattern)")
     p.add_argument("--no-exit-layer", dest="exit_layer", action="store_false", default=None,
-                   help="bitmask occluders get the fixed --thickness everywhere (default: closed surfaces "
-                        "as thick as the exit layer says)")
+                   help="bitmask occluders get the fixed --thickness everywhere, gtao no thin-occluder "
+                        "compensation (default: closed surfaces as thick as the exit layer says)")
     p.add_argument("--no-deinterleave", dest="deinterleave", action="store_false", default=None,
                    help="skip the geometry-aware 4x4 blur (default: on)")
     p.add_argument("--lowpass", dest="lowpass_sigma_deg", type=float,
@@ -136,8 +136,8 @@ def add_settings_args(p: argparse.ArgumentParser, method_default: str | None = "
     p.add_argument("--slices", type=int, help=f"slices per pixel of gtao, vbao, horizon/bitmask sshao, 1..64 "
                                               f"(default {default_text('slices')}); cost ~slices x steps")
     p.add_argument("--steps", type=int, help=f"depth fetches per slice and side, 1..256 (default {default_text('steps')})")
-    p.add_argument("--thickness", help=f"bitmask occluder thickness: world units, or a multiple of R as '0.5R' "
-                                       f"(default {default_text('thickness')})")
+    p.add_argument("--thickness", help=f"bitmask occluder thickness, gtao's thin-occluder bound: world units, or a "
+                                       f"multiple of R as '0.5R' (default {default_text('thickness')})")
     p.add_argument("--falloff", type=float, help=f"horizon falloff over the outer fraction of R, 0..1, 0 = hard cut "
                                                  f"(default {d.falloff})")
 

@@ -27,7 +27,10 @@ blends the horizon of points in the outer part of R to the tangent plane, XeGTAO
 
 Visibility per slice, inside the normal's half circle [g - pi/2, g + pi/2] (g the angle of the normal
 projected into the slice):
-  horizon: per side, the sample direction closest to v; everything beyond it is occluded (GTAO).
+  horizon: per side, the sample direction closest to v; everything beyond it is occluded (GTAO). In
+    gtao a sample on an occluder the exit layer shows thinner than the thickness gets XeGTAO's
+    thin-occluder compensation (``thin_stretch``): the heightfield puts solid matter behind every
+    occluder, which for a 2 cm board is wrong by most of R.
   bitmask: 32 sectors of pi/32 spanning the half circle; a sample stands for the segment from its
     point to that point pushed back in depth by the thickness, and occludes the sectors whose centres
     lie between the angles of the segment's part inside the ball of radius R about x (the hard cut of
@@ -229,6 +232,24 @@ def walk_lengths(p: OcclusionParams, u0: float, u1: float, v0: float, v1: float,
         tp = wp.where(tb > 0.0, wp.min(tp, tb), tp)
         tm = wp.where(tb < 0.0, wp.min(tm, -tb), tm)
     return wp.vec2(tp, tm)
+
+
+# XeGTAO's thin-occluder compensation c: the sample offset's component along the view vector is
+# stretched by 1 + c before the test against R. For the samples on thin occluders only (the exit
+# layer's): AO PSNR gtao, 320x240, R = 0.5, thickness 0.3R, c = 0 / 0.5 / 1.0: thin 24.42 / 27.62 /
+# 28.10, spheres 26.99 / 26.79 / 26.91, stairs 31.82 / 32.31 / 32.00 dB (corner, terrain within
+# 0.01); held out figure1 23.33 / 24.00 / 23.65, bunny 31.63 / 31.32 / 31.28. On every sample (no
+# exit layer) no c keeps both spheres and thin at 26 dB (docs/horizon.md). Not in sshao horizon:
+# at its default 2 x 4, c = 0.5 measured thin +1.31 but spheres -0.24, figure1 -0.62, bunny -0.44 dB.
+THIN_COMPENSATION = 0.5
+
+
+@wp.func(inline=True)
+def thin_stretch(ig: float, ze: float, thickness: float) -> float:
+    """1 + THIN_COMPENSATION where the sample's occluder is thin: its pixel ray leaves the closed
+    surface (exit depth ze > 0) less than `thickness` behind the visible point (depth 1/ig); else 1.
+    """
+    return wp.where(ze > 0.0 and ig * ze - 1.0 < thickness * ig, 1.0 + THIN_COMPENSATION, 1.0)
 
 
 @wp.func(inline=True)
@@ -446,7 +467,6 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                         xn = st[3, j]
                         fa = xn * qs - u
                         fb = t * u
-                        rho2 = fa * fa + fb * fb
                         if wp.static(bitmask):
                             bits = occluder_bits(ok, u, ig, planes[kk, 3], h.thickness, qs, xn, t, st[17, j], sv[9, j])
                             if wp.static(record):  # the step covers a sector not yet covered
@@ -454,12 +474,16 @@ def _make_sampler(lanes: int, bitmask: bool, bands: int, bands_v: int, fused: bo
                                 rec[j] = rec[j] | wp.where(fresh != wp.uint32(0), step_bit, wp.uint32(0))
                             masks[j] = masks[j] | bits
                         else:
-                            ok = ok and rho2 < st[17, j] * qs * qs
-                            rho_q = wp.sqrt(wp.max(rho2, 1.0e-30))
-                            hc = fa / rho_q
+                            fs = fa
+                            if wp.static(ao_only):  # gtao: the test against R (and the falloff) thin-compensated
+                                fs = fa * thin_stretch(ig, planes[kk, 3], h.thickness)
+                            rs2 = fs * fs + fb * fb
+                            ok = ok and rs2 < st[17, j] * qs * qs
+                            hc = fa / wp.sqrt(wp.max(fa * fa + fb * fb, 1.0e-30))
                             lim = wp.where(side == 0, sv[13, j], sv[14, j])
                             if wp.static(falloff):
                                 # weight (R - |p - x|) / (falloff R) = (R q - rho_q) / (falloff R q), in [0, 1]
+                                rho_q = wp.sqrt(wp.max(rs2, 1.0e-30))
                                 wgt = wp.clamp((p.radius * qs - rho_q) * h.inv_falloff / qs, 0.0, 1.0)
                                 hc = lim + (hc - lim) * wgt
                             h0 = sv[9, j]
@@ -671,7 +695,7 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     light = fused_light_matrix(frame.fused_light, bands) if fused else np.zeros((0, 3))
     light_open = frame.fused_light if fused else np.zeros((0, 3))
     t0 = time.perf_counter()
-    planes = walk_planes(gbuffer, settings, bitmask)
+    planes = walk_planes(gbuffer, settings, bitmask or ao_only)
     launch_rows(sampler(lanes, bitmask, bands, bands_v, fused, ao_only, settings.falloff > 0.0, frame.record_steps),
                 shape, [params, hp, gbuffer.position, gbuffer.sh_normal, planes,
                         table, light_matrix(light, device), light_matrix(light_open, device), res.ao, res.shV, res.shT,
@@ -691,11 +715,11 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     return res
 
 
-def walk_planes(gbuffer: GBuffer, settings: Settings, bitmask: bool) -> wp.array:
-    """The walk's `planes`: for the bitmask the (H * W, 4) rows of plane and exit depth, ``GBuffer.exit``
-    with ``exit_layer``, else with no exits (``raster.plane_rows``); the horizon reads
+def walk_planes(gbuffer: GBuffer, settings: Settings, exits: bool) -> wp.array:
+    """The walk's `planes`: with `exits` (the bitmask, gtao) the (H * W, 4) rows of plane and exit
+    depth, ``GBuffer.exit`` with ``exit_layer``, else with no exits (``raster.plane_rows``); without,
     ``GBuffer.plane``."""
-    if not bitmask:
+    if not exits:
         return gbuffer.plane
     return gbuffer.exit if settings.exit_layer else plane_rows(gbuffer)
 
