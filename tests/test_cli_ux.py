@@ -186,6 +186,19 @@ def test_up_and_ground_refused_for_a_scene(capsys):
     assert err.count("\n") == 1 and "bare mesh file only" in err
 
 
+@pytest.mark.parametrize("extra,noted", [([], True), (["--method", "gtao"], True),
+                                         (["--visibility", "points"], False), (["--method", "ssao"], False)])
+def test_samples_given_to_a_slice_walk_are_noted(tmp_path, capsys, extra, noted):
+    """--samples sets the point estimators' budget; a slice walk renders its slices x steps and says so."""
+    out = tmp_path / "s.png"
+    assert main(["render", "corner", "--samples", "4", "--width", "32", "--height", "24", *extra, "--out", str(out)]) == 0
+    assert out.exists()
+    err = capsys.readouterr().err
+    assert ("--samples sets the point estimators' budget" in err) == noted, err
+    if noted:
+        assert "1 x 8 slices x steps (--slices, --steps)" in err
+
+
 def test_tone_map_keeps_mid_grey_and_exposure_is_in_stops():
     import numpy as np
 

@@ -105,9 +105,9 @@ class Settings:
     (320x240, R = 0.5, defaults, filters on) corner / spheres / thin / stairs / terrain 35.1 / 31.8 /
     30.1 / 33.0 / 36.5 dB against the points' 26.7 / 22.2 / 18.1 / 22.9 / 30.7 (horizon, 2 x 4: 32.8 /
     26.1 / 24.2 / 30.1 / 33.9), and on figure1 the shaded RMSE 0.28x SSAO's (horizon 0.53x, points
-    0.90x). Cost: points ~N depth fetches (sampling kernel 1.11-1.14x SSAO's at 16; figure1
+    0.90x). Cost: points ~N depth fetches (sampling kernel 1.11-1.18x SSAO's at 16; figure1
     1280x720, AVX2, six bench runs); horizon and bitmask 2 x slices x steps fetches (``steps``; at
-    the defaults horizon 1.47-1.55x, bitmask 2.04-2.16x), the bitmask one raster pass more (the exit
+    the defaults horizon 1.47-1.59x, bitmask 1.77-1.85x), the bitmask one raster pass more (the exit
     layer)."""
     samples: int = 16
     """Screen-space samples per pixel, N >= 1 (1..4096). Cost: linear in N for ssao/sshao/ssdo."""
@@ -160,9 +160,10 @@ class Settings:
     to the screen extent of R, jittered per pattern set. Default per estimator: 4 for sshao horizon,
     else 8; the defaults (1 x 8 or 2 x 4, x 2 sides) fetch as often as SSAO's 16 samples: sshao
     bitmask five-scene mean AO PSNR (320x240, R = 0.5, exit layer, 0.3R) 1 x 2 23.29, 1 x 3 26.19,
-    1 x 4 28.59, 1 x 8 33.30, 1 x 16 34.83 dB (ssao-16 24.13). Cost: linear, ~0.18x SSAO-16's
-    sampling kernel per step (both sides) plus ~0.6x per pixel and slice (figure1 1280x720, 2
-    threads, AVX2, one process: 1 x 1 0.79x, 1 x 2 0.98x, 1 x 4 1.39x, 1 x 8 2.18x, 1 x 16 3.63x)."""
+    1 x 4 28.59, 1 x 8 33.30, 1 x 16 34.83 dB (ssao-16 24.13). Cost: linear, ~0.15x SSAO-16's
+    sampling kernel per step (both sides) plus ~0.55x per pixel and slice (sshao bitmask, figure1
+    1280x720, 2 threads, AVX2, one process: 1 x 1 0.72x, 1 x 2 0.87-0.89x, 1 x 4 1.20-1.32x, 1 x 8
+    1.85-1.88x, 1 x 16 3.08x)."""
     thickness: float | str | None = None
     """Occluder thickness of the bitmask (vbao, sshao --visibility bitmask) where the exit layer has
     none or less (open surfaces, planes, thin boards): a sample occludes the sectors between its

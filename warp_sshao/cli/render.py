@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from ..errors import InputError
-from ..settings import DEFAULT_HISTORY, MAX_HISTORY, RAY_TRACED, budget_text
+from ..settings import DEFAULT_HISTORY, MAX_HISTORY, RAY_TRACED, budget_text, walks_slices
 from . import options
 
 MIN_FPS, MAX_FPS = 0.01, 100.0  # GIF frame delays of 100 s .. 1/100 s
@@ -147,6 +147,10 @@ def run(args) -> int:
         raise InputError(f"--temporal: applies to the screen-space methods, not --method {settings.method}")
     history = (DEFAULT_HISTORY if args.history is None else args.history) if args.temporal else None
     out = out or _output_path(args, scene.name, settings.method)
+    if args.samples is not None and not methods and walks_slices(settings) and not args.quiet:
+        walk = settings.method if settings.method != "sshao" else f"sshao --visibility {settings.visibility}"
+        print(f"warp-sshao: note: --samples sets the point estimators' budget; {walk} walks "
+              f"{budget_text(settings)} (--slices, --steps)", file=sys.stderr)
     if args.orbit:
         _check_animation_reach(scene, args.orbit, args.fps)
     device = options.init_warp(args.device, args.threads, quiet=args.quiet)
