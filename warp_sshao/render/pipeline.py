@@ -27,6 +27,7 @@ from .filtering import (
     sh_lowpass,
 )
 from .occlusion import METHODS, Frame, OcclusionResult
+from .occlusion.horizon import reads_exit_layer
 from .raster import DeviceScene, GBuffer, rasterize, resolve_gbuffer, upload
 from .shading import (
     bent_normals,
@@ -193,6 +194,11 @@ def render(scene, settings: Settings, camera: Camera | None = None, device=None,
     diag = scene_diagonal(scene)
     radius = scene_radius(scene, settings)
     g = render_gbuffer(dscene, camera, timings)
+    if reads_exit_layer(settings):  # a stage of its own, so that "sample" times the kernel as bench does
+        t0 = time.perf_counter()
+        g.exit
+        _sync(device)
+        timings["exit_layer"] = time.perf_counter() - t0
     done("gbuffer")
     result = RenderResult(settings=settings, camera=camera, radius=radius, gbuffer=g, occlusion=None, rgb=None,
                           timings=timings, prim_map=scene.source_face_index())

@@ -62,7 +62,7 @@ import warp as wp
 from ...runtime import buffers
 from ...runtime.parallel import interleaved_options, lane_module, launch_rows, pixel_lanes
 from ...sampling import PATTERN_SETS, tangent_frame
-from ...settings import Settings, thickness_world
+from ...settings import Settings, estimator_of, thickness_world
 from ...sh import clamped_cosine_zonal, hemisphere_zonal, rotated_monomials, sh_from_monomials, sh_zonal_rotate, vec16
 from ..raster import GBuffer, plane_rows
 from .common import (
@@ -713,6 +713,13 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     wp.synchronize_device(device)
     res.timings["sample"] = time.perf_counter() - t0
     return res
+
+
+def reads_exit_layer(settings: Settings) -> bool:
+    """Whether `settings`' occlusion reads ``GBuffer.exit``: the bitmask (vbao, sshao bitmask) and
+    gtao's thin-occluder test, with ``exit_layer``."""
+    walk = estimator_of(settings.method, settings.visibility)
+    return settings.exit_layer and walk in ("sshao_bitmask", "vbao", "gtao")
 
 
 def walk_planes(gbuffer: GBuffer, settings: Settings, exits: bool) -> wp.array:
