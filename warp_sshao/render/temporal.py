@@ -147,8 +147,8 @@ def _make_blend(lanes: int, width: int, channels: int, rotate: bool, shade: bool
                 seen = gb_prim[y, i] >= 0
                 for k in range(wp.static(channels)):
                     v = cur[y, i, k]
-                    clo[k, j] = wp.where(seen, wp.min(clo[k, j], v), clo[k, j])
-                    chi[k, j] = wp.where(seen, wp.max(chi[k, j], v), chi[k, j])
+                    clo[k, j] = wp.min(clo[k, j], wp.where(seen, v, wp.inf))
+                    chi[k, j] = wp.max(chi[k, j], wp.where(seen, v, -wp.inf))
             j += 1
         # the lanes' G-buffer and maps first, in loops of their own (their data-dependent reads keep a
         # loop scalar), so that the blend below reads them in SIMD lanes; a group on one mesh reads
