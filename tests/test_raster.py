@@ -191,13 +191,17 @@ def test_resolve_lanes_equal_resolve_pixels(monkeypatch):
 
 
 def _exit_depths(v, f, cam, groups=None):
-    """The exit layer as depths (0 where none) and the G-buffer's depth, for a bare triangle list."""
-    from warp_sshao.render.raster import exit_layer
+    """The exit layer as depths (0 where none) and the G-buffer's depth, for a bare triangle list. Its
+    rows start with the plane's (``plane_rows``: the same rows, no exits)."""
+    from warp_sshao.render.raster import exit_layer, plane_rows
 
     ds = upload_scene(v, f, np.zeros((len(f), 3, 3), np.float32) + [0, 1, 0], np.full((len(f), 3), 0.5, np.float32),
                       device="cpu", face_group=groups)
     g = resolve_gbuffer(rasterize(ds, cam), ds)
-    return exit_layer(g).numpy()[:, 3].reshape(cam.height, cam.width), g.numpy()["depth"]
+    rows, bare = exit_layer(g).numpy(), plane_rows(g).numpy()
+    assert np.array_equal(rows[:, :3], g.plane.numpy()) and np.array_equal(bare[:, :3], g.plane.numpy())
+    assert not bare[:, 3].any()
+    return rows[:, 3].reshape(cam.height, cam.width), g.numpy()["depth"]
 
 
 def test_exit_layer_is_where_the_ray_leaves_a_closed_mesh():
