@@ -136,9 +136,9 @@ class GBuffer:
                         positions; a flat float table so that SIMD sample loops can gather from it.
     exit       float32  (height * width, 4), row-major pixels: ``plane``'s three columns, then the
                         depth where the pixel ray leaves the closed surface it sees (``exit_layer``),
-                        0 if unknown; made on first use. One row per bitmask sample: a single
-                        address and cache line for both (1280x720 bitmask kernel 0.87x the time of
-                        the two tables)
+                        0 if unknown; made on first use. One row per bitmask (and gtao) sample: a
+                        single address and cache line for both (1280x720 bitmask kernel 0.87x the
+                        time of the two tables)
     face_albedo vec3    (F,) the scene's per-triangle albedo, which prim_index points into
     face_group int32    (F,) each triangle's mesh (DeviceScene.face_group), or None
     vertices, faces     the frame's camera-space vertices and the scene's faces
@@ -195,7 +195,8 @@ class GBuffer:
 
     @property
     def exit(self) -> wp.array:
-        """``exit_layer``'s (H * W, 4) planes and exit depths, made on first use (the bitmask reads them)."""
+        """``exit_layer``'s (H * W, 4) planes and exit depths, made on first use (the bitmask and gtao read
+        them)."""
         if self._exit is None:
             self._exit = exit_layer(self)
         return self._exit
@@ -789,8 +790,8 @@ def _raster_keys(verts: wp.array, faces: wp.array, camera: Camera, behind: wp.ar
 
 def exit_layer(g: GBuffer) -> wp.array:
     """(H * W, 4) float32, row-major pixels: ``GBuffer.plane``'s row, then the depth of where the
-    pixel ray leaves the closed surface it sees, the nearest triangle behind the visible one (by more than ``EXIT_GAP``) whose
-    winding faces away from the camera; 0 where there is none or the visible triangle itself faces
+    pixel ray leaves the closed surface it sees, the nearest triangle behind the visible one (by more
+    than ``EXIT_GAP``) whose winding faces away from the camera; 0 where there is none or the visible triangle itself faces
     away (an open surface or one seen from inside). The occluder's thickness along the ray, which
     the visibility bitmask otherwise guesses (docs/horizon.md, "Exit layer"). Needs meshes whose
     winding is counter-clockwise seen from outside, as their normals say. With ``GBuffer.face_group``

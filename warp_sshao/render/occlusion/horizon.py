@@ -103,7 +103,7 @@ class HorizonParams:
     slices: int
     steps: int
     t_cap: float  # the widest ray angle a walk goes to (tan), the screen's diagonal
-    thickness: float  # world units (bitmask)
+    thickness: float  # world units (the bitmask's, gtao's thin-occluder bound)
     inv_falloff: float  # 1 / (falloff R), the falloff's slope (kernels built with the falloff)
     inv_slices: float
 
@@ -247,8 +247,7 @@ THIN_COMPENSATION = 0.5
 @wp.func(inline=True)
 def thin_stretch(ig: float, ze: float, thickness: float) -> float:
     """1 + THIN_COMPENSATION where the sample's occluder is thin: its pixel ray leaves the closed
-    surface (exit depth ze > 0) less than `thickness` behind the visible point (depth 1/ig); else 1.
-    """
+    surface (exit depth ze > 0) less than `thickness` behind the visible point (depth 1/ig); else 1."""
     return wp.where(ze > 0.0 and ig * ze - 1.0 < thickness * ig, 1.0 + THIN_COMPENSATION, 1.0)
 
 
