@@ -296,7 +296,7 @@ def test_degenerate_views_render(tmp_path, case):
         scene = _box_obj(tmp_path)
         cam = {**GOOD_CAMERA, "eye": [0.1, 0.05, 0.2], "target": [0, 0, -1]}
     _write(tmp_path, "cam.json", json.dumps(cam))
-    r = run_cli(["render", scene, "--camera", "cam.json", "--out", "x.exr", "--samples", "4", *extra], tmp_path)
+    r = run_cli(["render", scene, "--camera", "cam.json", "--out", "x.exr", *extra], tmp_path)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr and "CUDA" not in r.stderr, r.stderr
     chans, _ = _read(tmp_path / "x.exr")
