@@ -147,6 +147,7 @@ def _make_blend(lanes: int, width: int, channels: int, rotate: bool, shade: bool
                 seen = gb_prim[y, i] >= 0
                 for k in range(wp.static(channels)):
                     v = cur[y, i, k]
+                    # an uncovered pixel enters as +-inf (a select of the running extreme became branches)
                     clo[k, j] = wp.min(clo[k, j], wp.where(seen, v, wp.inf))
                     chi[k, j] = wp.max(chi[k, j], wp.where(seen, v, -wp.inf))
             j += 1
