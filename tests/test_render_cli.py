@@ -133,3 +133,22 @@ def test_the_summary_names_the_budget_and_the_frames_written(tmp_path, capsys):
                "--out", str(tmp_path / "f%03d.png")) == 0
     assert f"wrote {tmp_path / 'f000.png'} .. f002.png (3 frames" in capsys.readouterr().out
     assert sorted(p.name for p in tmp_path.glob("f*.png")) == ["f000.png", "f001.png", "f002.png"]
+
+
+@pytest.mark.parametrize("kw,timed", [(dict(), True), (dict(method="gtao"), True), (dict(method="vbao"), True),
+                                      (dict(exit_layer=False), False), (dict(visibility="horizon"), False),
+                                      (dict(visibility="points"), False), (dict(method="ssao"), False)])
+def test_the_exit_layer_is_a_stage_of_its_own(kw, timed):
+    """Where the occlusion reads the exit layer (the bitmask, gtao) it is made and timed before the
+    sampling stage, which then times the kernel alone, as bench does; elsewhere it is never made."""
+    from warp_sshao.render.pipeline import render
+    from warp_sshao.scene.files import load_scene
+    from warp_sshao.settings import Settings
+
+    scene = load_scene("corner")
+    r = render(scene, Settings(**kw), scene.camera.with_size(16, 12), device="cpu")
+    assert ("exit_layer" in r.timings) == timed
+    assert (r.gbuffer._exit is not None) == timed
+    stages = list(r.timings)
+    if timed:
+        assert stages.index("resolve") < stages.index("exit_layer") < stages.index("sample")
