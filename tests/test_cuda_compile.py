@@ -10,7 +10,8 @@ KERNEL_MODULES = ["warp_sshao.render.raster", "warp_sshao.render.filtering", "wa
                   "warp_sshao.study.peers",
                   "warp_sshao.render.occlusion.ssao.lanes1", "warp_sshao.render.occlusion.sshao.lanes1",
                   "warp_sshao.render.occlusion.ssdo.lanes1", "warp_sshao.render.occlusion.raytraced",
-                  "warp_sshao.render.indirect", "warp_sshao.render.indirect.lanes1"]
+                  "warp_sshao.render.indirect", "warp_sshao.render.indirect.lanes1",
+                  "warp_sshao.render.temporal.lanes1"]
 
 
 def _nvrtc_available() -> bool:
@@ -26,6 +27,7 @@ def test_kernel_module_compiles_for_cuda(name, tmp_path):
     if name.endswith(".lanes1"):  # the one-lane kernels are made on first use
         getattr(module, "samplers", None) and module.samplers(1)
         getattr(module, "gatherers", None) and module.gatherers(1)
+        getattr(module, "blend_kernels", None) and module.blend_kernels(1)
     out = wp.compile_aot_module(name, arch=90, module_dir=tmp_path, use_ptx=True)
     assert out and all(p.exists() and p.stat().st_size > 0 for p in out)
     assert all(p.suffix == ".ptx" for p in out)
