@@ -153,8 +153,8 @@ class Settings:
     0.01791 at 1 x 8 -> 0.01656, while its AO PSNR falls, five-scene mean 30.55 -> 29.39 dB), else 1:
     at equal fetches steps before slices (sshao bitmask, mean AO PSNR against the ray-traced truth of
     five scenes, 320x240, R = 0.5: 32 fetches 1 x 16 34.83 dB, 2 x 8 34.50; 64 fetches 2 x 16 36.56),
-    and a slice costs more than 8 steps (its setup and SH projection: 2 x 8 3.79x SSAO-16's kernel,
-    1 x 16 3.63x). Cost: linear."""
+    and a slice costs more than 8 steps (its setup and SH projection: 2 x 8 3.26x SSAO-16's kernel,
+    1 x 16 3.08x). Cost: linear."""
     steps: int | None = None
     """Depth fetches per slice and side (gtao, vbao, horizon/bitmask sshao), 1..256, evenly spread out
     to the screen extent of R, jittered per pattern set. Default per estimator: 4 for sshao horizon,

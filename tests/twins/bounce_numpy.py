@@ -74,7 +74,7 @@ def gather_points_np(gb: dict, planes, direct, camera, radius: float, settings) 
 
 def gather_slices_np(gb: dict, planes, direct, camera, radius: float, settings, bitmask: bool, exits=None) -> np.ndarray:
     """e (H, W, 3) of the slice walk (sshao --visibility horizon / bitmask, vbao), hard cut at R. `exits`:
-    the G-buffer's exit layer (inverse depths, 0 = none), which the bitmask's back end reaches to with
+    the G-buffer's exit layer (depths, 0 = none), which the bitmask's back end reaches to with
     ``settings.exit_layer``."""
     h, w = gb["position"].shape[:2]
     sx, sy, tan_x, tan_y = _screen(camera)

@@ -13,7 +13,7 @@ from ..settings import DISTANCES, MAX_SIDE, METHODS, VISIBILITIES, Settings, def
 DEFAULT_SCENE = "figure1"
 # Per pixel the render keeps ~40 float32 buffers (G-buffer, SH vectors before and after filtering),
 # and the buffer pool (buffers.py) keeps released ones for the next frame; measured peak ~660 B/px
-# (sshao, bitmask visibility, 4 bands, EXR output, 1024x1024: 868 MB resident against 206 MB at
+# (sshao, bitmask visibility, 4 bands, EXR output, 1024x1024: 868 MiB resident against 206 MiB at
 # 64x64; the exit layer's 16 B/px rows included), plus a margin.
 BYTES_PER_PIXEL = 750
 BYTES_PER_GIF_PIXEL = 4  # --orbit keeps every frame: RGB uint8 + its palette image
