@@ -19,7 +19,7 @@ Per covered pixel, after the 4x4 blur (``pipeline.render`` with a ``History``):
    a frame whose pattern reads a region too dark or too bright would pull it into its own error
    (`dynamic`, still camera, 64 frames: ao RMSE 0.0198 with the clamp, 0.0160 without, one frame at
    16x the slices 0.0157; widening the clamp by a quarter of the window's range instead gives
-   0.0169 but the orbit's 0.0241 -> 0.0255).
+   0.0169 but the orbit's 0.0234 -> 0.0246).
 5. Blend. out = h + (current - h) / n with n = min(count + 1, length): a plain mean over the first
    frames, an exponential average with weight 1 / length after that. The count is kept per pixel
    (bilinearly reprojected), 1 where the history was rejected.
@@ -54,10 +54,14 @@ from .shading import shade_fused
 wp.set_module_options({"enable_backward": False})
 
 # Disocclusion thresholds. Plane distance as a fraction of the point's depth: 0 on any plane the
-# tap lies on (a floor at a grazing angle too), a tessellated sphere's neighbouring facet stays far
-# below it, a surface in front of or behind the point far above it.
-PLANE_TOLERANCE = 0.01
-NORMAL_COS = 0.9  # normals within ~26 degrees
+# tap lies on (a floor at a grazing angle too), a curved surface's neighbouring pixel below it (a
+# pixel's footprint d off the tangent plane of a radius r by d^2 / 2r), a surface in front of or
+# behind the point far above it. Orbits (24 frames, 160x120, sshao defaults, ao RMSE frames 8-23) at
+# 0.01 and 26 degrees / these: dynamic 0.0241 / 0.0234, spheres 0.0348 / 0.0321, bunny 0.0275 /
+# 0.0266, figure1 0.0588 / 0.0581, thin 0.0363 / 0.0365 (planes alone: no change); `dynamic`'s
+# ghosting 1.18x / 1.11x, its still view unchanged (the reprojection is exact there).
+PLANE_TOLERANCE = 0.002
+NORMAL_COS = 0.98  # normals within ~11.5 degrees
 MIN_WEIGHT = 0.25  # bilinear weight of the accepted taps below which the history is rejected
 PATTERN_CYCLE = 64  # per-frame pattern seeds seed + (k mod this)
 
