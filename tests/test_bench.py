@@ -7,7 +7,8 @@ import pytest
 from warp_sshao.cli.main import main
 
 STAGES = {"raster", "resolve", "exit_layer", "ssao", "sshao", "ssdo", "filter", "shade", "frame_ssao", "frame_sshao",
-          "frame_sshao_indirect", "frame_sshao_bitmask", "frame_sshao_bitmask_indirect"}
+          "frame_sshao_indirect", "frame_sshao_bitmask", "frame_sshao_bitmask_indirect", "frame_sshao_temporal",
+          "frame_sshao_bitmask_temporal"}
 
 
 def run(*args):
@@ -35,12 +36,15 @@ def test_bench_json_and_readme(tmp_path, capsys):
     assert d["ratios"]["sshao_over_ssao"] == pytest.approx(ms["sshao"] / ms["ssao"])
     assert d["ratios"]["exit_layer_over_raster"] == pytest.approx(ms["exit_layer"] / ms["raster"])
     assert d["ratios"]["frame_indirect_over_frame_sshao"] == pytest.approx(ms["frame_sshao_indirect"] / ms["frame_sshao"])
+    assert d["ratios"]["frame_bitmask_temporal_over_frame_bitmask"] == pytest.approx(
+        ms["frame_sshao_bitmask_temporal"] / ms["frame_sshao_bitmask"])
     assert d["raster_stress_ms"] > 0 and d["stress_triangles"] > 1_000_000
     assert d["thread_speedup"] > 0 and set(d["host_speedup"]) == {"compute", "stream"}
     assert d["gt_mrays_per_s"] > 0
     assert "embree_mrays_per_s" in d  # null where embreex is missing
     table = capsys.readouterr().out
     assert "sshao/ssao (sampling kernels)" in table and "thread speedup" in table and "one bounce" in table
+    assert "--visibility bitmask (the default)" in table
     text = readme.read_text()
     assert text.startswith("intro\n<!-- bench:begin -->\n") and text.endswith("<!-- bench:end -->\noutro\n")
     assert "old" not in text and "frame_sshao" in text

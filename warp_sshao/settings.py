@@ -106,8 +106,8 @@ class Settings:
     30.1 / 33.0 / 36.5 dB against the points' 26.7 / 22.2 / 18.1 / 22.9 / 30.7 (horizon, 2 x 4: 32.8 /
     26.1 / 24.2 / 30.1 / 33.9), and on figure1 the shaded RMSE 0.28x SSAO's (horizon 0.53x, points
     0.90x). Cost: points ~N depth fetches (sampling kernel 1.10-1.18x SSAO's at 16; figure1
-    1280x720, AVX2, nine bench runs); horizon and bitmask 2 x slices x steps fetches (``steps``; at
-    the defaults horizon 1.47-1.59x, bitmask 1.77-1.85x), the bitmask one raster pass more (the exit
+    1280x720, AVX2, ten bench runs); horizon and bitmask 2 x slices x steps fetches (``steps``; at
+    the defaults horizon 1.47-1.59x, bitmask 1.77-1.87x), the bitmask one raster pass more (the exit
     layer)."""
     samples: int = 16
     """Screen-space samples per pixel, N >= 1 (1..4096). Cost: linear in N for ssao/sshao/ssdo."""

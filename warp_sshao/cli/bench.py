@@ -152,13 +152,14 @@ def run(args) -> int:
         return engine_frame(scene, points.with_(method=method), cam, device, ds)
 
     frame_sshao = frame_of("sshao")
-    # the same frame with temporal accumulation, a still camera (reprojection, tests and blend cost
+    # the same frames with temporal accumulation, a still camera (reprojection, tests and blend cost
     # the same for any motion): the warm-up run starts the history, every timed frame blends
     from ..render.temporal import History
-    history = History()
+    history, history_bitmask = History(), History()
     history.prime(0.0, cam)
-    status("whole frames: ssao, sshao, sshao with temporal accumulation, sshao (points and bitmask) with "
-           "and without the one bounce")
+    history_bitmask.prime(0.0, cam)
+    status("whole frames: ssao; sshao (points and bitmask) alone, with temporal accumulation and with the "
+           "one bounce")
     bitmask = settings.with_(visibility="bitmask")
     frames = median_times_interleaved({"frame_ssao": frame_of("ssao"), "frame_sshao": frame_sshao,
                                        "frame_sshao_temporal": engine_frame(scene, points, cam, device, ds,
@@ -166,6 +167,8 @@ def run(args) -> int:
                                        "frame_sshao_indirect": engine_frame(scene, points.with_(indirect="on"), cam,
                                                                             device, ds),
                                        "frame_sshao_bitmask": engine_frame(scene, bitmask, cam, device, ds),
+                                       "frame_sshao_bitmask_temporal": engine_frame(scene, bitmask, cam, device, ds,
+                                                                                    history_bitmask),
                                        "frame_sshao_bitmask_indirect": engine_frame(
                                            scene, bitmask.with_(indirect="on"), cam, device, ds)}, rep, sync)
     ms.update({k: v * 1e3 for k, v in frames.items()})
@@ -203,6 +206,8 @@ def run(args) -> int:
                    "ssdo_over_sshao": ms["ssdo"] / ms["sshao"],
                    "sshao_sh_buffers_over_ssao": ms["sshao_sh_buffers"] / ms["ssao"],
                    "frame_temporal_over_frame_sshao": ms["frame_sshao_temporal"] / ms["frame_sshao"],
+                   "frame_bitmask_temporal_over_frame_bitmask": ms["frame_sshao_bitmask_temporal"]
+                   / ms["frame_sshao_bitmask"],
                    "frame_indirect_over_frame_sshao": ms["frame_sshao_indirect"] / ms["frame_sshao"],
                    "frame_bitmask_indirect_over_frame_bitmask": ms["frame_sshao_bitmask_indirect"]
                    / ms["frame_sshao_bitmask"],

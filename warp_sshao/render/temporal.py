@@ -33,8 +33,9 @@ horizon methods their slices) from seed + (k mod PATTERN_CYCLE) (``History.frame
 frame's 16 sets are new, each stratified as the seeded one.
 
 Cost: the five steps and the shading run as one kernel (``_make_blend``, pixel lanes on CPU). At
-1280x720 (``bench``, AVX2, 2 threads) the fused SSSHO frame with accumulation takes 1.43-1.62x the
-frame without, most of it the blend's gathers (docs/performance.md).
+1280x720 (``bench``, AVX2, 2 threads) the fused SSSHO frame with accumulation takes 1.42-1.62x the
+frame without (points), 1.31x with the default bitmask; most of it the blend's gathers
+(docs/performance.md).
 """
 
 import functools

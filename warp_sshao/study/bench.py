@@ -9,6 +9,8 @@ from pathlib import Path
 # SSSHO's sampling kernel and frame within this factor of SSAO's at equal samples: the cost claim
 # that bench prints and validate decides
 COST_RATIO_TARGET = 1.15
+# the frame with temporal accumulation (reprojection, tests, blend) within this factor of the frame without
+TEMPORAL_RATIO_TARGET = 1.10
 # the frame with the one bounce (--indirect) within this factor of the frame without
 INDIRECT_RATIO_TARGET = 1.5
 
@@ -136,8 +138,9 @@ def _format_table(out: dict) -> str:
         print(f"exit layer / raster {r['exit_layer_over_raster']:.3f}   frame sshao --visibility bitmask / frame ssao "
               f"{r['frame_sshao_bitmask_over_frame_ssao']:.3f}")
     if "frame_temporal_over_frame_sshao" in r:
-        print(f"temporal accumulation (reprojection, tests, blend): frame sshao --temporal / frame sshao "
-              f"{r['frame_temporal_over_frame_sshao']:.3f}")
+        print(f"temporal accumulation: frame sshao --temporal / without {r['frame_temporal_over_frame_sshao']:.3f}, "
+              f"--visibility bitmask (the default) {r['frame_bitmask_temporal_over_frame_bitmask']:.3f} "
+              f"(target <= {TEMPORAL_RATIO_TARGET})")
     if "frame_indirect_over_frame_sshao" in r:
         print(f"one bounce (--indirect): frame sshao / without {r['frame_indirect_over_frame_sshao']:.3f}, "
               f"frame sshao --visibility bitmask / without {r['frame_bitmask_indirect_over_frame_bitmask']:.3f}"
