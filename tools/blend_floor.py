@@ -24,24 +24,6 @@ from warp_sshao.study.bench import engine_frame
 LANES = 16  # pixels a thread, as the blend's CPU lanes
 
 
-@wp.func
-def touch_pixel(i: int, j: int, cur: wp.array2d(dtype=wp.vec4), position: wp.array2d(dtype=wp.vec3),
-                normal: wp.array2d(dtype=wp.vec3), prim: wp.array2d(dtype=wp.int32),
-                hist: wp.array2d(dtype=wp.vec4), hist_position: wp.array2d(dtype=wp.vec3),
-                hist_normal: wp.array2d(dtype=wp.vec3), hist_count: wp.array2d(dtype=float),
-                out: wp.array2d(dtype=wp.vec4), out_count: wp.array2d(dtype=float),
-                out_motion: wp.array2d(dtype=wp.vec2), out_rgb: wp.array2d(dtype=wp.vec3),
-                out_ao: wp.array2d(dtype=float)):
-    c = cur[i, j]
-    s = wp.dot(position[i, j], hist_normal[i, j]) + wp.dot(normal[i, j], hist_position[i, j]) \
-        + hist_count[i, j] + float(prim[i, j])
-    out[i, j] = c + hist[i, j] * s  # every read feeds a write, so none is dropped
-    out_count[i, j] = s
-    out_motion[i, j] = wp.vec2(s, c[0])
-    out_rgb[i, j] = wp.vec3(c[0], c[1], s)
-    out_ao[i, j] = c[3]
-
-
 @wp.kernel
 def touch_blend_buffers(cur: wp.array2d(dtype=wp.vec4), position: wp.array2d(dtype=wp.vec3),
                         normal: wp.array2d(dtype=wp.vec3), prim: wp.array2d(dtype=wp.int32),
@@ -52,8 +34,15 @@ def touch_blend_buffers(cur: wp.array2d(dtype=wp.vec4), position: wp.array2d(dty
                         out_ao: wp.array2d(dtype=float)):
     i, group = wp.tid()
     for k in range(LANES):
-        touch_pixel(i, group * LANES + k, cur, position, normal, prim, hist, hist_position, hist_normal,
-                    hist_count, out, out_count, out_motion, out_rgb, out_ao)
+        j = group * LANES + k
+        c = cur[i, j]
+        s = wp.dot(position[i, j], hist_normal[i, j]) + wp.dot(normal[i, j], hist_position[i, j]) \
+            + hist_count[i, j] + float(prim[i, j])
+        out[i, j] = c + hist[i, j] * s  # every read feeds a write, so none is dropped
+        out_count[i, j] = s
+        out_motion[i, j] = wp.vec2(s, c[0])
+        out_rgb[i, j] = wp.vec3(c[0], c[1], s)
+        out_ao[i, j] = c[3]
 
 
 def main() -> None:
