@@ -541,7 +541,7 @@ def gather_groups(gbuffer: GBuffer, frame: Frame, settings: Settings, direct: wp
         inputs = [params, *lane_views(gbuffer), *flat, cached_table(("gather",), settings, lanes, device, point_rows)]
     else:
         inputs = [params, horizon_params(settings, frame, params), *lane_views(gbuffer),
-                  walk_planes(gbuffer, settings, visibility == "bitmask"), sector_table(str(device)), *flat,
+                  walk_planes(gbuffer, settings), sector_table(str(device)), *flat,
                   cached_horizon_table(settings, lanes, device)]
     launch_items(gatherers(lanes)[visibility], items, [groups.shape[1], *inputs, sampled.steps, out.view(float)],
                  device, lanes)

@@ -694,7 +694,7 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     light = fused_light_matrix(frame.fused_light, bands) if fused else np.zeros((0, 3))
     light_open = frame.fused_light if fused else np.zeros((0, 3))
     t0 = time.perf_counter()
-    planes = walk_planes(gbuffer, settings, bitmask or ao_only)
+    planes = walk_planes(gbuffer, settings)
     launch_rows(sampler(lanes, bitmask, bands, bands_v, fused, ao_only, settings.falloff > 0.0, frame.record_steps),
                 shape, [params, hp, gbuffer.position, gbuffer.sh_normal, planes,
                         table, light_matrix(light, device), light_matrix(light_open, device), res.ao, res.shV, res.shT,
@@ -714,18 +714,20 @@ def slice_occlusion(gbuffer: GBuffer, frame: Frame, settings: Settings, bitmask:
     return res
 
 
+# The walks whose samples read an exit depth: the bitmask's back ends, gtao's thin-occluder test.
+EXIT_READERS = ("sshao_bitmask", "vbao", "gtao")
+
+
 def reads_exit_layer(settings: Settings) -> bool:
-    """Whether `settings`' occlusion reads ``GBuffer.exit``: the bitmask (vbao, sshao bitmask) and
-    gtao's thin-occluder test, with ``exit_layer``."""
-    walk = estimator_of(settings.method, settings.visibility)
-    return settings.exit_layer and walk in ("sshao_bitmask", "vbao", "gtao")
+    """Whether `settings`' occlusion reads ``GBuffer.exit``: an EXIT_READERS walk with ``exit_layer``."""
+    return settings.exit_layer and estimator_of(settings.method, settings.visibility) in EXIT_READERS
 
 
-def walk_planes(gbuffer: GBuffer, settings: Settings, exits: bool) -> wp.array:
-    """The walk's `planes`: with `exits` (the bitmask, gtao) the (H * W, 4) rows of plane and exit
-    depth, ``GBuffer.exit`` with ``exit_layer``, else with no exits (``raster.plane_rows``); without,
-    ``GBuffer.plane``."""
-    if not exits:
+def walk_planes(gbuffer: GBuffer, settings: Settings) -> wp.array:
+    """The walk's `planes`: for EXIT_READERS the (H * W, 4) rows of plane and exit depth,
+    ``GBuffer.exit`` with ``exit_layer``, else with no exits (``raster.plane_rows``); for the other
+    walks ``GBuffer.plane``."""
+    if estimator_of(settings.method, settings.visibility) not in EXIT_READERS:
         return gbuffer.plane
     return gbuffer.exit if settings.exit_layer else plane_rows(gbuffer)
 
